@@ -1,0 +1,98 @@
+"""The `ragnar` command. `ragnar hil ...` is handed to `hil.cli`, imported only then."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+
+def setup_jax() -> None:
+    """float64 for the model and the persistent compilation cache, so a second run starts fast."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    cache = Path(os.environ.get("RAGNAR_CACHE_DIR", Path.home() / ".cache" / "ragnar-jax" / "jax"))
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return  # a read-only home only costs compile time
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
+def _load_params(path):
+    from ragnar_jax import default_params
+    from ragnar_jax.io import load_params
+
+    return default_params() if path is None else load_params(path)
+
+
+def cmd_info(args) -> int:
+    import numpy as np
+
+    import ragnar_jax as rj
+    from ragnar_jax.dynamics import dynamics_terms
+    from ragnar_jax.workspace import reachable_poses
+
+    params = _load_params(args.params)
+    g, inr, drv = params.geometry, params.inertia, params.drive
+    home = np.asarray(args.pose, dtype=float)
+    rj.check_reachable(params, home)
+    np.set_printoptions(precision=4, suppress=True)
+    print(f"Ragnar 3T1R  ({'defaults of MODEL.md' if args.params is None else args.params})")
+    print(f"  arms       l_p = {float(g.proximal_length):.3f} m, l_d = {float(g.distal_length):.3f} m")
+    for i in range(4):
+        print(f"  arm {i + 1}      a = {np.asarray(g.base[i])}  alpha = {np.degrees(g.alpha[i]):6.1f} deg"
+              f"  beta = {np.degrees(g.beta[i]):6.1f} deg")
+    print(f"  masses     m_p = {float(inr.proximal_mass)} kg, m_d = {float(inr.distal_mass)} kg, "
+          f"sub-platforms = {np.asarray(inr.subplatform_mass)} kg, m_e = {float(inr.effector_mass)} kg")
+    print(f"  drive      {float(drv.counts_per_rev):.0f} counts/rev, belt {float(drv.belt_ratio):.4f}, "
+          f"limit {float(rj.arm_torque_limit(params)):.2f} N m at the arm")
+    ik = rj.inverse_kinematics(params, home)
+    jac, _, _ = rj.task_jacobian(params, home)
+    mass, _, _ = dynamics_terms(params, home, np.zeros(4))
+    serial, parallel = rj.singularity_measures(params, home)
+    print(f"\nat pose {home.tolist()} (m, m, m, rad):")
+    print(f"  theta            = {np.degrees(np.asarray(ik.theta))} deg")
+    print(f"  cond(J)          = {np.linalg.cond(np.asarray(jac)):.1f}")
+    print(f"  diag(M_z)        = {np.diag(np.asarray(mass))} (kg, kg, kg, kg m^2)")
+    print(f"  singularity      serial {float(serial):.3f}, parallel {float(parallel):.3f} (0 = singular)")
+    ws = reachable_poses(params)
+    lo, hi = np.asarray(params.workspace.lower), np.asarray(params.workspace.upper)
+    print(f"\nworkspace box {lo.tolist()} .. {hi.tolist()}:")
+    print(f"  reachable share  = {100 * ws.share:.1f} % of a {len(ws.poses) / max(ws.share, 1e-12):.0f}-point grid")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ragnar", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    info = sub.add_parser("info", help="print the robot, its kinematics and masses at a pose")
+    info.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
+    info.add_argument("--pose", nargs=4, type=float, default=[0.0, 0.0, -0.45, 0.0],
+                      metavar=("X", "Y", "Z", "PHI"), help="pose (m, m, m, rad); default home")
+    info.set_defaults(func=cmd_info)
+    sub.add_parser("hil", help="run the controller on the drives (see `ragnar hil --help`)",
+                   add_help=False)
+    return parser
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "hil":
+        from hil.cli import main as hil_main  # the hardware side, imported only here
+
+        return hil_main(argv[1:])
+    args = build_parser().parse_args(argv)
+    setup_jax()
+    try:
+        return args.func(args)
+    except ValueError as err:
+        print(f"ragnar {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""Fixed-step RK4 for the reduced dynamics."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import kernels
+from .dynamics import _flat, soa
+from .kinematics import as_batch
+from .types import Array, RobotParams
+
+
+class PlantState(NamedTuple):
+    pose: Array  # (..., 4) m, rad
+    pose_dot: Array  # (..., 4) m/s, rad/s
+
+
+def rk4(deriv, x, dt):
+    """One classical RK4 step of dx/dt = deriv(x) for a pytree x; deriv returns (dx, aux).
+
+    Returns (x_next, [aux of the four stages]).
+    """
+    axpy = lambda a, u, v: jax.tree_util.tree_map(lambda p, q: p + a * q, u, v)  # noqa: E731
+    k1, a1 = deriv(x)
+    k2, a2 = deriv(axpy(0.5 * dt, x, k1))
+    k3, a3 = deriv(axpy(0.5 * dt, x, k2))
+    k4, a4 = deriv(axpy(dt, x, k3))
+    step = jax.tree_util.tree_map(lambda p, q, r, s: p + 2.0 * (q + r) + s, k1, k2, k3, k4)
+    return axpy(dt / 6.0, x, step), [a1, a2, a3, a4]
+
+
+def plant_step(params: RobotParams, ar: kernels.Arms, z, zd, tau, wrench, dt):
+    """RK4 of the plant in the kernels' layout: z, zd 4 x (B,), tau (4, B), wrench 4 x (B,).
+
+    Returns (z, zd, min discriminant over the four stages (B,)): negative means a stage
+    left the reachable set (a singularity), so the step is not valid.
+    """
+    def deriv(x):
+        acc, disc = kernels.acceleration(params, ar, x[0], x[1], tau, wrench)
+        return (x[1], acc), disc
+
+    (z, zd), discs = rk4(deriv, (tuple(z), tuple(zd)), dt)
+    return z, zd, jnp.minimum(jnp.minimum(discs[0], discs[1]), jnp.minimum(discs[2], discs[3]))
+
+
+def _rk4_flat(params, pose, pose_dot, tau, wrench, dt):
+    z, zd, disc = plant_step(params, kernels.arms(params), soa(pose), soa(pose_dot), tau.T,
+                             soa(wrench), dt)
+    return jnp.stack(z, -1), jnp.stack(zd, -1), disc
+
+
+_rk4 = jax.jit(lambda p, z, zd, t, w, dt: _flat(lambda *a: _rk4_flat(*a, dt))(p, z, zd, t, w))
+
+
+def rk4_step(params: RobotParams, state: PlantState, tau, wrench=None, dt: float = 1e-3):
+    """Advance PlantState by dt (s) with arm torques tau (..., 4) and wrench (..., 4) held.
+
+    Returns (new_state, min_discriminant (...,)); a negative discriminant means the step
+    crossed out of the reachable set (a singularity): the state is then not meaningful.
+    """
+    wrench = jnp.zeros(4) if wrench is None else as_batch("wrench", wrench, 4)
+    pose = as_batch("pose", state.pose, 4)
+    pose_dot = as_batch("pose_dot", state.pose_dot, 4)
+    z, zd, disc = _rk4(params, pose, pose_dot, as_batch("tau", tau, 4), wrench, dt)
+    return PlantState(z, zd), disc

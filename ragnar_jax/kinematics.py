@@ -1,0 +1,398 @@
+"""3T1R kinematics (MODEL.md section 3): closed-form IK, Jacobians, robust forward kinematics.
+
+Pose `[x, y, z, phi]` (m, rad), joint angles `theta` (4,) rad. Public functions take any
+leading batch shape `(...)`; the `_`-prefixed cores act on one configuration and are what
+the dynamics and the controller build on.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .linalg4 import inv4, matvec4, solve4
+from .types import Array, Geometry, RobotParams
+
+
+class IKResult(NamedTuple):
+    theta: Array  # (..., 4) rad, finite even where unreachable
+    discriminant: Array  # (..., 4) m^4, D_i = I^2 + J^2 - K^2; < 0: arm i cannot reach
+    reachable: Array  # (...,) bool, every D_i >= 0 and the pose is finite
+    margin: Array  # (..., 4) m, how far l_d is inside the arm's reach interval (< 0: outside)
+
+
+class FKResult(NamedTuple):
+    pose: Array  # (..., 4)
+    residual: Array  # (...,) m, max_i | |C_i - B_i| - l_d |
+    converged: Array  # (...,) bool
+
+
+# ---------------------------------------------------------------- per-configuration cores
+
+def arm_axes(geom: Geometry):
+    """Columns 1 and 2 of Rz(alpha_i) Ry(beta_i): (u1, u2), each (4, 3).
+
+    B_i = a_i + l_p (cos(theta) u1 + sin(theta) u2); the motor axis is u1 x u2.
+    """
+    ca, sa = jnp.cos(geom.alpha), jnp.sin(geom.alpha)
+    cb, sb = jnp.cos(geom.beta), jnp.sin(geom.beta)
+    u1 = jnp.stack([ca * cb, sa * cb, -sb], axis=-1)
+    u2 = jnp.stack([-sa, ca, jnp.zeros_like(ca)], axis=-1)
+    return u1, u2
+
+
+def rotate_x(phi, v):
+    """Rx(phi) v and its first derivative d/dphi, for v (..., 3); returns (rv, drv)."""
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    c = jnp.asarray(c)[..., None] if jnp.ndim(v) > 1 else c
+    s = jnp.asarray(s)[..., None] if jnp.ndim(v) > 1 else s
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    ry = c * y - s * z
+    rz = s * y + c * z
+    rv = jnp.stack([x, ry, rz], axis=-1)
+    drv = jnp.stack([jnp.zeros_like(ry), -rz, ry], axis=-1)
+    return rv, drv
+
+
+def _attachments(geom: Geometry, pose):
+    """C_i (4, 3), the crank Rx(phi) h_i and dC_i/dphi = Rx'(phi) h_i, each (4, 3)."""
+    hr, hd = rotate_x(pose[3], geom.crank)
+    c = pose[:3] + hr + geom.attach
+    return c, hr, hd
+
+
+def _ik_coefficients(geom: Geometry, pose):
+    """(I, J, K) of MODEL.md section 3 per arm, each (4,), and C (4, 3)."""
+    u1, u2 = arm_axes(geom)
+    c, _, _ = _attachments(geom, pose)
+    d = c - geom.base
+    lp, ld = geom.proximal_length, geom.distal_length
+    i_ = -2.0 * lp * jnp.sum(d * u2, axis=-1)
+    j_ = -2.0 * lp * jnp.sum(d * u1, axis=-1)
+    k_ = jnp.sum(d * d, axis=-1) + lp * lp - ld * ld
+    return i_, j_, k_, c
+
+
+def _half_angle_tangent(geom: Geometry, i_, j_, k_):
+    """tan(theta_i / 2) of the chosen branch, and the discriminant (both (4,)), NaN-free."""
+    disc = i_ * i_ + j_ * j_ - k_ * k_
+    root = jnp.sqrt(jnp.where(disc > 0, disc, 0.0) + jnp.where(disc > 0, 0.0, 1.0)) * (disc > 0)
+    den = k_ - j_
+    den = jnp.where(jnp.abs(den) > 1e-300, den, 1e-300)
+    return (-i_ + geom.branch * root) / den, disc
+
+
+def ik_core(geom: Geometry, pose):
+    """One pose (4,) -> (theta (4,), cos, sin, discriminant (4,), C (4, 3))."""
+    i_, j_, k_, c = _ik_coefficients(geom, pose)
+    t, disc = _half_angle_tangent(geom, i_, j_, k_)
+    tt = t * t
+    cos_t = (1.0 - tt) / (1.0 + tt)
+    sin_t = 2.0 * t / (1.0 + tt)
+    return 2.0 * jnp.arctan(t), cos_t, sin_t, disc, c
+
+
+def elbows_core(geom: Geometry, cos_t, sin_t):
+    """Elbow points B_i (4, 3) and dB_i/dtheta_i (4, 3) from cos/sin of theta (4,)."""
+    u1, u2 = arm_axes(geom)
+    lp = geom.proximal_length
+    radial = cos_t[:, None] * u1 + sin_t[:, None] * u2
+    tangent = -sin_t[:, None] * u1 + cos_t[:, None] * u2
+    return geom.base + lp * radial, lp * tangent
+
+
+def jacobian_blocks(geom: Geometry, pose, cos_t, sin_t):
+    """J_a (4, 4) and diag of J_b (4,), with rods u = C - B (4, 3), dB/dtheta, dC/dphi."""
+    c, _, hd = _attachments(geom, pose)
+    b, db = elbows_core(geom, cos_t, sin_t)
+    u = c - b
+    ja = jnp.concatenate([u, jnp.sum(u * hd, axis=-1, keepdims=True)], axis=-1)
+    jb = jnp.sum(u * db, axis=-1)
+    return ja, jb, u, db, hd
+
+
+def _reach_margin(geom: Geometry, i_, j_, k_, c):
+    """Signed distance (m) of l_d inside [min, max] of |C - B| over the arm's circle."""
+    lp, ld = geom.proximal_length, geom.distal_length
+    d2 = k_ - lp * lp + ld * ld  # |C - a|^2
+    rho = jnp.sqrt(i_ * i_ + j_ * j_)  # 2 l_p * (distance of C's projection from the axis)
+    near = jnp.sqrt(jnp.maximum(d2 + lp * lp - rho, 0.0))
+    far = jnp.sqrt(jnp.maximum(d2 + lp * lp + rho, 0.0))
+    return jnp.minimum(ld - near, far - ld)
+
+
+def _ik_full(geom: Geometry, pose) -> IKResult:
+    i_, j_, k_, c = _ik_coefficients(geom, pose)
+    t, disc = _half_angle_tangent(geom, i_, j_, k_)
+    finite = jnp.all(jnp.isfinite(pose))
+    theta = jnp.where(finite, 2.0 * jnp.arctan(t), 0.0)
+    disc = jnp.where(finite, disc, -jnp.inf)
+    return IKResult(theta, disc, finite & jnp.all(disc >= 0), _reach_margin(geom, i_, j_, k_, c))
+
+
+def constraint_core(geom: Geometry, theta, pose):
+    """g_i = |C_i - B_i|^2 - l_d^2 (4,) m^2 for one configuration."""
+    c, _, _ = _attachments(geom, pose)
+    b, _ = elbows_core(geom, jnp.cos(theta), jnp.sin(theta))
+    u = c - b
+    return jnp.sum(u * u, axis=-1) - geom.distal_length ** 2
+
+
+def fk_core(geom: Geometry, theta, guess, iterations: int, step_m: float = 0.05,
+            step_rad: float = 0.3):
+    """Damped Newton z <- z - s (2 J_a)^-1 g with a static iteration count (MODEL.md section 3).
+
+    The step is scaled down so it moves the platform at most `step_m` and phi at most
+    `step_rad`: far from the solution it follows the Newton direction without overshooting,
+    near it the full quadratic step is taken. Returns (pose, residual m, converged).
+    """
+    b, _ = elbows_core(geom, jnp.cos(theta), jnp.sin(theta))
+    ld = geom.distal_length
+
+    def newton(z, _):
+        c, _, hd = _attachments(geom, z)
+        u = c - b
+        g = jnp.sum(u * u, axis=-1) - ld * ld
+        ja = jnp.concatenate([u, jnp.sum(u * hd, axis=-1, keepdims=True)], axis=-1)
+        dz, det = solve4(2.0 * ja, g)
+        ok = jnp.all(jnp.isfinite(dz)) & (jnp.abs(det) > 1e-300)
+        dz = jnp.where(ok, dz, 0.0)
+        norm_p = jnp.sqrt(jnp.sum(dz[:3] ** 2))
+        scale = jnp.minimum(1.0, jnp.minimum(step_m / jnp.maximum(norm_p, 1e-300),
+                                             step_rad / jnp.maximum(jnp.abs(dz[3]), 1e-300)))
+        return z - scale * dz, None
+
+    z, _ = jax.lax.scan(newton, guess, None, length=iterations)
+    c, _, _ = _attachments(geom, z)
+    rod = jnp.sqrt(jnp.sum((c - b) ** 2, axis=-1))
+    residual = jnp.max(jnp.abs(rod - ld))
+    residual = jnp.where(jnp.all(jnp.isfinite(z)), residual, jnp.inf)
+    return z, residual
+
+
+# ---------------------------------------------------------------- batching and input checks
+
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def as_batch(name: str, x, last: int):
+    """Check that `x` is (..., last) numbers; finite too when it is a concrete value.
+
+    Raises ValueError at the Python boundary instead of an error from inside JAX.
+    """
+    if _is_traced(x):
+        if x.ndim < 1 or x.shape[-1] != last:
+            raise ValueError(f"{name}: expected shape (..., {last}), got {x.shape}")
+        return x
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected an array of shape (..., {last}), got {x!r}") from None
+    if arr.ndim < 1 or arr.shape[-1] != last:
+        raise ValueError(f"{name}: expected shape (..., {last}), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr.reshape(-1, last)).all(axis=-1))[:3, 0].tolist()
+        raise ValueError(f"{name}: expected finite values, got NaN or inf (flat rows {bad})")
+    return x
+
+
+def batched(core, n_args: int = 1):
+    """Lift a one-configuration `core(params, *arrays)` to arrays with any leading shape."""
+
+    def run(params, *arrays):
+        arrays = jnp.broadcast_arrays(*[jnp.asarray(a) for a in arrays])
+        lead = arrays[0].shape[:-1]
+        flat = [a.reshape((-1, a.shape[-1])) for a in arrays]
+        out = jax.vmap(lambda *xs: core(params, *xs))(*flat)
+        return jax.tree_util.tree_map(lambda y: y.reshape(lead + y.shape[1:]), out)
+
+    return run
+
+
+# ---------------------------------------------------------------- public API
+
+@jax.jit
+def _ik(params: RobotParams, pose):
+    return batched(lambda p, z: _ik_full(p.geometry, z))(params, pose)
+
+
+def inverse_kinematics(params: RobotParams, pose) -> IKResult:
+    """Closed-form IK. pose (..., 4) -> IKResult with theta (..., 4) rad, finite everywhere."""
+    return _ik(params, as_batch("pose", pose, 4))
+
+
+def explain_unreachable(params: RobotParams, pose) -> str | None:
+    """A sentence naming the arm(s) that cannot reach one pose (4,) and by how much, or None."""
+    res = inverse_kinematics(params, np.asarray(pose, dtype=np.float64).reshape(4))
+    if bool(res.reachable):
+        return None
+    margin = np.asarray(res.margin)
+    parts = [f"arm {i + 1} misses by {-1e3 * m:.2f} mm" for i, m in enumerate(margin) if m < 0]
+    return (f"pose {np.asarray(pose).tolist()} is unreachable: " + ", ".join(parts)
+            + "; choose a pose inside the workspace (see ragnar_jax.workspace)")
+
+
+def check_reachable(params: RobotParams, pose) -> None:
+    """Raise ValueError naming the arm and the shortfall if a pose (4,) is unreachable."""
+    msg = explain_unreachable(params, as_batch("pose", pose, 4))
+    if msg is not None:
+        raise ValueError(msg)
+
+
+@jax.jit
+def _residual(params, theta, pose):
+    return batched(lambda p, q, z: constraint_core(p.geometry, q, z))(params, theta, pose)
+
+
+def constraint_residual(params: RobotParams, theta, pose):
+    """Loop constraints g_i = |C_i - B_i|^2 - l_d^2 (..., 4) m^2."""
+    return _residual(params, as_batch("theta", theta, 4), as_batch("pose", pose, 4))
+
+
+def _passive_core(geom: Geometry, theta, pose):
+    cos_t, sin_t = jnp.cos(theta), jnp.sin(theta)
+    u1, u2 = arm_axes(geom)
+    radial = cos_t[:, None] * u1 + sin_t[:, None] * u2
+    tangent = -sin_t[:, None] * u1 + cos_t[:, None] * u2
+    axis = jnp.cross(u1, u2)
+    c, _, _ = _attachments(geom, pose)
+    b, _ = elbows_core(geom, cos_t, sin_t)
+    w = (c - b) / geom.distal_length
+    in_plane = jnp.arctan2(jnp.sum(w * tangent, -1), jnp.sum(w * radial, -1))
+    out_of_plane = jnp.arcsin(jnp.clip(jnp.sum(w * axis, -1), -1.0, 1.0))
+    return jnp.stack([in_plane, out_of_plane], axis=-1)
+
+
+@jax.jit
+def _passive(params, theta, pose):
+    return batched(lambda p, q, z: _passive_core(p.geometry, q, z))(params, theta, pose)
+
+
+def passive_angles(params: RobotParams, theta, pose):
+    """Elbow angles of each distal rod against its arm, (..., 4, 2) rad.
+
+    [..., 0]: in the arm's plane of motion, from the arm's direction (0: rod continues the
+    arm, a serial singularity); [..., 1]: out of that plane, along the motor axis.
+    """
+    return _passive(params, as_batch("theta", theta, 4), as_batch("pose", pose, 4))
+
+
+def _points_core(geom: Geometry, theta, pose):
+    c, hr, _ = _attachments(geom, pose)
+    b, _ = elbows_core(geom, jnp.cos(theta), jnp.sin(theta))
+    return b, c, pose[:3] + hr
+
+
+@jax.jit
+def _points(params, theta, pose):
+    return batched(lambda p, q, z: _points_core(p.geometry, q, z))(params, theta, pose)
+
+
+def link_points(params: RobotParams, theta, pose):
+    """Elbows B (..., 4, 3), distal attachments C (..., 4, 3), sub-platform centres (..., 4, 3)."""
+    return _points(params, as_batch("theta", theta, 4), as_batch("pose", pose, 4))
+
+
+def _jacobian_core(geom: Geometry, pose):
+    _, cos_t, sin_t, _, _ = ik_core(geom, pose)
+    ja, jb, _, _, _ = jacobian_blocks(geom, pose, cos_t, sin_t)
+    ja_inv, _ = inv4(ja)
+    return ja_inv * jb[None, :], ja, jnp.diag(jb)
+
+
+@jax.jit
+def _jacobian(params, pose):
+    return batched(lambda p, z: _jacobian_core(p.geometry, z))(params, pose)
+
+
+def task_jacobian(params: RobotParams, pose):
+    """(J, J_a, J_b), each (..., 4, 4): pose_dot = J theta_dot, J = J_a^-1 J_b, J_b diagonal."""
+    return _jacobian(params, as_batch("pose", pose, 4))
+
+
+def _singularity_core(geom: Geometry, pose):
+    _, cos_t, sin_t, _, _ = ik_core(geom, pose)
+    ja, jb, _, _, _ = jacobian_blocks(geom, pose, cos_t, sin_t)
+    serial = jnp.min(jnp.abs(jb)) / (geom.proximal_length * geom.distal_length)
+    cols = ja / jnp.sqrt(jnp.sum(ja * ja, axis=0, keepdims=True))
+    sv = jnp.linalg.svd(cols, compute_uv=False)
+    return serial, sv[-1] / sv[0]
+
+
+@jax.jit
+def _singularity(params, pose):
+    return batched(lambda p, z: _singularity_core(p.geometry, z))(params, pose)
+
+
+def singularity_measures(params: RobotParams, pose):
+    """(serial, parallel), each (...,) in [0, 1]; 0 at a singularity.
+
+    serial: min_i |J_b,ii| / (l_p l_d), the sine of the smallest arm-rod angle.
+    parallel: inverse condition number of J_a with unit-norm columns.
+    """
+    return _singularity(params, as_batch("pose", pose, 4))
+
+
+FK_ITERATIONS = 10
+
+
+def _fk_full(params, theta, guess, iterations, tol):
+    z, residual = fk_core(params.geometry, theta, guess, iterations)
+    return FKResult(z, residual, residual < tol)
+
+
+def forward_kinematics(params: RobotParams, theta, guess, iterations: int = FK_ITERATIONS,
+                       tol: float = 1e-9) -> FKResult:
+    """Warm-started FK: theta (..., 4), guess (..., 4) -> FKResult; static iteration count.
+
+    `converged` means every rod length is within `tol` m of l_d.
+    """
+    theta = as_batch("theta", theta, 4)
+    guess = as_batch("guess", guess, 4)
+    return _fk_batched(params, theta, guess, iterations, tol)
+
+
+def _fk_batched_impl(params, theta, guess, iterations, tol):
+    return batched(lambda p, q, z: _fk_full(p, q, z, iterations, tol), 2)(params, theta, guess)
+
+
+_fk_batched = jax.jit(_fk_batched_impl, static_argnums=(3,))
+
+
+def cold_start_seeds(params: RobotParams, per_axis: int = 3):
+    """A grid of seeds inside the workspace box: (per_axis**3 * 3, 4), phi at -1/2, 0, +1/2 range."""
+    lo = np.asarray(params.workspace.lower)
+    hi = np.asarray(params.workspace.upper)
+    axes = [np.linspace(lo[k], hi[k], per_axis) for k in range(3)]
+    phis = np.array([lo[3] / 2, 0.0, hi[3] / 2])
+    grid = np.stack(np.meshgrid(*axes, phis, indexing="ij"), axis=-1).reshape(-1, 4)
+    return grid
+
+
+def _fk_cold_core(params, theta, seeds, iterations, tol):
+    geom = params.geometry
+    z, residual = jax.vmap(lambda s: fk_core(geom, theta, s, iterations))(seeds)
+    back = jax.vmap(lambda zz: _ik_full(geom, zz))(z)
+    dtheta = jnp.arctan2(jnp.sin(back.theta - theta), jnp.cos(back.theta - theta))
+    mismatch = jnp.max(jnp.abs(dtheta), axis=-1)
+    valid = (residual < tol) & back.reachable & (mismatch < 1e-6) & (z[:, 2] < 0)
+    score = jnp.where(valid, residual + mismatch, jnp.inf)
+    best = jnp.argmin(score)
+    return FKResult(z[best], residual[best], valid[best])
+
+
+@jax.jit
+def _fk_cold(params, theta, seeds):
+    return batched(lambda p, q: _fk_cold_core(p, q, seeds, 40, 1e-9))(params, theta)
+
+
+def forward_kinematics_cold(params: RobotParams, theta, seeds=None) -> FKResult:
+    """FK without a guess (power on): Newton from many seeds in the workspace box, keeping
+    the converged pose below the base whose IK gives theta back. theta (..., 4) -> FKResult."""
+    theta = as_batch("theta", theta, 4)
+    seeds = cold_start_seeds(params) if seeds is None else as_batch("seeds", seeds, 4)
+    return _fk_cold(params, theta, jnp.asarray(seeds))
