@@ -18,18 +18,36 @@ class PlantState(NamedTuple):
     pose_dot: Array  # (..., 4) m/s, rad/s
 
 
-def rk4(deriv, x, dt):
+_TM = jax.tree_util.tree_map
+
+
+def rk4(deriv, x, dt, unroll: bool = False):
     """One classical RK4 step of dx/dt = deriv(x) for a pytree x; deriv returns (dx, aux).
 
-    Returns (x_next, [aux of the four stages]).
+    Returns (x_next, aux of the four stages stacked on a leading axis). The four stages run
+    as a `lax.scan` over one traced copy of `deriv`, which keeps compile time down; with
+    `unroll` they are traced four times.
     """
-    axpy = lambda a, u, v: jax.tree_util.tree_map(lambda p, q: p + a * q, u, v)  # noqa: E731
-    k1, a1 = deriv(x)
-    k2, a2 = deriv(axpy(0.5 * dt, x, k1))
-    k3, a3 = deriv(axpy(0.5 * dt, x, k2))
-    k4, a4 = deriv(axpy(dt, x, k3))
-    step = jax.tree_util.tree_map(lambda p, q, r, s: p + 2.0 * (q + r) + s, k1, k2, k3, k4)
-    return axpy(dt / 6.0, x, step), [a1, a2, a3, a4]
+    if unroll:
+        axpy = lambda a, u, v: _TM(lambda p, q: p + a * q, u, v)  # noqa: E731
+        k1, a1 = deriv(x)
+        k2, a2 = deriv(axpy(0.5 * dt, x, k1))
+        k3, a3 = deriv(axpy(0.5 * dt, x, k2))
+        k4, a4 = deriv(axpy(dt, x, k3))
+        step = _TM(lambda p, q, r, s: p + 2.0 * (q + r) + s, k1, k2, k3, k4)
+        return axpy(dt / 6.0, x, step), _TM(lambda *a: jnp.stack(a), a1, a2, a3, a4)
+
+    # stage i evaluates at x + c_i dt k_{i-1} and adds b_i dt k_i to the sum
+    coeffs = jnp.array([[0.0, 1.0], [0.5, 2.0], [0.5, 2.0], [1.0, 1.0]]) * jnp.array([dt, dt / 6.0])
+
+    def stage(carry, cb):
+        k_prev, acc = carry
+        k, aux = deriv(_TM(lambda p, q: p + cb[0] * q, x, k_prev))
+        return (k, _TM(lambda s, q: s + cb[1] * q, acc, k)), aux
+
+    zero = _TM(jnp.zeros_like, x)
+    (_, acc), aux = jax.lax.scan(stage, (zero, zero), coeffs)
+    return _TM(lambda p, s: p + s, x, acc), aux
 
 
 def plant_step(params: RobotParams, ar: kernels.Arms, z, zd, tau, wrench, dt):
@@ -43,7 +61,7 @@ def plant_step(params: RobotParams, ar: kernels.Arms, z, zd, tau, wrench, dt):
         return (x[1], acc), disc
 
     (z, zd), discs = rk4(deriv, (tuple(z), tuple(zd)), dt)
-    return z, zd, jnp.minimum(jnp.minimum(discs[0], discs[1]), jnp.minimum(discs[2], discs[3]))
+    return z, zd, jnp.min(discs, axis=0)
 
 
 def _rk4_flat(params, pose, pose_dot, tau, wrench, dt):

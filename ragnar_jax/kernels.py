@@ -12,8 +12,10 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
+from .linalg4 import cholesky_solve_entries, solve4_entries
 from .types import Array, RobotParams
 
 
@@ -51,6 +53,7 @@ def dot3(a, b):
 class Kinematics(NamedTuple):
     """One evaluation of the kinematics of a batch; arm quantities (4, B), others (B,)."""
 
+    tan_half: Array  # tan(theta / 2): theta = 2 atan(tan_half)
     cos_t: Array
     sin_t: Array
     disc: Array  # IK discriminants
@@ -89,7 +92,7 @@ def kinematics(params: RobotParams, ar: Arms, z) -> Kinematics:
     radial = tuple(cos_t * a + sin_t * b for a, b in zip(ar.u1, ar.u2))
     d_elbow = tuple(lp * (cos_t * b - sin_t * a) for a, b in zip(ar.u1, ar.u2))
     rod = tuple(dk - lp * rk for dk, rk in zip(d, radial))
-    return Kinematics(cos_t, sin_t, disc, rod, d_elbow, radial, hr, hd, dot3(rod, hd),
+    return Kinematics(t, cos_t, sin_t, disc, rod, d_elbow, radial, hr, hd, dot3(rod, hd),
                       dot3(rod, d_elbow), cphi, sphi)
 
 
@@ -104,6 +107,7 @@ class Terms(NamedTuple):
     inv_jac: tuple  # J^-1 rows: 4 x (4, B), entry k is dtheta_i/dz_k for arms i
     theta_dot: Array  # (4, B)
     disc: Array  # (4, B)
+    kin: Kinematics
 
 
 def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
@@ -173,40 +177,7 @@ def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
         gvec[2] = gvec[2] + m * grav
         gvec[3] = gvec[3] + m * grav * vz
     mass[(3, 3)] = mass[(3, 3)] + inr.effector_inertia
-    return Terms(mass, tuple(cor), tuple(gvec), gm, theta_dot, kin.disc)
-
-
-def cholesky_solve(mass: dict, rhs):
-    """Solve M x = rhs with M given by its upper entries {(i, j): (B,)}: (x, min pivot)."""
-    n = 4
-    low = {}
-    inv_d = [None] * n
-    pivots = []
-    for j in range(n):
-        dj = mass[(j, j)]
-        for k in range(j):
-            dj = dj - low[(j, k)] * low[(j, k)]
-        pivots.append(dj)
-        inv_d[j] = 1.0 / jnp.sqrt(jnp.where(dj > 0, dj, 1.0))
-        for i in range(j + 1, n):
-            v = mass[(j, i)]
-            for k in range(j):
-                v = v - low[(i, k)] * low[(j, k)]
-            low[(i, j)] = v * inv_d[j]
-    yv = []
-    for i in range(n):
-        v = rhs[i]
-        for k in range(i):
-            v = v - low[(i, k)] * yv[k]
-        yv.append(v * inv_d[i])
-    xv = [None] * n
-    for i in reversed(range(n)):
-        v = yv[i]
-        for k in range(i + 1, n):
-            v = v - low[(k, i)] * xv[k]
-        xv[i] = v * inv_d[i]
-    pivot = jnp.minimum(jnp.minimum(pivots[0], pivots[1]), jnp.minimum(pivots[2], pivots[3]))
-    return tuple(xv), pivot
+    return Terms(mass, tuple(cor), tuple(gvec), gm, theta_dot, kin.disc, kin)
 
 
 def friction(params: RobotParams, theta_dot):
@@ -226,11 +197,59 @@ def acceleration(params: RobotParams, ar: Arms, z, zd, tau, wrench, with_frictio
         tau = tau - friction(params, tm.theta_dot)
     force = [jnp.sum(tm.inv_jac[k] * tau, axis=0) + wrench[k] - tm.coriolis[k] - tm.gravity[k]
              for k in range(4)]
-    acc, _ = cholesky_solve(tm.mass, force)
-    return acc, jnp.min(tm.disc, axis=0)
+    acc, _ = cholesky_solve_entries(tm.mass, force)
+    return tuple(acc), jnp.min(tm.disc, axis=0)
 
 
 def mass_matrix(mass: dict):
     """Full (B, 4, 4) array from the upper entries."""
     rows = [[mass[(min(i, j), max(i, j))] for j in range(4)] for i in range(4)]
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def joint_angles(kin: Kinematics):
+    """theta (4, B) rad from a kinematics evaluation."""
+    return 2.0 * jnp.arctan(kin.tan_half)
+
+
+def fk_newton(params: RobotParams, ar: Arms, cos_t, sin_t, guess, iterations: int,
+              step_m: float = 0.05, step_rad: float = 0.3):
+    """Forward kinematics of a batch by damped Newton (see `kinematics.fk_core`).
+
+    cos_t, sin_t (4, B) of the measured theta; guess 4 x (B,). Returns (pose 4 x (B,),
+    residual (B,) m: max_i | |C_i - B_i| - l_d |).
+    """
+    g = params.geometry
+    lp, ld = g.proximal_length, g.distal_length
+    elbow = tuple(ar.base[k] + lp * (cos_t * ar.u1[k] + sin_t * ar.u2[k]) for k in range(3))
+    const = tuple(ar.base[k] + ar.offset[k] - elbow[k] for k in range(3))  # C - B without p, hr
+
+    def rods(z):
+        c, s = jnp.cos(z[3]), jnp.sin(z[3])
+        hr = (ar.crank[0], c * ar.crank[1] - s * ar.crank[2], s * ar.crank[1] + c * ar.crank[2])
+        u = tuple(z[k] + hr[k] + const[k] for k in range(3))
+        return u, hr
+
+    def newton(z, _):
+        u, hr = rods(z)
+        res = dot3(u, u) - ld * ld
+        ja_phi = u[2] * hr[1] - u[1] * hr[2]  # u . Rx'(phi) h
+        rows = [u[0], u[1], u[2], ja_phi]
+        entries = [[2.0 * rows[k][i] for k in range(4)] for i in range(4)]
+        dz, det = solve4_entries(entries, [res[i] for i in range(4)])
+        ok = jnp.isfinite(det) & (jnp.abs(det) > 1e-300)
+        for k in range(4):
+            ok = ok & jnp.isfinite(dz[k])
+        dz = [jnp.where(ok, d, 0.0) for d in dz]
+        # gradient-safe step bound: no tiny floors (their derivatives overflow to NaN)
+        norm_p = jnp.sqrt(jnp.maximum(dz[0] * dz[0] + dz[1] * dz[1] + dz[2] * dz[2], 1e-30))
+        scale = jnp.minimum(step_m / jnp.maximum(norm_p, step_m),
+                            step_rad / jnp.maximum(jnp.abs(dz[3]), step_rad))
+        return tuple(z[k] - scale * dz[k] for k in range(4)), None
+
+    z, _ = jax.lax.scan(newton, tuple(guess), None, length=iterations)
+    u, _ = rods(z)
+    err = jnp.abs(jnp.sqrt(dot3(u, u)) - ld)
+    residual = jnp.max(err, axis=0)
+    finite = jnp.isfinite(z[0]) & jnp.isfinite(z[1]) & jnp.isfinite(z[2]) & jnp.isfinite(z[3])
+    return z, jnp.where(finite, residual, jnp.inf)

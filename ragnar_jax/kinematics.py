@@ -160,9 +160,9 @@ def fk_core(geom: Geometry, theta, guess, iterations: int, step_m: float = 0.05,
         dz, det = solve4(2.0 * ja, g)
         ok = jnp.all(jnp.isfinite(dz)) & (jnp.abs(det) > 1e-300)
         dz = jnp.where(ok, dz, 0.0)
-        norm_p = jnp.sqrt(jnp.sum(dz[:3] ** 2))
-        scale = jnp.minimum(1.0, jnp.minimum(step_m / jnp.maximum(norm_p, 1e-300),
-                                             step_rad / jnp.maximum(jnp.abs(dz[3]), 1e-300)))
+        norm_p = jnp.sqrt(jnp.maximum(jnp.sum(dz[:3] ** 2), 1e-30))
+        scale = jnp.minimum(step_m / jnp.maximum(norm_p, step_m),
+                            step_rad / jnp.maximum(jnp.abs(dz[3]), step_rad))
         return z - scale * dz, None
 
     z, _ = jax.lax.scan(newton, guess, None, length=iterations)

@@ -1,7 +1,9 @@
 """Unrolled 4x4 linear algebra for batched small systems.
 
 XLA runs a batched LAPACK call per matrix; written out element by element, the same algebra
-fuses into a few vector loops over the batch. Inputs are (..., 4, 4) and (..., 4).
+fuses into a few vector loops over the batch. The `*_entries` functions take matrices as
+nested lists `a[i][j]` of equally shaped arrays (the structure-of-arrays layout of
+`kernels`); the others take (..., 4, 4) arrays.
 """
 
 from __future__ import annotations
@@ -9,9 +11,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
-def inv4(a):
-    """Inverse and determinant of (..., 4, 4) matrices by cofactors: (inverse, det)."""
-    e = [[a[..., i, j] for j in range(4)] for i in range(4)]
+def inv4_entries(e):
+    """Inverse (nested lists) and determinant of a 4x4 matrix given as entries e[i][j]."""
     s0 = e[0][0] * e[1][1] - e[1][0] * e[0][1]
     s1 = e[0][0] * e[1][2] - e[1][0] * e[0][2]
     s2 = e[0][0] * e[1][3] - e[1][0] * e[0][3]
@@ -35,8 +36,67 @@ def inv4(a):
         [-e[1][0] * c3 + e[1][1] * c1 - e[1][2] * c0, e[0][0] * c3 - e[0][1] * c1 + e[0][2] * c0,
          -e[3][0] * s3 + e[3][1] * s1 - e[3][2] * s0, e[2][0] * s3 - e[2][1] * s1 + e[2][2] * s0],
     ]
-    inv = jnp.stack([jnp.stack(row, axis=-1) for row in adj], axis=-2) / det[..., None, None]
-    return inv, det
+    inv_det = 1.0 / det
+    return [[a * inv_det for a in row] for row in adj], det
+
+
+def solve4_entries(e, b):
+    """Solve a x = b, a as entries e[i][j], b as 4 entries: (x (list of 4), det)."""
+    inv, det = inv4_entries(e)
+    return [inv[i][0] * b[0] + inv[i][1] * b[1] + inv[i][2] * b[2] + inv[i][3] * b[3]
+            for i in range(4)], det
+
+
+def cholesky_solve_entries(m, b):
+    """Solve m x = b for symmetric positive definite m, unrolled Cholesky.
+
+    m: any mapping with m[(i, j)] for i <= j (the upper triangle); b: 4 entries.
+    Returns (x (list of 4), min pivot): the smallest squared pivot, <= 0 where m is not
+    positive definite.
+    """
+    n = 4
+    low = {}
+    inv_d = [None] * n
+    pivots = []
+    for j in range(n):
+        dj = m[(j, j)]
+        for k in range(j):
+            dj = dj - low[(j, k)] * low[(j, k)]
+        pivots.append(dj)
+        inv_d[j] = 1.0 / jnp.sqrt(jnp.where(dj > 0, dj, 1.0))
+        for i in range(j + 1, n):
+            v = m[(j, i)]
+            for k in range(j):
+                v = v - low[(i, k)] * low[(j, k)]
+            low[(i, j)] = v * inv_d[j]
+    y = []
+    for i in range(n):
+        v = b[i]
+        for k in range(i):
+            v = v - low[(i, k)] * y[k]
+        y.append(v * inv_d[i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        v = y[i]
+        for k in range(i + 1, n):
+            v = v - low[(k, i)] * x[k]
+        x[i] = v * inv_d[i]
+    pivot = jnp.minimum(jnp.minimum(pivots[0], pivots[1]), jnp.minimum(pivots[2], pivots[3]))
+    return x, pivot
+
+
+def _entries(a):
+    return [[a[..., i, j] for j in range(4)] for i in range(4)]
+
+
+def _matrix(e):
+    return jnp.stack([jnp.stack(row, axis=-1) for row in e], axis=-2)
+
+
+def inv4(a):
+    """Inverse and determinant of (..., 4, 4) matrices by cofactors: (inverse, det)."""
+    inv, det = inv4_entries(_entries(a))
+    return _matrix(inv), det
 
 
 def matvec4(a, x):
@@ -46,43 +106,12 @@ def matvec4(a, x):
 
 def solve4(a, b):
     """Solve a x = b for (..., 4, 4) a and (..., 4) b by cofactors: (x, det)."""
-    inv, det = inv4(a)
-    return matvec4(inv, b), det
+    x, det = solve4_entries(_entries(a), [b[..., i] for i in range(4)])
+    return jnp.stack(x, axis=-1), det
 
 
 def cholesky_solve4(m, b):
-    """Solve m x = b for symmetric positive definite (..., 4, 4) m, unrolled Cholesky.
-
-    Returns (x, min_pivot): the smallest squared pivot, <= 0 where m is not positive definite.
-    """
-    n = 4
-    low = [[None] * n for _ in range(n)]
-    inv_diag = [None] * n
-    pivots = []
-    for j in range(n):
-        d = m[..., j, j]
-        for k in range(j):
-            d = d - low[j][k] * low[j][k]
-        pivots.append(d)
-        ljj = jnp.sqrt(jnp.where(d > 0, d, jnp.ones_like(d)))
-        inv_diag[j] = 1.0 / ljj
-        low[j][j] = ljj
-        for i in range(j + 1, n):
-            v = m[..., i, j]
-            for k in range(j):
-                v = v - low[i][k] * low[j][k]
-            low[i][j] = v * inv_diag[j]
-    y = [None] * n
-    for i in range(n):
-        v = b[..., i]
-        for k in range(i):
-            v = v - low[i][k] * y[k]
-        y[i] = v * inv_diag[i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        v = y[i]
-        for k in range(i + 1, n):
-            v = v - low[k][i] * x[k]
-        x[i] = v * inv_diag[i]
-    min_pivot = jnp.min(jnp.stack(pivots, axis=-1), axis=-1)
-    return jnp.stack(x, axis=-1), min_pivot
+    """Solve m x = b for symmetric positive definite (..., 4, 4) m: (x, min pivot)."""
+    upper = {(i, j): m[..., i, j] for i in range(4) for j in range(i, 4)}
+    x, pivot = cholesky_solve_entries(upper, [b[..., i] for i in range(4)])
+    return jnp.stack(x, axis=-1), pivot

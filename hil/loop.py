@@ -1,0 +1,428 @@
+"""The HIL control loop: SYNC -> 4 TPDOs -> controller -> 4 RPDOs, with safety on every path.
+
+``Runner(bus, config, control_step, init_state).run(duration_s) -> RunReport``.
+
+The controller is injected, optax-style, as two pure functions:
+- ``init_state(theta0_rad) -> ctrl_state``, called once with the measured arm angles (4,) rad;
+- ``control_step(ctrl_state, theta_rad, t_s) -> (ctrl_state, tau_arm)``, theta (4,) rad,
+  t_s = k * period_s (nominal time of cycle k), tau_arm (4,) N·m.
+tau_arm may also be (4, 1), the kernels' layout with one batch column. The pose estimate is read
+from the state by ``pose_of`` (default ``pose_from_state``: a ``z_hat`` or ``pose`` field or key,
+(4,) or (4, 1) [x, y, z, phi]); it goes to the signal log and the workspace check.
+
+Before any drive is enabled, control_step is called once with theta0 (result discarded) so a
+jitted controller is compiled. Each cycle k:
+1. (paced) wait for t0 + k * period_s; watchdog on the time since the last cycle;
+2. send SYNC (the loop itself: a stalled host sends no SYNC, so it cannot look alive);
+3. wait for every drive's TPDO1 until ``tpdo_deadline_s`` after SYNC (unpaced:
+   ``tpdo_timeout_s``); a missing one keeps its last value and is counted;
+4. safety checks on the feedback (EMCY, statusword, missing TPDOs, encoder jump, heartbeat);
+5. control_step, torque clamp (units), pose check;
+6. send the 4 RPDOs (zero torque in a dry run); log the cycle; write the frames logged so far.
+On a trip, an exception, SIGINT/SIGTERM (a stop request checked at every cycle start while the
+run owns the main thread), a KeyboardInterrupt raised by the controller, or the normal end:
+zero torque, quick stop 0x02, disable 0x06 (``DriveGroup.shutdown``), then both logs are closed,
+in a ``finally``.
+"""
+
+from __future__ import annotations
+
+import gc
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import can
+import numpy as np
+
+from hil.bustime import BusTime, bus_time, pdo_cycle_payloads
+from hil.drive import (
+    OPERATION_ENABLED,
+    SWITCHED_ON,
+    DriveGroup,
+    DriveSettings,
+    ShutdownReport,
+    cyclic_payload_bytes,
+)
+from hil.safety import Safety, SafetyConfig, clamp_torque
+from hil.units import DriveUnits, counts_to_arm_rad
+
+ControlStep = Callable[[Any, np.ndarray, float], tuple[Any, np.ndarray]]
+InitState = Callable[[np.ndarray], Any]
+PoseOf = Callable[[Any], "np.ndarray | None"]
+
+
+def _as_vector4(x: Any) -> np.ndarray:
+    """(4,) float64 from (4,) or the kernels' (4, B) layout with B = 1; other shapes unchanged."""
+    x = np.asarray(x, dtype=np.float64)
+    return x[:, 0] if x.shape == (4, 1) else x
+
+
+def pose_from_state(ctrl_state: Any) -> np.ndarray | None:
+    """The controller's pose estimate [x, y, z, phi]: field or key ``z_hat``, else ``pose``
+    (ragnar_jax's ControllerState), else None. (4,) or (4, 1) is returned as (4,)."""
+    for name in ("z_hat", "pose"):
+        value = ctrl_state.get(name) if isinstance(ctrl_state, dict) else getattr(ctrl_state, name, None)
+        if value is not None:
+            return _as_vector4(value)
+    return None
+
+
+class ConfigError(ValueError):
+    """The run configuration cannot work; nothing was sent."""
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    node_ids: tuple[int, ...] = (1, 2, 3, 4)
+    period_s: float = 1e-3
+    paced: bool = True  # False: cycles back to back (lockstep with VirtualRagnar), watchdog off
+    tpdo_deadline_s: float = 0.7e-3  # paced: TPDOs must be in this long after SYNC
+    tpdo_timeout_s: float = 0.2  # unpaced: how long to wait for TPDOs each cycle
+    dry_run: bool = False  # drives stay SWITCHED ON, zero torque is sent
+    bitrate_bps: float = 1_000_000.0
+    units: DriveUnits = DriveUnits()
+    drive: DriveSettings = DriveSettings()
+    safety: SafetyConfig = SafetyConfig()
+    can_log: str | Path | None = None  # every frame; format from the suffix (.asc, .blf, .log)
+    signal_log: str | Path | None = None  # .npz
+    disable_gc: bool = True  # no garbage-collector pauses inside the loop (restored after)
+
+    def check(self) -> BusTime:
+        """Raise ConfigError if this cannot run; return the modelled bus time of one cycle."""
+        if len(self.node_ids) != 4:
+            raise ConfigError(f"the Ragnar has 4 drives, got node ids {self.node_ids}")
+        if self.period_s <= 0:
+            raise ConfigError(f"period_s must be positive, got {self.period_s}")
+        if self.paced and not 0 < self.tpdo_deadline_s < self.period_s:
+            raise ConfigError(f"tpdo_deadline_s {self.tpdo_deadline_s} must lie inside the period {self.period_s}")
+        if self.safety.torque_limit_permille > self.drive.max_torque_permille:
+            raise ConfigError(
+                f"software torque limit {self.safety.torque_limit_permille} per mille exceeds the drive "
+                f"limit 0x6072 = {self.drive.max_torque_permille}"
+            )
+        tpdo, rpdo, statusword = cyclic_payload_bytes(self.drive)
+        busy = bus_time(pdo_cycle_payloads(len(self.node_ids), tpdo, rpdo, statusword), self.bitrate_bps)
+        if busy.nominal_s >= self.period_s:
+            raise ConfigError(
+                f"one cycle needs {1e3 * busy.nominal_s:.3f} ms of bus time at {self.bitrate_bps:g} bit/s "
+                f"({busy.frames} frames), more than the {1e3 * self.period_s:g} ms period"
+            )
+        return busy
+
+
+@dataclass
+class RunReport:
+    cycles: int = 0
+    wall_s: float = 0.0
+    period_mean_s: float = float("nan")
+    period_p99_s: float = float("nan")
+    period_max_s: float = float("nan")
+    period_error_p99_s: float = float("nan")  # |period - period_s|
+    missed_deadlines: int = 0  # paced: RPDOs went out after the next SYNC was due
+    late_tpdo_cycles: int = 0  # some TPDO1 not in by the deadline
+    compute_p99_s: float = float("nan")
+    compute_max_s: float = float("nan")
+    trip: str | None = None
+    error: str | None = None
+    shutdown: ShutdownReport | None = None
+    checks_off: tuple[str, ...] = ()
+    bus_time: BusTime | None = None
+    can_log: Path | None = None
+    signal_log: Path | None = None
+    frames_logged: int = 0
+
+    @property
+    def clean(self) -> bool:
+        return self.trip is None and self.error is None and self.shutdown is not None and self.shutdown.all_power_off
+
+    def summary(self) -> str:
+        ms = 1e3
+        lines = [
+            f"cycles {self.cycles} in {self.wall_s:.3f} s",
+            f"period mean {ms * self.period_mean_s:.3f} ms, p99 {ms * self.period_p99_s:.3f} ms, "
+            f"max {ms * self.period_max_s:.3f} ms, p99 error {ms * self.period_error_p99_s:.3f} ms",
+            f"missed deadlines {self.missed_deadlines}, cycles with a late TPDO {self.late_tpdo_cycles}",
+            f"compute p99 {ms * self.compute_p99_s:.3f} ms, max {ms * self.compute_max_s:.3f} ms",
+        ]
+        if self.bus_time is not None:
+            lines.append(f"bus time model {ms * self.bus_time.nominal_s:.3f} ms nominal, "
+                         f"{ms * self.bus_time.worst_s:.3f} ms worst case per cycle")
+        lines.append(f"trip: {self.trip or 'none'}" + (f"; error: {self.error}" if self.error else ""))
+        if self.checks_off:
+            lines.append(f"checks off: {', '.join(self.checks_off)}")
+        if self.shutdown is not None:
+            lines.append(f"shutdown: {self.shutdown.summary()}")
+        return "\n".join(lines)
+
+
+class FrameLog:
+    """Every frame through a ``can.Logger``. ``record`` from any thread; ``flush`` and ``close``
+    from the loop thread, so file writing happens in the cycle's slack time. Timestamps are made
+    non-decreasing in logging order; all frames are logged on the writer's default channel."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._queue: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
+        self._writer = can.Logger(self.path)
+        self._last_ts = 0.0
+        self.count = 0
+
+    def record(self, msg: can.Message) -> None:
+        self._queue.put(msg)
+
+    def flush(self) -> None:
+        while True:
+            try:
+                msg = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            self._last_ts = msg.timestamp = max(msg.timestamp, self._last_ts)
+            msg.channel = None  # one bus per log; a channel name like "robot-1234567" must not become a number
+            self._writer.on_message_received(msg)
+            self.count += 1
+
+    def close(self) -> None:
+        self.flush()
+        self._writer.stop()
+
+
+class SignalLog:
+    """Per-cycle signals, preallocated; saved as NPZ."""
+
+    def __init__(self, n_cycles: int, n_drives: int):
+        self.n = 0
+        z = lambda *shape, dtype=np.float64, fill=np.nan: np.full((n_cycles, *shape), fill, dtype)  # noqa: E731
+        self.arrays = {
+            "t_s": z(),
+            "t_sync_s": z(),
+            "cycle_period_s": z(),
+            "tpdo_wait_s": z(),
+            "compute_s": z(),
+            "counts": z(n_drives, dtype=np.int64, fill=0),
+            "velocity_raw": z(n_drives, dtype=np.int64, fill=0),
+            "theta": z(n_drives),
+            "tau_cmd_nm": z(n_drives),
+            "torque_permille": z(n_drives, dtype=np.int64, fill=0),
+            "statusword": z(n_drives, dtype=np.int64, fill=0),
+            "tpdo_fresh": z(n_drives, dtype=bool, fill=False),
+            "pose": z(4),
+        }
+
+    def record(self, **values: Any) -> None:
+        for key, value in values.items():
+            if value is not None:
+                self.arrays[key][self.n] = value
+        self.n += 1
+
+    def save(self, path: Path, meta: dict[str, Any]) -> None:
+        data = {key: value[: self.n] for key, value in self.arrays.items()}
+        data.update({f"meta_{key}": np.asarray(value) for key, value in meta.items()})
+        np.savez(path, **data)
+
+
+class _StopRequest:
+    """While a run owns the main thread, SIGINT and SIGTERM only ask the loop to stop: it ends at
+    the next cycle like a trip. No KeyboardInterrupt can then land inside a log write or an SDO
+    transfer. Elsewhere (another thread) nothing is installed."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signal_name: str | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self.signal_name = signal.Signals(signum).name
+
+    def install(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            for signum in self.SIGNALS:
+                self._previous[signum] = signal.signal(signum, self._on_signal)
+
+    def uninstall(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous.clear()
+
+
+def _sleep_until(t_s: float) -> None:
+    while True:
+        remaining = t_s - time.monotonic()
+        if remaining <= 0:
+            return
+        time.sleep(remaining - 2e-4 if remaining > 3e-4 else 0)
+
+
+class Runner:
+    """Runs ``control_step`` on the drives behind ``bus`` (any python-can bus: socketcan, PCAN,
+    virtual). The bus belongs to the caller and stays open."""
+
+    def __init__(self, bus: can.BusABC, config: RunnerConfig, control_step: ControlStep, init_state: InitState,
+                 pose_of: PoseOf = pose_from_state):
+        self.bus_time = config.check()
+        self.bus, self.config = bus, config
+        self.control_step, self.init_state, self.pose_of = control_step, init_state, pose_of
+
+    def run(self, duration_s: float) -> RunReport:
+        """Bring up, run ``duration_s`` (rounded to whole cycles), shut down. A trip, SIGINT or
+        SIGTERM ends the run early and is in ``RunReport.trip``; an exception propagates after the
+        shutdown, with the report summary attached as a note. A signal during bring-up takes
+        effect when the loop would start, so at most after bring-up's own timeouts."""
+        cfg = self.config
+        n_cycles = int(round(duration_s / cfg.period_s))
+        if n_cycles < 1:
+            raise ConfigError(f"duration {duration_s} s is shorter than one period {cfg.period_s} s")
+        report = RunReport(bus_time=self.bus_time)
+        frame_log = FrameLog(cfg.can_log) if cfg.can_log is not None else None
+        signals = SignalLog(n_cycles, len(cfg.node_ids))
+        drives = DriveGroup(self.bus, cfg.node_ids, cfg.drive, on_frame=frame_log.record if frame_log else None)
+        gc_was_enabled = gc.isenabled()
+        t_begin = time.monotonic()
+        in_flight: BaseException | None = None
+        stop = _StopRequest()
+        try:
+            stop.install()
+            drives.open()
+            drives.bring_up()
+            theta0 = counts_to_arm_rad(drives.read_positions_counts(), cfg.units)
+            ctrl_state = self.init_state(theta0)
+            np.asarray(self.control_step(ctrl_state, theta0, 0.0)[1])  # compile before enabling
+            if cfg.dry_run:
+                expected = SWITCHED_ON
+            else:
+                drives.enable_operation()
+                expected = OPERATION_ENABLED
+            safety = Safety(cfg.safety, cfg.node_ids, cfg.period_s, cfg.units, expected, cfg.paced,
+                            heartbeat=cfg.drive.heartbeat_ms > 0)
+            report.checks_off = safety.checks_off
+            drives.feedback.snapshot()  # boot-ups and EMCYs from before the loop were dealt with by bring-up
+            if frame_log is not None:
+                frame_log.flush()
+            if cfg.disable_gc:
+                gc.collect()
+                gc.disable()
+            self._loop(drives, safety, ctrl_state, n_cycles, signals, frame_log, report, stop)
+        except KeyboardInterrupt:
+            report.trip = "interrupted (KeyboardInterrupt)"
+        except BaseException as exc:
+            report.error = f"{type(exc).__name__}: {exc}"
+            in_flight = exc
+            raise
+        finally:
+            try:
+                self._finish(drives, frame_log, signals, report, t_begin, gc_was_enabled)
+            finally:
+                stop.uninstall()
+            if in_flight is not None:
+                in_flight.add_note(report.summary())
+        return report
+
+    def _finish(self, drives: DriveGroup, frame_log: FrameLog | None, signals: SignalLog, report: RunReport,
+                t_begin: float, gc_was_enabled: bool) -> None:
+        """Shutdown and logs; runs on every exit path and never raises before the logs are closed."""
+        cfg = self.config
+        try:
+            report.shutdown = drives.shutdown()
+            drives.close()
+        finally:
+            if gc_was_enabled:
+                gc.enable()
+            report.wall_s = time.monotonic() - t_begin
+            self._statistics(signals, report, cfg.period_s)
+            if cfg.signal_log is not None:
+                report.signal_log = Path(cfg.signal_log)
+                signals.save(report.signal_log, {
+                    "period_s": cfg.period_s, "node_ids": np.asarray(cfg.node_ids), "dry_run": cfg.dry_run,
+                    "paced": cfg.paced, "trip": report.trip or "", "error": report.error or "",
+                    "torque_limit_permille": cfg.safety.torque_limit_permille,
+                    "counts_per_rev": cfg.units.counts_per_rev, "belt_ratio": cfg.units.belt_ratio,
+                    "rated_torque_nm": cfg.units.rated_torque_nm,
+                    "zero_offset_counts": np.asarray(cfg.units.zero_offset_counts),
+                })
+            if frame_log is not None:
+                frame_log.close()
+                report.can_log, report.frames_logged = frame_log.path, frame_log.count
+
+    def _loop(self, drives: DriveGroup, safety: Safety, ctrl_state: Any, n_cycles: int, signals: SignalLog,
+              frame_log: FrameLog | None, report: RunReport, stop: "_StopRequest") -> None:
+        cfg = self.config
+        period = cfg.period_s
+        limit = cfg.safety.torque_limit_permille
+        feedback = drives.feedback
+        t_next = t_loop0 = time.monotonic()
+        t_last_sync = None
+        for k in range(n_cycles):
+            if cfg.paced:
+                _sleep_until(t_next)
+            t_cycle = time.monotonic()
+            if stop.signal_name is not None:
+                report.trip = f"interrupted ({stop.signal_name})"
+                break
+            reason = safety.check_cycle_start(t_cycle)
+            drives.check_bus()
+            feedback.begin_cycle()
+            drives.send_sync()
+            t_sync = time.monotonic()
+            wait = t_sync + cfg.tpdo_deadline_s - time.monotonic() if cfg.paced else cfg.tpdo_timeout_s
+            all_in = feedback.wait_all_fresh(wait)
+            t_feedback = time.monotonic()
+            snap = feedback.snapshot()
+            report.late_tpdo_cycles += not all_in
+            theta = counts_to_arm_rad(snap.counts, cfg.units)
+            row = dict(
+                t_s=k * period, t_sync_s=t_sync - t_loop0,
+                cycle_period_s=None if t_last_sync is None else t_sync - t_last_sync,
+                tpdo_wait_s=t_feedback - t_sync, counts=snap.counts, velocity_raw=snap.velocity_raw,
+                theta=theta, statusword=snap.statusword, tpdo_fresh=snap.fresh, torque_permille=0,
+            )
+            t_last_sync = t_sync
+            reason = reason or safety.check_feedback(snap)
+            if reason is not None:
+                report.trip = reason
+                signals.record(**row)
+                break
+            t0 = time.perf_counter()
+            ctrl_state, tau = self.control_step(ctrl_state, theta, k * period)
+            tau = _as_vector4(tau)
+            row["compute_s"] = time.perf_counter() - t0
+            pose = self.pose_of(ctrl_state)
+            row["tau_cmd_nm"], row["pose"] = tau if tau.shape == (4,) else None, pose
+            permille, reason = clamp_torque(tau, limit, cfg.units)
+            reason = reason or safety.check_pose(pose)
+            if reason is not None:
+                report.trip = reason
+                signals.record(**row)
+                break
+            sent = np.zeros(4, np.int64) if cfg.dry_run else permille
+            drives.send_torques(sent)
+            row["torque_permille"] = sent
+            if cfg.paced and time.monotonic() > t_sync + period:
+                report.missed_deadlines += 1
+            signals.record(**row)
+            report.cycles = k + 1
+            if frame_log is not None:
+                frame_log.flush()
+            t_next += period
+            if cfg.paced and time.monotonic() > t_next + period:
+                t_next = time.monotonic()  # more than a period behind: restart the schedule, no burst
+
+    @staticmethod
+    def _statistics(signals: SignalLog, report: RunReport, period_s: float) -> None:
+        n = signals.n
+        periods = signals.arrays["cycle_period_s"][:n]
+        periods = periods[np.isfinite(periods)]
+        if periods.size:
+            report.period_mean_s = float(periods.mean())
+            report.period_p99_s = float(np.percentile(periods, 99))
+            report.period_max_s = float(periods.max())
+            report.period_error_p99_s = float(np.percentile(np.abs(periods - period_s), 99))
+        compute = signals.arrays["compute_s"][:n]
+        compute = compute[np.isfinite(compute)]
+        if compute.size:
+            report.compute_p99_s = float(np.percentile(compute, 99))
+            report.compute_max_s = float(compute.max())

@@ -1,0 +1,215 @@
+"""Safety checks run every cycle. Each returns None (fine) or a reason string (trip).
+
+Checks are pure functions of what the caller hands in, or small classes whose state is explicit
+(``missed``, ``last_counts``, ``last_s``). ``Safety`` bundles them for the loop; every trip ends
+the run with zero torque, quick stop and disable (see ``loop``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from hil.drive import OPERATION_ENABLED, SW_FAULT_BIT, describe_statusword, state_of
+from hil.units import DriveUnits, arm_torque_to_permille, int32_diff
+
+NMT_OPERATIONAL = 0x05
+
+
+@dataclass(frozen=True)
+class WorkspaceBox:
+    """Axis-aligned box of validated poses [x, y, z, phi] (m, m, m, rad)."""
+
+    lo: tuple[float, float, float, float]
+    hi: tuple[float, float, float, float]
+
+    def __post_init__(self) -> None:
+        if len(self.lo) != 4 or len(self.hi) != 4 or not all(a < b for a, b in zip(self.lo, self.hi)):
+            raise ValueError(f"workspace box needs lo < hi on 4 axes, got lo={self.lo} hi={self.hi}")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    torque_limit_permille: int = 1000  # software clamp; at most the drive's 0x6072
+    watchdog_s: float = 0.005  # longest allowed time between two SYNCs (paced runs)
+    max_missed_tpdo_cycles: int = 3  # consecutive cycles without a drive's TPDO1
+    heartbeat_timeout_s: float = 0.35
+    max_arm_speed_rad_s: float = 30.0  # an encoder step beyond this speed is a jump
+    workspace: WorkspaceBox | None = None
+
+    def __post_init__(self) -> None:
+        if not 0 < self.torque_limit_permille <= 0x7FFF:
+            raise ValueError(f"torque_limit_permille must be in 1..32767, got {self.torque_limit_permille}")
+        if self.watchdog_s <= 0 or self.heartbeat_timeout_s <= 0 or self.max_arm_speed_rad_s <= 0:
+            raise ValueError("watchdog_s, heartbeat_timeout_s and max_arm_speed_rad_s must be positive")
+        if self.max_missed_tpdo_cycles < 0:
+            raise ValueError("max_missed_tpdo_cycles must be >= 0")
+
+
+# ---- pure checks ----------------------------------------------------------------------------
+
+
+def clamp_torque(tau_arm_nm: np.ndarray, limit_permille: int, units: DriveUnits) -> tuple[np.ndarray, str | None]:
+    """Arm torques (4,) N·m -> (per mille sent, reason). A non-finite torque trips and sends 0."""
+    tau_arm_nm = np.asarray(tau_arm_nm, dtype=np.float64)
+    if tau_arm_nm.shape != (4,) or not np.all(np.isfinite(tau_arm_nm)):
+        return np.zeros(4, np.int64), f"controller returned an unusable torque {tau_arm_nm!r}"
+    return arm_torque_to_permille(tau_arm_nm, limit_permille, units), None
+
+
+def check_statusword(node_ids: Sequence[int], statusword: np.ndarray, expected_state: str) -> str | None:
+    """Fault bit set, or the drive left the state the loop runs in."""
+    for node_id, sw in zip(node_ids, statusword):
+        sw = int(sw)
+        if sw & SW_FAULT_BIT:
+            return f"node {node_id}: statusword fault bit set, {describe_statusword(sw)}"
+        if state_of(sw) != expected_state:
+            return f"node {node_id}: left {expected_state}, statusword {describe_statusword(sw)}"
+    return None
+
+
+def check_emcy(emcy: Sequence[tuple[int, int, int]]) -> str | None:
+    """Any EMCY other than 'error reset' (code 0x00xx) trips."""
+    for node_id, code, register in emcy:
+        if code & 0xFF00:
+            return f"node {node_id}: EMCY error code 0x{code:04X}, error register 0x{register:02X}"
+    return None
+
+
+def check_heartbeat(node_ids: Sequence[int], age_s: np.ndarray, nmt_state: np.ndarray, timeout_s: float,
+                    bootups: Sequence[int] = ()) -> str | None:
+    """Heartbeat older than ``timeout_s``, a drive no longer NMT operational, or a boot-up."""
+    if bootups:
+        return f"node {bootups[0]}: boot-up message (the drive restarted)"
+    for node_id, age, state in zip(node_ids, age_s, nmt_state):
+        if not age <= timeout_s:
+            return f"node {node_id}: no heartbeat for {age:.3f} s (limit {timeout_s:g} s)"
+        if state != NMT_OPERATIONAL:
+            return f"node {node_id}: heartbeat reports NMT state 0x{int(state):02X}, not operational (0x05)"
+    return None
+
+
+def check_workspace(pose: np.ndarray, box: WorkspaceBox) -> str | None:
+    """Pose (4,) [x, y, z, phi] outside the validated box, or not finite."""
+    pose = np.asarray(pose, dtype=np.float64)
+    names = ("x", "y", "z", "phi")
+    if pose.shape != (4,) or not np.all(np.isfinite(pose)):
+        return f"pose estimate unusable: {pose!r}"
+    for name, value, lo, hi in zip(names, pose, box.lo, box.hi):
+        if not lo <= value <= hi:
+            return f"pose {name} = {value:.4f} outside the validated workspace [{lo:g}, {hi:g}]"
+    return None
+
+
+# ---- checks with state ----------------------------------------------------------------------
+
+
+@dataclass
+class Watchdog:
+    """The time between two cycle starts must not exceed ``max_interval_s``."""
+
+    max_interval_s: float
+    last_s: float | None = None
+
+    def check(self, now_s: float) -> str | None:
+        last, self.last_s = self.last_s, now_s
+        if last is not None and now_s - last > self.max_interval_s:
+            return f"loop watchdog: {1e3 * (now_s - last):.2f} ms between cycles (limit {1e3 * self.max_interval_s:g} ms)"
+        return None
+
+
+@dataclass
+class TpdoMonitor:
+    """Counts consecutive cycles without a drive's position TPDO."""
+
+    node_ids: tuple[int, ...]
+    max_missed: int
+    missed: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.missed = np.zeros(len(self.node_ids), np.int64)
+
+    def check(self, fresh: np.ndarray) -> str | None:
+        self.missed = np.where(fresh, 0, self.missed + 1)
+        worst = int(np.argmax(self.missed))
+        if self.missed[worst] > self.max_missed:
+            return f"node {self.node_ids[worst]}: no position TPDO for {self.missed[worst]} cycles (limit {self.max_missed})"
+        return None
+
+
+@dataclass
+class EncoderJumpMonitor:
+    """A position step (modulo 2^32) larger than ``max_step_counts`` per elapsed cycle trips."""
+
+    node_ids: tuple[int, ...]
+    max_step_counts: float
+    last_counts: np.ndarray | None = None
+    cycles_since: np.ndarray | None = None
+
+    @staticmethod
+    def step_limit_counts(max_arm_speed_rad_s: float, period_s: float, units: DriveUnits) -> float:
+        return max_arm_speed_rad_s * period_s * units.counts_per_arm_rad()
+
+    def check(self, counts: np.ndarray, fresh: np.ndarray) -> str | None:
+        counts = np.asarray(counts, np.int64)
+        if self.last_counts is None:
+            self.last_counts, self.cycles_since = counts.copy(), np.zeros(len(counts), np.int64)
+            return None
+        self.cycles_since = self.cycles_since + 1
+        step = np.abs(int32_diff(counts, self.last_counts))
+        allowed = self.max_step_counts * self.cycles_since
+        for i in np.flatnonzero(fresh):
+            if step[i] > allowed[i]:
+                return (f"node {self.node_ids[i]}: encoder jump of {int(step[i])} counts in "
+                        f"{int(self.cycles_since[i])} cycle(s) (limit {allowed[i]:.0f})")
+        self.last_counts = np.where(fresh, counts, self.last_counts)
+        self.cycles_since = np.where(fresh, 0, self.cycles_since)
+        return None
+
+
+class Safety:
+    """All per-cycle checks for one run. ``check_feedback`` before the controller, ``check_pose``
+    after it. Each returns the first trip reason or None."""
+
+    def __init__(self, config: SafetyConfig, node_ids: Sequence[int], period_s: float, units: DriveUnits,
+                 expected_state: str = OPERATION_ENABLED, paced: bool = True, heartbeat: bool = True):
+        self.config = config
+        self.node_ids = tuple(node_ids)
+        self.expected_state = expected_state
+        self.watchdog = Watchdog(config.watchdog_s) if paced else None
+        self.tpdo = TpdoMonitor(self.node_ids, config.max_missed_tpdo_cycles)
+        self.encoder = EncoderJumpMonitor(
+            self.node_ids, EncoderJumpMonitor.step_limit_counts(config.max_arm_speed_rad_s, period_s, units))
+        self.heartbeat = heartbeat
+        self.checks_off = tuple(
+            name for name, on in (("watchdog", paced), ("heartbeat", heartbeat), ("workspace", config.workspace is not None))
+            if not on
+        )
+
+    def check_cycle_start(self, now_s: float) -> str | None:
+        return self.watchdog.check(now_s) if self.watchdog is not None else None
+
+    def check_feedback(self, snap) -> str | None:
+        """``snap`` is a ``drive.Snapshot``."""
+        if snap.malformed:
+            return f"malformed frame: {snap.malformed[0]}"
+        for reason in (
+            check_emcy(snap.emcy),
+            check_statusword(self.node_ids, snap.statusword, self.expected_state),
+            self.tpdo.check(snap.fresh),
+            self.encoder.check(snap.counts, snap.fresh),
+            check_heartbeat(self.node_ids, snap.heartbeat_age_s, snap.heartbeat_state,
+                            self.config.heartbeat_timeout_s, snap.bootups) if self.heartbeat else None,
+        ):
+            if reason is not None:
+                return reason
+        return None
+
+    def check_pose(self, pose: np.ndarray | None) -> str | None:
+        if self.config.workspace is None:
+            return None
+        if pose is None:
+            return "a workspace box is set but the controller state exposes no pose estimate"
+        return check_workspace(pose, self.config.workspace)

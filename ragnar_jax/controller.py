@@ -1,0 +1,208 @@
+"""Impedance controller with gravity and Coriolis compensation (MODEL.md section 5).
+
+    tau = J^T (h_hat + g_hat + K_v (z_dot_ref - z_dot_hat) + K_p e)
+
+A pure function of its state: `ControllerState` holds everything the report's MATLAB
+`persistent` variables held (the last estimate, which also warm-starts FK, and the previous
+sample for the velocity estimate), and `simulate` carries it through `lax.scan`. Arrays are
+in the kernels' layout, (4, B) per joint or axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import kernels
+from .linalg4 import solve4_entries
+from .params import HOME_POSE
+from .types import Array, RobotParams
+
+DAMPING_LAWS = ("report", "listing", "mass", "scheduled", "modal")
+VELOCITY_SOURCES = ("difference", "jacobian")
+
+
+def _concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer) and isinstance(
+        x, (np.ndarray, jax.Array, list, tuple, float, int, np.floating))
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Gains:
+    """Diagonal impedance gains and the law that maps (kp, zeta) to the damping K_v.
+
+    kp (..., 4): N/m, N/m, N/m, N m/rad. zeta (..., 4): damping ratios (the `modal` law uses
+    one zeta, so its four values must be equal). damping_law: one of DAMPING_LAWS.
+    """
+
+    kp: Array
+    zeta: Array
+    damping_law: str = field(default="mass", metadata=dict(static=True))
+
+    def __post_init__(self):
+        if self.damping_law not in DAMPING_LAWS:
+            raise ValueError(f"damping_law must be one of {DAMPING_LAWS}, got {self.damping_law!r}")
+        for name in ("kp", "zeta"):
+            value = getattr(self, name)
+            if not _concrete(value):
+                continue  # traced or a JAX placeholder: checked where it was made
+            arr = np.asarray(value, dtype=np.float64)
+            if arr.ndim < 1 or arr.shape[-1] != 4:
+                raise ValueError(f"gains.{name}: expected 4 values (x, y, z, phi), got shape "
+                                 f"{arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"gains.{name}: expected finite values, got {arr.tolist()}")
+            if not np.all(arr > 0):
+                raise ValueError(f"gains.{name}: expected values > 0, got {arr.tolist()}")
+        if self.damping_law == "modal" and _concrete(self.zeta):
+            z = np.asarray(self.zeta, dtype=np.float64)
+            if not np.all(z == z[..., :1]):
+                raise ValueError("gains.zeta: the modal law takes one damping ratio for every "
+                                 f"mode; got {z.tolist()} (give four equal values)")
+
+    @classmethod
+    def report(cls) -> "Gains":
+        """The report's hand-picked gains: kp = (12, 8, 4, 4), zeta = 0.8, `report` law."""
+        return cls(np.array([12.0, 8.0, 4.0, 4.0]), np.full(4, 0.8), "report")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Static choices of the controller (they set the computation, not its numbers).
+
+    fk_iterations: Newton steps per cycle, warm-started from the last estimate.
+    velocity: "difference" (backward difference of the FK estimate, the report) or
+        "jacobian" (J times the backward difference of the measured theta).
+    cutoff_hz: first-order low-pass on the velocity estimate; None is off.
+    fk_tolerance: FK residual (m) above which the estimate counts as lost.
+    """
+
+    fk_iterations: int = 3
+    velocity: str = "difference"
+    cutoff_hz: float | None = None
+    fk_tolerance: float = 1e-6
+
+    def __post_init__(self):
+        if self.velocity not in VELOCITY_SOURCES:
+            raise ValueError(f"velocity must be one of {VELOCITY_SOURCES}, got {self.velocity!r}")
+        if int(self.fk_iterations) != self.fk_iterations or self.fk_iterations < 1:
+            raise ValueError(f"fk_iterations must be a positive integer, got {self.fk_iterations}")
+        if self.cutoff_hz is not None and not (np.isfinite(self.cutoff_hz) and self.cutoff_hz > 0):
+            raise ValueError(f"cutoff_hz must be > 0 or None (off), got {self.cutoff_hz}")
+        if not self.fk_tolerance > 0:
+            raise ValueError(f"fk_tolerance must be > 0, got {self.fk_tolerance}")
+
+    def replace(self, **kw) -> "ControllerConfig":
+        return dataclasses.replace(self, **kw)
+
+
+class ControllerState(NamedTuple):
+    pose: Array  # (4, B) last FK estimate; warm start of the next FK
+    velocity: Array  # (4, B) last velocity estimate (after the filter)
+    theta: Array  # (4, B) last measured theta, for the `jacobian` velocity source
+
+
+def home_masses(params: RobotParams):
+    """diag(M_z) at the home pose (4,), the masses of the `mass` damping law."""
+    ar = kernels.arms(params)
+    z = jnp.asarray(HOME_POSE, dtype=jnp.result_type(float))[:, None]
+    tm = kernels.terms(params, ar, z, jnp.zeros_like(z))
+    return jnp.stack([tm.mass[(k, k)][0] for k in range(4)])
+
+
+def init_state(params: RobotParams, pose, theta) -> ControllerState:
+    """State of a controller that has been running at rest at `pose` (4, B), theta (4, B)."""
+    return ControllerState(pose, jnp.zeros_like(pose), theta)
+
+
+def damping_gains(law: str, kp, zeta, mass_home, mass_diag):
+    """Diagonal K_v (4, B) of the diagonal laws. mass_home (4, 1), mass_diag (4, B)."""
+    if law == "report":
+        return zeta * jnp.sqrt(kp)
+    if law == "listing":
+        return 2.0 * zeta * jnp.sqrt(kp)
+    if law == "mass":
+        return 2.0 * zeta * jnp.sqrt(kp * mass_home)
+    if law == "scheduled":
+        return 2.0 * zeta * jnp.sqrt(kp * mass_diag)
+    raise ValueError(f"no diagonal K_v for damping law {law!r}")
+
+
+def modal_damping(mass, kp, zeta):
+    """Double diagonalisation: K_v = Q diag(2 zeta w) Q^T with M = Q Q^T, K_p = Q diag(w^2) Q^T.
+
+    mass (B, 4, 4), kp (B, 4), zeta (B,) -> K_v (B, 4, 4).
+    """
+    low = jnp.linalg.cholesky(mass)
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=mass.dtype), mass.shape)
+    low_inv = jax.scipy.linalg.solve_triangular(low, eye, lower=True)
+    a = low_inv * kp[:, None, :] @ jnp.swapaxes(low_inv, -1, -2)
+    w2, u = jnp.linalg.eigh(0.5 * (a + jnp.swapaxes(a, -1, -2)))
+    q = low @ u
+    return (q * (2.0 * zeta[:, None] * jnp.sqrt(jnp.maximum(w2, 0.0)))[:, None, :]) @ jnp.swapaxes(q, -1, -2)
+
+
+def wrap(angle):
+    """Angle difference wrapped to (-pi, pi]: atan2(sin a, cos a)."""
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
+class ControlOutput(NamedTuple):
+    tau: Array  # (4, B) requested arm torques N m (before saturation and quantisation)
+    fk_residual: Array  # (B,) m
+    fk_ok: Array  # (B,) bool
+
+
+def control_update(params: RobotParams, ar: kernels.Arms, law: str, kp, zeta, mass_home,
+                   config: ControllerConfig, state: ControllerState, theta, reference,
+                   period: float):
+    """One control cycle: FK of the measured theta (4, B), velocity estimate, control law.
+
+    `params` is the controller's own model (it may differ from the plant's); `law` one of
+    DAMPING_LAWS; kp and zeta (4, B) or (4, 1); mass_home (4, 1) (see `home_masses`);
+    reference (4, B) pose; period in s.
+    Returns (new ControllerState, ControlOutput).
+    """
+    pose, residual = kernels.fk_newton(params, ar, jnp.cos(theta), jnp.sin(theta),
+                                       tuple(state.pose), config.fk_iterations)
+    pose = jnp.stack(pose)
+    if config.velocity == "difference":
+        vel = (pose - state.pose) / period
+        kin = None
+    else:
+        theta_dot = (theta - state.theta) / period
+        kin = kernels.kinematics(params, ar, pose)
+        rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]  # J_a z_dot = J_b theta_dot
+        vel, _ = solve4_entries([[rows[k][i] for k in range(4)] for i in range(4)],
+                                [kin.jb[i] * theta_dot[i] for i in range(4)])
+        vel = jnp.stack(vel)
+    if config.cutoff_hz is not None:
+        alpha = 1.0 - np.exp(-2.0 * np.pi * config.cutoff_hz * period)
+        vel = state.velocity + alpha * (vel - state.velocity)
+
+    tm = kernels.terms(params, ar, pose, vel)
+    kin = tm.kin
+    err = reference - pose
+    err = err.at[3].set(wrap(err[3]))
+    if law == "modal":
+        mass = kernels.mass_matrix(tm.mass)
+        bsz = mass.shape[0]
+        kv = modal_damping(mass, jnp.broadcast_to(kp.T, (bsz, 4)),
+                           jnp.broadcast_to(zeta[0], (bsz,)))
+        damp = -jnp.einsum("bij,jb->ib", kv, vel)
+    else:
+        diag = jnp.stack([tm.mass[(k, k)] for k in range(4)])
+        damp = -damping_gains(law, kp, zeta, mass_home, diag) * vel
+    force = [tm.coriolis[k] + tm.gravity[k] + damp[k] + kp[k] * err[k] for k in range(4)]
+    # tau = J^T f = J_b J_a^-T f
+    rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]
+    y, _ = solve4_entries([[rows[r][c] for c in range(4)] for r in range(4)], force)  # J_a^T
+    tau = kin.jb * jnp.stack(y)
+    ok = (residual < config.fk_tolerance) & jnp.all(jnp.isfinite(tau), axis=0)
+    return ControllerState(pose, vel, theta), ControlOutput(tau, residual, ok)

@@ -1,0 +1,79 @@
+"""Sampled-data pieces (MODEL.md section 6): encoders, torque commands, delay lines.
+
+Arrays are in the kernels' layout: one row per joint, (4, B).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from .types import Array, Drive
+
+
+def counts_per_arm_radian(drive: Drive):
+    """Encoder counts per radian of arm angle: counts_per_rev * K / (2 pi)."""
+    return drive.counts_per_rev * drive.belt_ratio / (2.0 * jnp.pi)
+
+
+def encoder_theta(drive: Drive, theta, quantise: bool):
+    """What the encoders report, as arm angles (rad): rounded to whole counts if `quantise`."""
+    if not quantise:
+        return theta
+    scale = counts_per_arm_radian(drive)
+    return jnp.round(theta * scale) / scale
+
+
+def arm_torque_per_permille(drive: Drive):
+    """Arm torque (N m) of one per-mille step: rated * K / 1000."""
+    return drive.rated_torque * drive.belt_ratio / 1000.0
+
+
+def torque_command(drive: Drive, tau, quantise: bool):
+    """Arm torque the drive delivers for a request tau (N m): saturated at 0x6072, and
+    rounded to whole per-mille steps of rated torque (0x6071 is INT16) if `quantise`.
+
+    Saturation is on the per-mille value, as in the drive; returns arm torques (N m).
+    """
+    step = arm_torque_per_permille(drive)
+    permille = tau / step
+    if quantise:
+        permille = jnp.round(permille)
+    limit = drive.max_torque_permille
+    return jnp.clip(permille, -limit, limit) * step
+
+
+class DelayLine(NamedTuple):
+    """Ring buffer of the last N samples of a (4, B) signal, one sample per plant step."""
+
+    buffer: Array  # (N, 4, B)
+    head: Array  # () int32, slot of the newest sample
+
+
+def delay_line(length: int, value) -> DelayLine:
+    """A line of `length` slots filled with `value` (4, B): the past is held constant."""
+    return DelayLine(jnp.broadcast_to(value, (length,) + value.shape), jnp.zeros((), jnp.int32))
+
+
+def delay_push(line: DelayLine, value) -> DelayLine:
+    head = (line.head + 1) % line.buffer.shape[0]
+    return DelayLine(line.buffer.at[head].set(value), head)
+
+
+def delay_read(line: DelayLine, steps) -> Array:
+    """The signal `steps` (B,) plant steps ago, linearly interpolated between samples.
+
+    A whole number of steps returns a stored sample exactly; fractional delays interpolate,
+    so the result is differentiable in `steps`. steps is clipped to [0, N - 2].
+    """
+    n = line.buffer.shape[0]
+    steps = jnp.clip(steps, 0.0, n - 2.0)
+    whole = jnp.floor(steps)
+    frac = steps - whole
+    i0 = (line.head - whole.astype(jnp.int32)) % n
+    i1 = (i0 - 1) % n
+    take = lambda idx: jnp.take_along_axis(  # noqa: E731
+        line.buffer, jnp.broadcast_to(idx, (1,) + line.buffer.shape[1:]), axis=0)[0]
+    newer, older = take(i0), take(i1)
+    return newer + frac * (older - newer)

@@ -1,0 +1,102 @@
+"""Batched sweeps: many scenarios (and gains) in chunks, sharded over every JAX device.
+
+`simulate_batch` already runs a batch in one structure-of-arrays call. This wrapper adds what
+a large sweep needs and keeps it out of the physics: a fixed chunk size (one compile for any
+sweep length; the last chunk is padded), the batch axis sharded over all devices of a
+`jax.sharding.Mesh` (every GPU of a machine, or every host of a `jax.distributed` cluster),
+and a tqdm progress bar.
+
+Multi-host: start one process per host with the same arguments and call
+`jax.distributed.initialize()` (coordinator address, process count and id from the launcher or
+environment) before `sweep`; `jax.devices()` then spans the cluster and each chunk is split
+over all of them. Every process must pass the same scenarios and receives all results.
+On a CPU, `XLA_FLAGS=--xla_force_host_platform_device_count=N` splits one host into N devices
+(the `ragnar` command sets N to the number of cores).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .controller import ControllerConfig, Gains
+from .simulate import Scenario, Trajectory, _check_inputs, _run
+from .types import RobotParams
+
+_run_sharded = jax.jit(_run, static_argnames=("config",))
+
+
+def batch_size(scenarios: Scenario) -> int:
+    return int(np.shape(scenarios.start_pose)[0])
+
+
+def _take(tree, sl):
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[sl], tree)
+
+
+def _pad(tree, n):
+    """Pad the leading axis to n by repeating the last entry (a valid scenario)."""
+    def pad(x):
+        x = np.asarray(x)
+        extra = n - x.shape[0]
+        return x if extra == 0 else np.concatenate([x, np.repeat(x[-1:], extra, axis=0)])
+    return jax.tree_util.tree_map(pad, tree)
+
+
+def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
+          controller_params: RobotParams | None = None,
+          config: ControllerConfig = ControllerConfig(), chunk: int = 4096,
+          devices=None, progress: bool | None = None) -> Trajectory:
+    """Run every scenario (leaves with a leading axis N) under `gains`.
+
+    gains kp / zeta are (4,) for all scenarios or (N, 4), one row per scenario (use
+    `product` for every gains-scenario pair). Returns a Trajectory of numpy arrays with
+    leading axis N. chunk is rounded up to a multiple of the device count.
+    """
+    _check_inputs(gains, scenarios)
+    cparams = params if controller_params is None else controller_params
+    n = batch_size(scenarios)
+    per_row = np.ndim(gains.kp) == 2
+    if per_row and np.shape(gains.kp)[0] != n:
+        raise ValueError(f"gains has {np.shape(gains.kp)[0]} rows for {n} scenarios; give one "
+                         "row per scenario or a single (4,) set")
+    devices = list(jax.devices() if devices is None else devices)
+    size = min(chunk, n)
+    size = int(math.ceil(size / len(devices)) * len(devices))
+    mesh = Mesh(np.array(devices), ("batch",))
+    rows = NamedSharding(mesh, PartitionSpec("batch"))
+    shard = lambda tree: jax.tree_util.tree_map(lambda x: jax.device_put(x, rows), tree)  # noqa
+    gains_all = Gains(np.asarray(gains.kp, float), np.asarray(gains.zeta, float),
+                      gains.damping_law)
+    n_chunks = math.ceil(n / size)
+    show = n_chunks > 1 if progress is None else progress
+    outs = []
+    from tqdm.auto import tqdm
+
+    for i in tqdm(range(n_chunks), desc="sweep", unit="chunk", disable=not show):
+        sl = slice(i * size, min(n, (i + 1) * size))
+        part = shard(_pad(_take(scenarios, sl), size))
+        g = gains_all
+        if per_row:
+            g = shard(_pad(_take(gains_all, sl), size))
+        traj = _run_sharded(params, cparams, g, part, config)
+        outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x), traj))
+    keep = lambda xs: np.concatenate(xs, axis=0)[:n]  # noqa: E731
+    fields = {k: keep([o._asdict()[k] for o in outs]) for k in Trajectory._fields if k != "t"}
+    return Trajectory(t=np.asarray(outs[0].t), **fields)
+
+
+def product(gains: Gains, scenarios: Scenario):
+    """Every (gains row, scenario) pair: gains kp (G, 4) x N scenarios -> G*N rows each,
+    gains-major. Returns (gains, scenarios) ready for `sweep`."""
+    kp = np.atleast_2d(np.asarray(gains.kp, float))
+    zeta = np.atleast_2d(np.asarray(gains.zeta, float))
+    n = batch_size(scenarios)
+    g = Gains(np.repeat(kp, n, axis=0), np.repeat(zeta, n, axis=0), gains.damping_law)
+    s = jax.tree_util.tree_map(lambda x: np.tile(np.asarray(x), (len(kp),) + (1,) * (np.ndim(x) - 1)),
+                               scenarios)
+    return g, s

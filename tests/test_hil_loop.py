@@ -1,0 +1,361 @@
+"""hil.loop: the SYNC/PDO loop on the virtual Ragnar, closed loop and every way a run can end."""
+
+import os
+import signal
+import struct
+import sys
+import threading
+
+import can
+import numpy as np
+import pytest
+from can.interfaces.virtual import VirtualBus
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_hil_support import (  # noqa: E402
+    HOST_SENT,
+    DecoupledArms,
+    PdGains,
+    Rig,
+    assert_log_complete,
+    frames,
+    last_rpdo,
+    make_pd,
+    offline_lockstep,
+    read_log,
+    rpdo_torques,
+)
+
+from hil.drive import DriveSettings, DriveStateError  # noqa: E402
+from hil.loop import ConfigError, Runner, RunnerConfig, pose_from_state  # noqa: E402
+from hil.safety import SafetyConfig, WorkspaceBox  # noqa: E402
+from hil.units import counts_to_arm_rad  # noqa: E402
+
+PERIOD = 1e-3
+FAST = DriveSettings(sdo_timeout_s=0.05, state_timeout_s=0.2, shutdown_timeout_s=0.05)
+POWER_OFF = {"SWITCH ON DISABLED", "READY TO SWITCH ON", "FAULT", "NOT READY TO SWITCH ON"}
+NEAR_HOME = WorkspaceBox(lo=(-0.05, -0.05, -0.5, -0.2), hi=(0.05, 0.05, -0.4, 0.2))
+
+
+def lockstep_config(tmp_path, name="run", ext=".blf", drive=FAST, **kw):
+    return RunnerConfig(paced=False, tpdo_timeout_s=0.02, drive=drive,
+                        can_log=tmp_path / f"{name}{ext}", signal_log=tmp_path / f"{name}.npz", **kw)
+
+
+class Outcome:
+    def __init__(self, report, rig, config, error=None):
+        self.report, self.error, self.config = report, error, config
+        self.states = [rig.robot.state(n) for n in (1, 2, 3, 4)]
+        self.targets = rig.robot.target_torque_permille()
+        self.sniffed = list(rig.sniffed())
+        self.log = read_log(config.can_log)
+        self.signals = np.load(config.signal_log)
+        self.robot_errors = list(rig.robot.errors)
+
+
+def run(tmp_path, setup=None, control=None, duration=0.3, rig_kw=None, expect=None, **config_kw):
+    config = lockstep_config(tmp_path, **config_kw)
+    init_state, control_step = control if control is not None else make_pd()
+    with Rig(**(rig_kw or {})) as rig:
+        if setup is not None:
+            setup(rig.robot)
+        runner = Runner(rig.host_bus, config, control_step, init_state)
+        if expect is None:
+            return Outcome(runner.run(duration), rig, config)
+        with pytest.raises(expect) as err:
+            runner.run(duration)
+        return Outcome(None, rig, config, err.value)
+
+
+def assert_safe_end(out: Outcome, limit=1000, via_pdo=True):
+    """Every drive disabled, last torque 0, log complete, no frame above the torque limit."""
+    assert set(out.states) <= POWER_OFF, out.states
+    assert not out.targets.any()
+    for node_id in (1, 2, 3, 4):
+        torque, controlword = last_rpdo(out.log, node_id)
+        assert torque == 0
+        if via_pdo:
+            assert controlword == 0x06
+    for node_id, torques in rpdo_torques(out.log).items():
+        assert all(abs(t) <= limit for t in torques), f"node {node_id} torque beyond {limit}"
+    assert_log_complete(out.log, out.sniffed)
+    assert out.robot_errors == []
+    report = out.report
+    if report is not None:
+        assert report.shutdown.all_power_off
+        assert report.frames_logged == len(out.log)
+
+
+def test_closed_loop_matches_the_offline_lockstep_exactly(tmp_path):
+    wrench = np.array([1.0, -1.0, 0.5, 0.0])
+    init_state, control_step = make_pd()
+    out = run(tmp_path, setup=lambda robot: robot.set_wrench(wrench, at_cycle=50), duration=0.4)
+    assert out.report.clean and out.report.cycles == 400
+    offline = offline_lockstep(DecoupledArms(), init_state, control_step, 400, PERIOD, 1000,
+                               actions={50: [lambda plant: plant.set_wrench(wrench)]})
+    np.testing.assert_array_equal(out.signals["counts"], offline)
+    # physics is right too: the static deflection is lever * w / kp
+    theta = counts_to_arm_rad(out.signals["counts"], out.config.units)
+    deflection = theta[-1] - theta[0]
+    np.testing.assert_allclose(deflection, 0.3 * wrench / PdGains().kp, atol=2e-3)
+    sent = out.signals["torque_permille"]
+    assert np.abs(np.diff(sent, axis=0)).max() <= 100  # the 0x6087 slope never bound
+    assert_safe_end(out)
+
+
+def test_signal_log_matches_the_frames(tmp_path):
+    out = run(tmp_path, setup=lambda robot: robot.set_wrench([0.5, 0, 0, 0], at_cycle=5), duration=0.05)
+    s = out.signals
+    assert s["counts"].shape == (50, 4) and s["pose"].shape == (50, 4)
+    np.testing.assert_allclose(s["t_s"], np.arange(50) * PERIOD)
+    loop_rpdos = np.array(rpdo_torques(out.log)[1][-50 - 3:-3])  # 3 shutdown frames follow the loop
+    np.testing.assert_array_equal(s["torque_permille"][:, 0], loop_rpdos)
+    np.testing.assert_allclose(s["theta"], counts_to_arm_rad(s["counts"], out.config.units))
+    assert np.all(s["statusword"] == 0x0237) and s["tpdo_fresh"].all()
+    assert np.isfinite(s["compute_s"]).all() and str(s["meta_trip"]) == ""
+    assert float(s["meta_period_s"]) == PERIOD
+    assert_safe_end(out)
+
+
+def test_one_period_actuation_delay_is_reproduced(tmp_path):
+    init_state, control_step = make_pd()
+    wrench = np.array([1.0, 0.0, -1.0, 0.0])
+
+    def setup(robot):
+        robot.delay_frames(PERIOD / 2, kind="rpdo1", at_cycle=0)
+        robot.set_wrench(wrench, at_cycle=10)
+
+    out = run(tmp_path, setup=setup, duration=0.2)
+    offline = offline_lockstep(DecoupledArms(), init_state, control_step, 200, PERIOD, 1000,
+                               actions={10: [lambda plant: plant.set_wrench(wrench)]}, actuation_delay=1)
+    np.testing.assert_array_equal(out.signals["counts"], offline)
+    # the delayed shutdown RPDOs never arrive in lockstep: SDO switched the drives off
+    assert {x.path for x in out.report.shutdown.nodes} == {"sdo"}
+    assert_safe_end(out, via_pdo=False)
+
+
+def test_one_period_measurement_delay_is_reproduced(tmp_path):
+    init_state, control_step = make_pd()
+    wrench = np.array([0.0, 1.0, 0.0, -1.0])
+
+    def setup(robot):
+        robot.delay_frames(PERIOD / 2, kind="tpdo1", at_cycle=0)
+        robot.set_wrench(wrench, at_cycle=10)
+
+    out = run(tmp_path, setup=setup, duration=0.2)
+    offline = offline_lockstep(DecoupledArms(), init_state, control_step, 200, PERIOD, 1000,
+                               actions={10: [lambda plant: plant.set_wrench(wrench)]}, measurement_delay=1)
+    seen = out.signals["counts"]
+    np.testing.assert_array_equal(seen[1:], offline[:-1])
+    assert out.report.late_tpdo_cycles == 1 and out.report.trip is None
+    assert_safe_end(out)
+
+
+def test_dry_run_keeps_drives_switched_on_with_zero_torque(tmp_path):
+    out = run(tmp_path, setup=lambda robot: robot.set_wrench([0, 0, 0, 0]), duration=0.1, dry_run=True)
+    assert out.report.clean and out.report.cycles == 100
+    assert all(t == 0 for torques in rpdo_torques(out.log).values() for t in torques)
+    f = frames(out.sniffed)
+    assert not [d for c, d in f if 0x201 <= c <= 0x204 and struct.unpack("<hH", d)[1] == 0x0F]
+    assert not [d for c, d in f if 0x281 <= c <= 0x284 and struct.unpack("<H", d)[0] & 0x6F == 0x27]
+    assert np.all(out.signals["statusword"] == 0x0233)
+    assert np.all(out.signals["counts"] == out.signals["counts"][0])
+    assert_safe_end(out)
+
+
+def _blow_up_after(t_trip, value):
+    init_state, control_step = make_pd()
+
+    def step(state, theta, t_s):
+        state, tau = control_step(state, theta, t_s)
+        return state, (tau * value if t_s >= t_trip else tau)
+
+    return init_state, step
+
+
+FAULTS = {
+    "tpdo dropped": (dict(setup=lambda r: r.drop_frames(kind="tpdo1", node_id=2, at_cycle=20)),
+                     "node 2: no position TPDO for 4 cycles"),
+    "tpdo delayed": (dict(setup=lambda r: r.delay_frames(3.5 * PERIOD, kind="tpdo1", node_id=4, at_cycle=20)),
+                     "node 4: no position TPDO for 4 cycles"),
+    "fault bit": (dict(setup=lambda r: (r.drop_frames(kind="emcy"), r.set_fault(3, at_cycle=30))),
+                  "node 3: statusword fault bit set, 0x0208 (FAULT)"),
+    "emcy": (dict(setup=lambda r: (r.drop_frames(kind="tpdo2"), r.set_fault(1, error_code=0x2310, at_cycle=30))),
+             "node 1: EMCY error code 0x2310"),
+    "heartbeat stopped": (dict(setup=lambda r: r.stop_heartbeat(2, at_cycle=10), duration=2.0,
+                               drive=DriveSettings(heartbeat_ms=20, sdo_timeout_s=0.05, shutdown_timeout_s=0.05),
+                               safety=SafetyConfig(heartbeat_timeout_s=0.08)),
+                          "node 2: no heartbeat for"),
+    "encoder frozen": (dict(setup=lambda r: (r.freeze_encoder(2, at_cycle=10), r.set_wrench([0, 20, 0, 0], at_cycle=20),
+                                             r.freeze_encoder(2, False, at_cycle=120))),
+                       "node 2: encoder jump of"),
+    "leaves workspace": (dict(setup=lambda r: r.set_wrench([30, 0, 0, 0], at_cycle=10),
+                              safety=SafetyConfig(workspace=NEAR_HOME)),
+                         "pose x = 0.05"),
+    "nan torque": (dict(control=_blow_up_after(0.03, np.nan)), "controller returned an unusable torque"),
+}
+
+
+@pytest.mark.parametrize("name", list(FAULTS))
+def test_every_fault_trips_and_ends_disabled(tmp_path, name):
+    kwargs, reason = FAULTS[name]
+    out = run(tmp_path, **kwargs)
+    assert out.report.trip is not None and reason in out.report.trip, out.report.trip
+    assert 0 < out.report.cycles < 2000
+    assert str(out.signals["meta_trip"]) == out.report.trip
+    assert out.signals["counts"].shape[0] == out.report.cycles + 1  # the tripping cycle is logged
+    assert_safe_end(out)
+
+
+def test_saturating_controller_never_sends_beyond_the_limit(tmp_path):
+    limited = DriveSettings(max_torque_permille=300, sdo_timeout_s=0.05, shutdown_timeout_s=0.05)
+    out = run(tmp_path, control=_blow_up_after(0.0, 1e4), setup=lambda r: r.set_wrench([0.1, 0, 0, -0.1], at_cycle=1),
+              duration=0.05, drive=limited, safety=SafetyConfig(torque_limit_permille=300))
+    torques = [t for ts in rpdo_torques(out.log).values() for t in ts]
+    assert max(abs(t) for t in torques) == 300
+    assert_safe_end(out, limit=300)
+
+
+def test_lost_rpdos_end_disabled_through_sdo(tmp_path):
+    out = run(tmp_path, setup=lambda r: r.drop_frames(kind="rpdo1", node_id=3, at_cycle=20), duration=0.1)
+    assert out.report.trip is None
+    paths = [x.path for x in out.report.shutdown.nodes]
+    assert paths == ["pdo", "pdo", "sdo", "pdo"]
+    assert_safe_end(out, via_pdo=False)
+
+
+def test_workspace_box_without_a_pose_estimate_trips(tmp_path):
+    init_state, control_step = make_pd()
+    no_pose = (lambda th: {"ref": th, "prev": th}, lambda s, th, t: (s, np.zeros(4)))
+    out = run(tmp_path, control=no_pose, safety=SafetyConfig(workspace=NEAR_HOME), duration=0.05)
+    assert out.report.trip == "a workspace box is set but the controller state exposes no pose estimate"
+    assert_safe_end(out)
+
+
+def test_controller_exception_propagates_after_shutdown(tmp_path):
+    init_state, control_step = make_pd()
+
+    def step(state, theta, t_s):
+        if t_s >= 0.03:
+            raise RuntimeError("controller blew up")
+        return control_step(state, theta, t_s)
+
+    out = run(tmp_path, control=(init_state, step), expect=RuntimeError)
+    assert "controller blew up" in str(out.error)
+    assert any("shutdown: node 1: 0x0231 (READY TO SWITCH ON) via pdo" in note for note in out.error.__notes__)
+    assert out.signals["counts"].shape[0] == 30 and str(out.signals["meta_error"]).startswith("RuntimeError")
+    assert_safe_end(out)
+
+
+def test_keyboard_interrupt_in_the_loop_ends_like_a_trip(tmp_path):
+    init_state, control_step = make_pd()
+
+    def step(state, theta, t_s):
+        if t_s >= 0.02:
+            raise KeyboardInterrupt
+        return control_step(state, theta, t_s)
+
+    out = run(tmp_path, control=(init_state, step))
+    assert out.report.trip == "interrupted (KeyboardInterrupt)" and out.report.cycles == 20
+    assert_safe_end(out)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_sigint_and_sigterm_end_the_run_safely(tmp_path, signum):
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    timer = threading.Timer(0.4, lambda: os.kill(os.getpid(), signum))
+    timer.start()
+    try:
+        out = run(tmp_path, duration=10.0)
+    finally:
+        timer.cancel()
+    assert out.report.trip == f"interrupted ({signal.Signals(signum).name})"
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers
+    assert_safe_end(out)
+
+
+class FlakyBus(VirtualBus):
+    """Fails one send (an ENOBUFS-like transmit error) at the n-th RPDO."""
+
+    fail_at = 60
+
+    def send(self, msg, timeout=None):
+        if 0x201 <= msg.arbitration_id <= 0x204:
+            self.rpdos = getattr(self, "rpdos", 0) + 1
+            if self.rpdos == self.fail_at:
+                raise can.CanOperationError("transmit buffer full")
+        super().send(msg, timeout)
+
+
+def test_bus_error_propagates_after_shutdown(tmp_path):
+    out = run(tmp_path, rig_kw=dict(host_bus_class=FlakyBus), expect=can.CanOperationError)
+    assert "transmit buffer full" in str(out.error)
+    assert_safe_end(out)
+
+
+def test_drive_that_never_confirms_stops_the_run_before_any_torque(tmp_path):
+    out = run(tmp_path, setup=lambda r: r.ignore_controlword(3), expect=DriveStateError)
+    assert str(out.error).startswith("node 3: ready to switch on (controlword 0x06)")
+    assert out.signals["counts"].shape[0] == 0
+    assert all(t == 0 for torques in rpdo_torques(out.log).values() for t in torques)
+    assert not [c for c, _ in frames(out.sniffed) if c == 0x80]  # no SYNC: the loop never started
+    assert_safe_end(out)
+
+
+@pytest.mark.parametrize("ext", [".asc", ".blf", ".log"])
+def test_every_log_format_is_complete(tmp_path, ext):
+    out = run(tmp_path, ext=ext, duration=0.03)
+    assert out.report.frames_logged == len(out.log) > 100
+    assert_safe_end(out)
+
+
+def test_bad_configuration_sends_nothing(tmp_path):
+    with Rig() as rig:
+        with pytest.raises(ConfigError, match="exceeds the drive limit"):
+            Runner(rig.host_bus, RunnerConfig(safety=SafetyConfig(torque_limit_permille=2000)), *make_pd()[::-1])
+        with pytest.raises(ConfigError, match="shorter than one period"):
+            Runner(rig.host_bus, lockstep_config(tmp_path), make_pd()[1], make_pd()[0]).run(1e-4)
+        assert [f for f in frames(rig.sniffed()) if HOST_SENT(f[0])] == []  # the drives' boot-ups only
+
+
+def test_paced_run_on_the_realtime_robot(tmp_path):
+    """Loose: a 1 kHz paced run completes and stops cleanly; the timing figures are plausible."""
+    config = RunnerConfig(drive=FAST, can_log=tmp_path / "rt.blf", signal_log=tmp_path / "rt.npz",
+                          safety=SafetyConfig(watchdog_s=0.2, max_missed_tpdo_cycles=10_000))
+    init_state, control_step = make_pd()
+    with Rig(mode="realtime") as rig:
+        report = Runner(rig.host_bus, config, control_step, init_state).run(0.3)
+        states = [rig.robot.state(n) for n in (1, 2, 3, 4)]
+    assert report.trip is None and report.cycles == 300, report.summary()
+    assert PERIOD * 0.95 < report.period_mean_s < 5 * PERIOD
+    assert report.period_max_s >= report.period_p99_s >= PERIOD * 0.9
+    assert 0 < report.compute_p99_s < 0.05 and report.shutdown.all_power_off
+    assert set(states) <= POWER_OFF
+    assert "bus time model 0.807 ms nominal, 0.975 ms worst case" in report.summary()
+
+
+def test_controller_in_the_kernels_layout(tmp_path):
+    """A (4, 1) torque and a NamedTuple state with a (4, 1) ``pose`` work as (4,)."""
+    from typing import NamedTuple
+
+    class State(NamedTuple):
+        pose: np.ndarray
+        inner: dict
+
+    init_pd, step_pd = make_pd()
+
+    def init_state(theta0):
+        inner = init_pd(theta0)
+        return State(inner["z_hat"][:, None], inner)
+
+    def control_step(state, theta, t_s):
+        inner, tau = step_pd(state.inner, theta, t_s)
+        return State(inner["z_hat"][:, None], inner), tau[:, None]
+
+    assert pose_from_state(init_state(np.zeros(4))).shape == (4,)
+    assert pose_from_state({"z_hat": [1, 2, 3, 4]}).tolist() == [1, 2, 3, 4] and pose_from_state(object()) is None
+    out = run(tmp_path, control=(init_state, control_step), setup=lambda r: r.set_wrench([1, 0, 0, 0], at_cycle=5),
+              duration=0.05, safety=SafetyConfig(workspace=NEAR_HOME))
+    assert out.report.clean and np.isfinite(out.signals["pose"]).all()
+    assert np.abs(out.signals["torque_permille"]).max() > 0
+    assert_safe_end(out)

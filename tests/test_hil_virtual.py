@@ -1,0 +1,259 @@
+"""hil.virtual: the emulated PD4-C drives (CiA 402, CiA 301 PDO rules, timing, fault injection)."""
+
+import os
+import struct
+import sys
+import time
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_hil_support import DecoupledArms, Rig, frames  # noqa: E402
+
+from hil.drive import DriveGroup, DriveSdoError, DriveSettings  # noqa: E402
+from hil.units import DriveUnits, arm_rad_to_counts, permille_to_arm_torque  # noqa: E402
+from hil.virtual import FrameFault, VirtualConfig, cia402_next, frame_kind, statusword_of  # noqa: E402
+
+SOD, RTSO, SO, OE, QSA, FAULT = (
+    "SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED", "QUICK STOP ACTIVE", "FAULT")
+FAST = DriveSettings(sdo_timeout_s=0.05, state_timeout_s=0.1, shutdown_timeout_s=0.05)
+
+
+class RecordingArms(DecoupledArms):
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.steps = []
+
+    def step(self, tau_arm, duration_s):
+        self.steps.append((np.array(tau_arm), duration_s))
+        super().step(tau_arm, duration_s)
+
+
+def up(rig, settings=FAST, enable=True):
+    group = DriveGroup(rig.host_bus, settings=settings)
+    group.open()
+    group.bring_up()
+    if enable:
+        group.enable_operation()
+    return group
+
+
+def sync_and_collect(group, n=1, timeout_s=0.5):
+    out = []
+    for _ in range(n):
+        group.feedback.begin_cycle()
+        group.send_sync()
+        group.feedback.wait_all_fresh(timeout_s)
+        out.append(group.feedback.snapshot())
+    return out
+
+
+@pytest.mark.parametrize("state, cw, expected", [
+    (SOD, 0x06, RTSO), (RTSO, 0x07, SO), (SO, 0x0F, OE),  # 2, 3, 4
+    (RTSO, 0x0F, OE),  # 3 then 4 for the same level
+    (OE, 0x07, SO), (SO, 0x06, RTSO), (OE, 0x06, RTSO),  # 5, 6, 8
+    (RTSO, 0x00, SOD), (OE, 0x00, SOD), (SO, 0x00, SOD),  # 7, 9, 10
+    (OE, 0x02, SOD),  # 11 then 12 at once (quick stop option code 2, instantaneous ramp)
+    (RTSO, 0x02, SOD), (SO, 0x02, SOD),  # 7, 10
+    (SOD, 0x07, SOD), (SOD, 0x0F, SOD), (SO, 0x80, SO),  # no such transition
+])
+def test_cia402_transitions(state, cw, expected):
+    assert cia402_next(state, cw, previous_controlword=0x00, fault_active=False) == expected
+
+
+def test_fault_reset_needs_a_rising_edge_and_a_cleared_fault():
+    assert cia402_next(FAULT, 0x80, 0x00, fault_active=False) == SOD
+    assert cia402_next(FAULT, 0x80, 0x80, fault_active=False) == FAULT
+    assert cia402_next(FAULT, 0x80, 0x00, fault_active=True) == FAULT
+    assert cia402_next(FAULT, 0x0F, 0x00, fault_active=False) == FAULT
+
+
+def test_statuswords():
+    assert [statusword_of(s) for s in (SOD, RTSO, SO, OE, QSA, FAULT)] == [0x0240, 0x0231, 0x0233, 0x0237, 0x0217, 0x0208]
+
+
+def test_frame_kinds_and_rules():
+    assert frame_kind(0x80) == ("sync", None) and frame_kind(0x183) == ("tpdo1", 3)
+    assert frame_kind(0x302) == ("rpdo2", 2) and frame_kind(0x704) == ("heartbeat", 4) and frame_kind(0x82) == ("emcy", 2)
+    rule = FrameFault("drop", kind="tpdo", node_id=2, remaining=1)
+    assert rule.matches(0x182) and rule.matches(0x282) and not rule.matches(0x183) and not rule.matches(0x202)
+    with pytest.raises(ValueError, match="unknown frame kind"):
+        FrameFault("drop", kind="tpod1")
+    with pytest.raises(ValueError):
+        VirtualConfig(mode="fast")
+
+
+def test_lockstep_plant_time_torque_limit_and_slope():
+    plant = RecordingArms()
+    with Rig(plant) as rig:
+        group = up(rig, DriveSettings(max_torque_permille=300, torque_slope_permille_per_s=100_000))
+        sync_and_collect(group)  # SYNC 0: samples theta(0), no advance
+        assert plant.steps == []
+        group.send_torques([100, -300, 250, 0])
+        sync_and_collect(group)  # SYNC 1: one period with the torque received before it
+        group.send_torques([0, 0, 0, 0])
+        group.send_controlwords(0x07, range(4))  # SWITCHED ON: torque off, whatever the target
+        group.send_torques([50, 50, 50, 50])
+        sync_and_collect(group, 2)
+        group.shutdown()
+        group.close()
+    durations = [d for _, d in plant.steps]
+    assert durations == [1e-3] * 3
+    np.testing.assert_array_equal(plant.steps[0][0], permille_to_arm_torque(np.array([100, -100, 100, 0])))  # slope 100/ms
+    assert not plant.steps[1][0].any() and not plant.steps[2][0].any()
+
+
+def test_max_torque_0x6072_caps_the_applied_torque():
+    plant = RecordingArms()
+    with Rig(plant) as rig:
+        group = up(rig, DriveSettings(max_torque_permille=1000, torque_slope_permille_per_s=10**6))
+        group.sdo_write(0, 0x6072, 0, 40, "max torque")  # an SDO write lowers the drive limit
+        sync_and_collect(group)
+        group.send_torques([900, -900, 30, 0])
+        sync_and_collect(group)
+        group.shutdown()
+        group.close()
+    np.testing.assert_array_equal(plant.steps[0][0], permille_to_arm_torque(np.array([40, -900, 30, 0])))
+
+
+def test_tpdos_follow_the_mapping_and_nmt_state():
+    plant = DecoupledArms()
+    with Rig(plant) as rig:
+        group = DriveGroup(rig.host_bus, settings=FAST)
+        group.open()
+        group.send_sync()  # pre-operational: no PDO
+        time.sleep(0.02)
+        assert not [c for c, _ in frames(rig.sniffed()) if 0x180 <= c < 0x500]
+        group.bring_up()
+        n = len(rig.sniffed())
+        group.send_sync()
+        time.sleep(0.02)
+        tpdo = [(c, d) for c, d in frames(rig.sniffed()[n:]) if 0x181 <= c <= 0x184]
+        counts = arm_rad_to_counts(plant.theta(), DriveUnits())
+        assert tpdo == [(0x180 + i, struct.pack("<ii", counts[i - 1], 0)) for i in (1, 2, 3, 4)]
+        group.shutdown()
+        group.close()
+
+
+def test_cia301_pdo_mapping_rules_are_enforced():
+    with Rig() as rig:
+        group = up(rig, enable=False)
+        with pytest.raises(DriveSdoError, match="0x08000022"):  # mapping of a valid PDO
+            group.sdo_write(0, 0x1A00, 0, 0, "map")
+        group.sdo_write(0, 0x1800, 1, 0x8000_0181, "disable")
+        with pytest.raises(DriveSdoError, match="0x08000022"):  # sub-index 0 must be 0 first
+            group.sdo_write(0, 0x1A00, 1, 0x6041_0010, "entry")
+        group.sdo_write(0, 0x1A00, 0, 0, "count")
+        group.sdo_write(0, 0x1A00, 1, 0x6072_0010, "entry")
+        with pytest.raises(DriveSdoError, match="0x06040041"):  # 0x6072 is not mappable
+            group.sdo_write(0, 0x1A00, 0, 1, "count")
+        for sub in range(1, 4):
+            group.sdo_write(0, 0x1A00, sub, 0x6064_0020, "entry")
+        with pytest.raises(DriveSdoError, match="0x06040042"):  # 96 bits > 64
+            group.sdo_write(0, 0x1A00, 0, 3, "count")
+        group.shutdown()
+        group.close()
+
+
+def test_heartbeat_and_emcy():
+    with Rig() as rig:
+        group = up(rig, DriveSettings(heartbeat_ms=20), enable=False)
+        time.sleep(0.1)
+        rig.robot.set_fault(2, error_code=0x2310)
+        time.sleep(0.01)
+        f = frames(rig.sniffed())
+        group.shutdown()
+        group.close()
+    beats = [d for c, d in f if c == 0x703]
+    assert len(beats) >= 4 and beats[-1] == bytes([0x05])
+    assert (0x82, bytes([0x10, 0x23, 0x01, 0, 0, 0, 0, 0])) in f
+    assert (0x282, struct.pack("<H", 0x0208)) in f
+
+
+def test_freeze_encoder_and_scheduled_actions():
+    plant = DecoupledArms(damping=0.0)
+    plant.w[:] = 1.0  # all arms turning at 1 rad/s
+    with Rig(plant) as rig:
+        group = up(rig, enable=False)
+        rig.robot.freeze_encoder(3, at_cycle=2)
+        snaps = sync_and_collect(group, 5)
+        group.shutdown()
+        group.close()
+    counts = np.array([s.counts for s in snaps])
+    assert np.all(np.diff(counts[:, [0, 1, 3]], axis=0) > 0)
+    assert counts[2, 2] == counts[1, 2] and np.all(counts[2:, 2] == counts[1, 2])
+    assert snaps[3].velocity_raw[2] == 0 and snaps[3].velocity_raw[0] > 0
+
+
+def test_dropping_a_counted_number_of_frames():
+    with Rig() as rig:
+        group = up(rig, enable=False)
+        rig.robot.drop_frames(kind="tpdo1", node_id=1, count=2)
+        snaps = sync_and_collect(group, 4, timeout_s=0.05)
+        group.shutdown()
+        group.close()
+    assert [bool(s.fresh[0]) for s in snaps] == [False, False, True, True]
+    assert all(s.fresh[1:].all() for s in snaps)
+
+
+def test_nmt_reset_node_restores_factory_defaults():
+    with Rig() as rig:
+        group = up(rig, enable=True)
+        n = len(rig.sniffed())
+        group.nodes[1].nmt.send_command(0x81)
+        time.sleep(0.02)
+        assert rig.robot.state(2) == SOD and rig.robot.nmt_state(2) == "PRE-OPERATIONAL"
+        assert group.sdo_read(1, 0x6072, 0, "max torque") == 0
+        assert (0x702, bytes([0])) in frames(rig.sniffed()[n:])
+        group.shutdown()
+        group.close()
+
+
+class Exploding(DecoupledArms):
+    def step(self, tau_arm, duration_s):
+        self.th = self.th * np.nan
+
+
+class Raising(DecoupledArms):
+    def step(self, tau_arm, duration_s):
+        raise FloatingPointError("singular mass matrix")
+
+
+@pytest.mark.parametrize("plant, reason", [(Exploding(), "non-finite arm angle"), (Raising(), "singular mass matrix")])
+def test_a_failing_plant_faults_every_drive(plant, reason):
+    with Rig(plant) as rig:
+        group = up(rig, enable=True)
+        sync_and_collect(group, 2, timeout_s=0.05)
+        time.sleep(0.01)
+        assert reason in rig.robot.plant_error
+        assert [rig.robot.state(n) for n in (1, 2, 3, 4)] == [FAULT] * 4
+        assert (0x81, bytes([0x00, 0xFF, 0x01, 0, 0, 0, 0, 0])) in frames(rig.sniffed())
+        group.shutdown()
+        group.close()
+        assert rig.robot.errors == []
+
+
+def test_rpdo_shorter_than_its_mapping_is_refused_with_emcy():
+    with Rig() as rig:
+        group = up(rig, enable=True)
+        group.network.send_message(0x201, bytes([0x10, 0x00]))
+        time.sleep(0.01)
+        assert rig.robot.target_torque_permille()[0] == 0
+        assert (0x81, bytes([0x10, 0x82, 0x10, 0, 0, 0, 0, 0])) in frames(rig.sniffed())
+        group.shutdown()
+        group.close()
+
+
+def test_realtime_mode_advances_with_the_wall_clock():
+    plant = RecordingArms()
+    with Rig(plant, mode="realtime") as rig:
+        group = up(rig, enable=False)
+        time.sleep(0.05)
+        assert plant.steps == []  # the plant clock starts at the first SYNC
+        group.send_sync()
+        time.sleep(0.2)
+        group.shutdown()
+        group.close()
+    simulated = sum(d for _, d in plant.steps)
+    assert 0.1 < simulated < 0.5 and len(plant.steps) > 20

@@ -1,0 +1,218 @@
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ragnar_jax as rj
+from ragnar_jax import metrics
+from ragnar_jax.controller import ControllerConfig, Gains
+from ragnar_jax.simulate import Status, simulate, simulate_batch, stack_scenarios, step_scenario
+from ragnar_jax.sweep import product, sweep
+
+HOME = np.array([0.0, 0.0, -0.45, 0.0])
+POSE = np.array([0.1, -0.1, -0.4, 0.1])
+GAINS = Gains(np.array([12.0, 8.0, 4.0, 0.25]), np.full(4, 0.69), "mass")
+
+
+def test_zero_wrench_holds_the_reference(params):
+    for pose in (HOME, POSE):
+        tr = simulate(params, GAINS, step_scenario(pose, **SHORT))
+        assert int(tr.status) == Status.OK
+        assert np.abs(np.asarray(tr.pose) - pose).max() <= 1e-9
+
+
+@pytest.mark.parametrize("axis", range(4))
+def test_each_axis_settles_to_wrench_over_kp(params, axis):
+    w = np.zeros(4)
+    w[axis] = [0.2, -0.2, -0.2, 0.01][axis]
+    tr = simulate(params, GAINS, step_scenario(HOME, w, duration=6.0, record_every=10))
+    target = w[axis] / GAINS.kp[axis]
+    dz = np.asarray(tr.final_pose - HOME)
+    assert abs(dz[axis] / target - 1) <= 0.005
+    info = metrics.step_info(tr.t, np.asarray(tr.pose[:, axis] - HOME[axis]), target)
+    assert bool(info.settled) and 0.0 < float(info.overshoot) < 0.2
+
+
+# one set of static settings for most tests, so they share one compiled simulation
+SHORT = dict(duration=0.4, record_every=1, max_delay=0.01)
+
+
+def test_measurement_delay_of_k_periods_is_a_k_sample_shift(params):
+    w = np.array([0.2, 0.0, 0.0, 0.0])
+    for k in (0, 1, 3):
+        tr = simulate(params, GAINS, step_scenario(POSE, w, measurement_delay=k * 2e-3, **SHORT))
+        est, pose = np.asarray(tr.pose_estimate), np.asarray(tr.pose)
+        # the estimate made at t_r is the FK of theta(t_r - k T_c): the pose k samples back
+        np.testing.assert_allclose(est[k:], pose[: len(pose) - k], atol=1e-11)
+        assert np.abs(est[k + 1:] - pose[: len(pose) - k - 1]).max() > 1e-6  # not any shift
+
+
+def test_delay_changes_the_response_and_is_differentiable(params):
+    w = np.array([0.2, 0.0, 0.0, 0.0])
+
+    base = step_scenario(HOME, w, **SHORT)
+
+    def os_x(delay):
+        tr = simulate(params, GAINS, base.replace(measurement_delay=delay))
+        return tr.dz_max[0] / (0.2 / 12.0) - 1.0
+
+    d0 = 0.0035  # between samples: interpolated
+    grad = float(jax.jacfwd(os_x)(d0))  # forward mode: memory independent of the horizon
+    fd = (float(os_x(d0 + 1e-6)) - float(os_x(d0 - 1e-6))) / 2e-6
+    assert np.isfinite(grad) and grad > 0  # delay adds overshoot
+    np.testing.assert_allclose(grad, fd, rtol=1e-3)
+
+
+def test_quantisation_and_saturation(params):
+    from ragnar_jax import sampled
+
+    step = float(sampled.arm_torque_per_permille(params.drive))
+    assert abs(step - 0.015) < 1e-12  # 3.5 mN m at the motor, 15 mN m at the arm
+    limit = float(rj.arm_torque_limit(params))
+    tau = jnp.array([[0.0074], [0.0076], [20.0], [-20.0]])
+    out = np.asarray(sampled.torque_command(params.drive, tau, True))[:, 0]
+    np.testing.assert_allclose(out, [0.0, step, limit, -limit], atol=1e-15)
+    cpr = float(sampled.counts_per_arm_radian(params.drive))
+    theta = jnp.array([[0.1], [-0.2], [1.0], [1e-5]])
+    q = np.asarray(sampled.encoder_theta(params.drive, theta, True))
+    assert np.allclose(q * cpr, np.round(q * cpr)) and np.abs(q - np.asarray(theta)).max() <= 0.5 / cpr
+    # in a quantised run every command is a whole number of per-mille steps within the limit
+    s = step_scenario(POSE, [0.2, -0.2, -0.2, 0.0], duration=0.4, quantise=True)
+    tr = simulate(params, GAINS, s)
+    counts = np.asarray(tr.tau) / step
+    np.testing.assert_allclose(counts, np.round(counts), atol=1e-9)
+    assert np.abs(np.asarray(tr.tau)).max() <= limit + 1e-12
+
+
+def test_known_unstable_case_is_flagged_not_nan(params):
+    """MODEL.md section 5: the listing law, kp = (12, 8, 4, 4), zeta 0.8, 2 ms, no delay."""
+    s = step_scenario(POSE, 0.2 * np.array([1.0, -1.0, -1.0, 1.0]), duration=2.0)
+    bad = simulate(params, Gains(np.array([12.0, 8, 4, 4]), np.full(4, 0.8), "listing"), s)
+    assert bool(bad.diverged) and int(bad.status) != Status.OK and float(bad.t_diverged) < 2.0
+    for leaf in bad[1:]:
+        assert np.all(np.isfinite(np.asarray(leaf)[np.isfinite(np.asarray(leaf))]))
+    assert np.all(np.isfinite(bad.pose)) and np.all(np.isfinite(bad.tau))
+    assert np.abs(np.asarray(bad.tau)).max() <= float(rj.arm_torque_limit(params)) + 1e-12
+    good = simulate(params, Gains.report(), s)
+    assert not bool(good.diverged)
+
+
+def _scenarios():
+    w = np.array([[0.2, 0, 0, 0], [0, -0.2, 0, 0], [0, 0, -0.2, 0], [0, 0, 0, 0.01]])
+    poses = np.array([HOME, POSE, [0.0, 0.1, -0.4, -0.1], [0.05, 0.0, -0.35, 0.0]])
+    return [step_scenario(p, wi, measurement_delay=d, **SHORT)
+            for p, wi, d in zip(poses, w, (0.0, 0.002, 0.0031, 0.004))]
+
+
+def test_vmap_and_batch_equal_the_loop(params):
+    scen = _scenarios()
+    loop = [simulate(params, GAINS, s) for s in scen]
+    stacked = stack_scenarios(scen)
+    batch = simulate_batch(params, GAINS, stacked)
+    vm = jax.vmap(lambda s: simulate(params, GAINS, s))(stacked)
+    for i, one in enumerate(loop):
+        for name in ("pose", "pose_estimate", "dz_max", "final_pose", "status"):
+            a = np.asarray(getattr(one, name))
+            np.testing.assert_allclose(np.asarray(getattr(batch, name))[i], a, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(getattr(vm, name))[i], a, rtol=1e-12, atol=1e-12)
+        # tau differentiates the pose estimate over one period (x 1/T_c) and goes through J^T,
+        # so the last-bit differences of vectorised and scalar code show up about 1e3 larger
+        np.testing.assert_allclose(np.asarray(batch.tau)[i], one.tau, rtol=0, atol=1e-9)
+
+
+def test_sweep_chunks_and_pads(params):
+    stacked = stack_scenarios(_scenarios()[:3])
+    full = simulate_batch(params, GAINS, stacked)
+    chunked = sweep(params, GAINS, stacked, chunk=2, progress=False)
+    np.testing.assert_allclose(chunked.pose, full.pose, rtol=1e-12, atol=1e-12)
+    g, s = product(Gains(np.stack([GAINS.kp, 2 * GAINS.kp]), np.stack([GAINS.zeta] * 2), "mass"),
+                   stacked)
+    both = sweep(params, g, s, progress=False)
+    assert both.pose.shape[0] == 6
+    np.testing.assert_allclose(both.pose[:3], full.pose, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="rows for"):
+        sweep(params, Gains(np.ones((2, 4)), np.ones((2, 4))), stacked)
+
+
+SHARD_SCRIPT = r"""
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+assert jax.device_count() == 2, jax.devices()
+import ragnar_jax as rj
+from ragnar_jax.controller import Gains
+from ragnar_jax.simulate import simulate_batch, stack_scenarios, step_scenario
+from ragnar_jax.sweep import sweep
+p = rj.default_params()
+poses = np.array([[0.0, 0.0, -0.45, 0.0], [0.1, -0.1, -0.4, 0.1], [0.0, 0.1, -0.4, -0.1]])
+s = stack_scenarios([step_scenario(q, [0.2, -0.2, 0.0, 0.0], duration=0.2) for q in poses])
+g = Gains(np.array([12.0, 8.0, 4.0, 0.25]), np.full(4, 0.69), "mass")
+a = sweep(p, g, s, progress=False)
+b = simulate_batch(p, g, s)
+assert np.array_equal(a.status, np.asarray(b.status))
+np.testing.assert_allclose(a.pose, np.asarray(b.pose), rtol=1e-12, atol=1e-13)
+print("sharded ok")
+"""
+
+
+def test_two_device_sharded_sweep_equals_unsharded():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "sharded ok" in out.stdout
+
+
+def test_gradients_of_overshoot_match_finite_differences(params):
+    w = np.array([0.2, 0.0, 0.0, 0.0])
+    s = step_scenario(HOME, w, duration=2.0, record_every=10)
+
+    def os_x(kp_x, zeta_x):
+        g = Gains(jnp.array([1.0, 0, 0, 0]) * kp_x + jnp.array([0.0, 8, 4, 0.25]),
+                  jnp.array([1.0, 0, 0, 0]) * zeta_x + jnp.array([0.0, 0.69, 0.69, 0.69]), "mass")
+        tr = simulate(params, g, s)
+        return metrics.overshoot(tr.pose[:, 0] - HOME[0], 0.2 / kp_x)
+
+    x0 = (12.0, 0.5)
+    grads = jax.jacfwd(os_x, argnums=(0, 1))(*x0)
+    for i, h in enumerate((1e-4, 1e-6)):
+        up = list(x0)
+        dn = list(x0)
+        up[i] += h
+        dn[i] -= h
+        fd = (float(os_x(*up)) - float(os_x(*dn))) / (2 * h)
+        assert np.isfinite(float(grads[i]))
+        np.testing.assert_allclose(float(grads[i]), fd, rtol=1e-4)
+
+
+def test_bad_inputs_are_value_errors(params):
+    with pytest.raises(ValueError, match="kp: expected values > 0"):
+        Gains(np.array([12.0, -8, 4, 4]), np.full(4, 0.8))
+    with pytest.raises(ValueError, match="zeta: expected finite"):
+        Gains(np.full(4, 1.0), np.array([0.8, np.nan, 0.8, 0.8]))
+    with pytest.raises(ValueError, match="damping_law must be one of"):
+        Gains(np.full(4, 1.0), np.full(4, 0.8), "critical")
+    with pytest.raises(ValueError, match="modal law takes one damping ratio"):
+        Gains(np.full(4, 1.0), np.array([0.5, 0.6, 0.7, 0.8]), "modal")
+    with pytest.raises(ValueError, match="whole multiple of dt"):
+        step_scenario(HOME, control_period=2.5e-3)
+    with pytest.raises(ValueError, match="exceeds max_delay"):
+        step_scenario(HOME, measurement_delay=0.01, max_delay=0.005)
+    with pytest.raises(ValueError, match="start_pose: expected finite"):
+        step_scenario([0.0, np.nan, -0.4, 0.0])
+    with pytest.raises(ValueError, match="velocity must be one of"):
+        ControllerConfig(velocity="kalman")
+
+
+def test_controller_options_run(params):
+    s = step_scenario(POSE, [0.2, 0.0, 0.0, 0.0], **SHORT)
+    for cfg in (ControllerConfig(velocity="jacobian"), ControllerConfig(cutoff_hz=100.0)):
+        tr = simulate(params, GAINS, s, config=cfg)
+        assert not bool(tr.diverged)
+    mismatch = params._replace(inertia=params.inertia._replace(effector_mass=np.float64(0.2)))
+    tr = simulate(params, GAINS, step_scenario(POSE, **SHORT), controller_params=mismatch)
+    assert np.abs(np.asarray(tr.final_pose) - POSE).max() > 1e-4  # wrong gravity model sags
