@@ -66,6 +66,71 @@ def cmd_info(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    from design.journals import metrics_table, run_journals
+
+    params = _load_params(args.params)
+    report = run_journals(params, args.journal, duration=args.duration, out_dir=args.out,
+                          quantise=args.quantise, grid=args.grid, frames=args.frames)
+    for n in sorted(k for k in report if isinstance(k, int)):
+        print()
+        print(metrics_table(report[n]))
+    hm = report.get("heatmap")
+    if hm is not None:
+        import numpy as np
+
+        over = 100 * np.asarray(hm["overshoot"], dtype=float)
+        print("\nworkspace map (report gains, z = {:.2f} m, phi = {:g}):".format(hm["z"], hm["phi"]))
+        for a, name in enumerate(("x", "y", "z", "phi")):
+            ok = over[a][np.isfinite(over[a])]
+            rng = f"{ok.min():6.1f} .. {ok.max():6.1f} %" if ok.size else "n/a"
+            print(f"  {name:>3} step  overshoot {rng} over {ok.size} poses, "
+                  f"{int(np.asarray(hm['diverged'])[a].sum())} diverged")
+    print(f"\nwrote {len(report['files'])} files to {args.out}")
+    return 0
+
+
+def cmd_draw(args) -> int:
+    from design.draw import draw_robot_file
+
+    params = _load_params(args.params)
+    path = draw_robot_file(params, args.pose, args.out, view=tuple(args.view))
+    print(f"wrote {path}")
+    return 0
+
+
+def _load_spec(args):
+    from design.spec import TuneSpec, load_spec
+
+    spec = TuneSpec() if args.spec is None else load_spec(args.spec)
+    if getattr(args, "law", None):
+        spec = spec.replace(damping_law=args.law)
+    return spec.check()
+
+
+def cmd_tune(args) -> int:
+    from design.job import run_tune
+
+    params = _load_params(args.params)
+    spec = _load_spec(args)
+    run_tune(params, spec, Path(args.out), command=" ".join(["ragnar"] + sys.argv[1:]))
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from design.job import run_sweep
+    from ragnar_jax.io import load_gains, params_digest
+
+    params = _load_params(args.params)
+    gf = load_gains(args.gains)
+    if gf.params_sha256 != params_digest(params):
+        print(f"note: {args.gains} was designed for other robot parameters "
+              f"(sha256 {gf.params_sha256[:12]}...)", file=sys.stderr)
+    spec = _load_spec(args).replace(control_period_s=gf.control_period_s)
+    run_sweep(params, gf.gains, spec)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ragnar", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -74,6 +139,39 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("--pose", nargs=4, type=float, default=[0.0, 0.0, -0.45, 0.0],
                       metavar=("X", "Y", "Z", "PHI"), help="pose (m, m, m, rad); default home")
     info.set_defaults(func=cmd_info)
+    report = sub.add_parser("report", help="run the report's test journals 9-12, write plots and metrics")
+    report.add_argument("--journal", default="all", choices=["9", "10", "11", "12", "all"],
+                        help="which journal (default: all)")
+    report.add_argument("--out", default="out/report", help="output folder (default: out/report)")
+    report.add_argument("--duration", type=float, default=10.0,
+                        help="horizon per run in s (default: 10, the report's)")
+    report.add_argument("--quantise", action="store_true",
+                        help="quantise encoders and torque commands as the drives do")
+    report.add_argument("--grid", type=int, default=11,
+                        help="start poses per side of the workspace overshoot map (default: 11)")
+    report.add_argument("--frames", type=int, default=50, help="frames of the GIF (default: 50)")
+    report.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
+    report.set_defaults(func=cmd_report)
+    draw = sub.add_parser("draw", help="draw the robot in 3D at a pose into a PNG")
+    draw.add_argument("--pose", nargs=4, type=float, default=[0.0, 0.0, -0.45, 0.0],
+                      metavar=("X", "Y", "Z", "PHI"), help="pose (m, m, m, rad); default home")
+    draw.add_argument("--out", default="robot.png", help="PNG file (default: robot.png)")
+    draw.add_argument("--view", nargs=2, type=float, default=[22.0, -58.0],
+                      metavar=("ELEV", "AZIM"), help="view angles in degrees")
+    draw.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
+    draw.set_defaults(func=cmd_draw)
+    tune = sub.add_parser("tune", help="design kp and zeta for uniform overshoot; write gains.toml")
+    tune.add_argument("--spec", help="tuning spec TOML (default: the built-in spec)")
+    tune.add_argument("--law", choices=("mass", "scheduled", "modal", "report", "listing"),
+                      help="damping law (overrides the spec)")
+    tune.add_argument("--out", default="out/tune", help="output folder (default out/tune)")
+    tune.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
+    tune.set_defaults(func=cmd_tune)
+    swp = sub.add_parser("sweep", help="evaluate a gains file on the spec's held-out set")
+    swp.add_argument("--gains", required=True, help="gains file (schema ragnar-gains/1)")
+    swp.add_argument("--spec", help="tuning spec TOML (default: the built-in spec)")
+    swp.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
+    swp.set_defaults(func=cmd_sweep)
     sub.add_parser("hil", help="run the controller on the drives (see `ragnar hil --help`)",
                    add_help=False)
     return parser

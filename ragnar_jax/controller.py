@@ -111,7 +111,7 @@ class ControllerState(NamedTuple):
 def home_masses(params: RobotParams):
     """diag(M_z) at the home pose (4,), the masses of the `mass` damping law."""
     ar = kernels.arms(params)
-    z = jnp.asarray(HOME_POSE, dtype=jnp.result_type(float))[:, None]
+    z = jnp.asarray(HOME_POSE, dtype=jnp.asarray(params.inertia.gravity).dtype)[:, None]
     tm = kernels.terms(params, ar, z, jnp.zeros_like(z))
     return jnp.stack([tm.mass[(k, k)][0] for k in range(4)])
 
@@ -203,6 +203,6 @@ def control_update(params: RobotParams, ar: kernels.Arms, law: str, kp, zeta, ma
     # tau = J^T f = J_b J_a^-T f
     rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]
     y, _ = solve4_entries([[rows[r][c] for c in range(4)] for r in range(4)], force)  # J_a^T
-    tau = kin.jb * jnp.stack(y)
+    tau = jnp.stack([kin.jb[i] * y[i] for i in range(4)])
     ok = (residual < config.fk_tolerance) & jnp.all(jnp.isfinite(tau), axis=0)
     return ControllerState(pose, vel, theta), ControlOutput(tau, residual, ok)

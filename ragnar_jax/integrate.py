@@ -6,6 +6,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import kernels
 from .dynamics import _flat, soa
@@ -38,7 +39,9 @@ def rk4(deriv, x, dt, unroll: bool = False):
         return axpy(dt / 6.0, x, step), _TM(lambda *a: jnp.stack(a), a1, a2, a3, a4)
 
     # stage i evaluates at x + c_i dt k_{i-1} and adds b_i dt k_i to the sum
-    coeffs = jnp.array([[0.0, 1.0], [0.5, 2.0], [0.5, 2.0], [1.0, 1.0]]) * jnp.array([dt, dt / 6.0])
+    dtype = jax.tree_util.tree_leaves(x)[0].dtype
+    coeffs = jnp.asarray(np.array([[0.0, 1.0], [0.5, 2.0], [0.5, 2.0], [1.0, 1.0]])
+                         * np.array([1.0, 1.0 / 6.0]), dtype) * dt
 
     def stage(carry, cb):
         k_prev, acc = carry

@@ -8,11 +8,13 @@ nested lists `a[i][j]` of equally shaped arrays (the structure-of-arrays layout 
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
 def inv4_entries(e):
     """Inverse (nested lists) and determinant of a 4x4 matrix given as entries e[i][j]."""
+    e = jax.lax.optimization_barrier(e)  # see `cholesky_solve_entries`
     s0 = e[0][0] * e[1][1] - e[1][0] * e[0][1]
     s1 = e[0][0] * e[1][2] - e[1][0] * e[0][2]
     s2 = e[0][0] * e[1][3] - e[1][0] * e[0][3]
@@ -54,6 +56,9 @@ def cholesky_solve_entries(m, b):
     Returns (x (list of 4), min pivot): the smallest squared pivot, <= 0 where m is not
     positive definite.
     """
+    # Each input is used by several outputs; without the barrier XLA fuses (and so repeats)
+    # the whole expression of every entry into each of its consumers.
+    m, b = jax.lax.optimization_barrier((dict(m), list(b)))
     n = 4
     low = {}
     inv_d = [None] * n

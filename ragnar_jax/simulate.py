@@ -191,7 +191,9 @@ def _run(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
     """The batched core: scenario leaves (B, ...), gains (B, 4) or (4,)."""
     dt, period, n_sub = scn.dt, scn.control_period, scn.substeps
     batch = scn.start_pose.shape[0]
-    dtype = jnp.result_type(float)
+    dtype = jnp.asarray(scn.start_pose).dtype  # float64, or float32 for fast sweeps
+    cast = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), tree)  # noqa
+    params, cparams = cast(params), cast(cparams)
     col = lambda x: jnp.asarray(x, dtype).T  # noqa: E731  (B, 4) -> (4, B)
     start, ref, wrench = col(scn.start_pose), col(scn.reference), col(scn.wrench)
     kp = col(jnp.broadcast_to(gains.kp, (batch, 4)))
@@ -201,10 +203,9 @@ def _run(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
         effector_mass=params.inertia.effector_mass + jnp.asarray(scn.payload, dtype)))
     ar_p, ar_c = kernels.arms(params), kernels.arms(cparams)
     m_home = home_masses(cparams)[:, None]
-    lo = jnp.asarray(params.workspace.lower)[:, None] - jnp.array(
-        [scn.margin_m] * 3 + [scn.margin_rad])[:, None]
-    hi = jnp.asarray(params.workspace.upper)[:, None] + jnp.array(
-        [scn.margin_m] * 3 + [scn.margin_rad])[:, None]
+    margin = jnp.asarray([scn.margin_m] * 3 + [scn.margin_rad], dtype)[:, None]
+    lo = params.workspace.lower[:, None] - margin
+    hi = params.workspace.upper[:, None] + margin
     delayed = scn.max_delay > 0
     n_line = int(np.ceil(scn.max_delay / dt - 1e-9)) + 2
     d_meas = jnp.asarray(scn.measurement_delay, dtype) / dt

@@ -50,12 +50,14 @@ def _pad(tree, n):
 def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
           controller_params: RobotParams | None = None,
           config: ControllerConfig = ControllerConfig(), chunk: int = 4096,
-          devices=None, progress: bool | None = None) -> Trajectory:
+          devices=None, progress: bool | None = None, dtype=None) -> Trajectory:
     """Run every scenario (leaves with a leading axis N) under `gains`.
 
     gains kp / zeta are (4,) for all scenarios or (N, 4), one row per scenario (use
     `product` for every gains-scenario pair). Returns a Trajectory of numpy arrays with
-    leading axis N. chunk is rounded up to a multiple of the device count.
+    leading axis N. chunk is rounded up to a multiple of the device count. dtype=float32
+    runs the whole simulation in single precision (about 2.5x faster on a CPU; overshoots
+    agree with float64 to about 0.1 percentage point, see the benchmark), default float64.
     """
     _check_inputs(gains, scenarios)
     cparams = params if controller_params is None else controller_params
@@ -70,7 +72,10 @@ def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
     mesh = Mesh(np.array(devices), ("batch",))
     rows = NamedSharding(mesh, PartitionSpec("batch"))
     shard = lambda tree: jax.tree_util.tree_map(lambda x: jax.device_put(x, rows), tree)  # noqa
-    gains_all = Gains(np.asarray(gains.kp, float), np.asarray(gains.zeta, float),
+    if dtype is not None:
+        scenarios = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), scenarios)
+    real = np.float64 if dtype is None else dtype
+    gains_all = Gains(np.asarray(gains.kp, real), np.asarray(gains.zeta, real),
                       gains.damping_law)
     n_chunks = math.ceil(n / size)
     show = n_chunks > 1 if progress is None else progress

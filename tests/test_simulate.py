@@ -216,3 +216,15 @@ def test_controller_options_run(params):
     mismatch = params._replace(inertia=params.inertia._replace(effector_mass=np.float64(0.2)))
     tr = simulate(params, GAINS, step_scenario(POSE, **SHORT), controller_params=mismatch)
     assert np.abs(np.asarray(tr.final_pose) - POSE).max() > 1e-4  # wrong gravity model sags
+
+
+def test_float32_sweep_is_single_precision_throughout_and_close(params):
+    stacked = stack_scenarios(_scenarios())
+    ref = simulate_batch(params, GAINS, stacked)
+    f32 = sweep(params, GAINS, stacked, dtype=np.float32, progress=False)
+    assert f32.pose.dtype == np.float32 and f32.tau.dtype == np.float32
+    np.testing.assert_array_equal(f32.status, np.asarray(ref.status))
+    os64 = np.asarray(ref.dz_max)[:, 0] / (0.2 / 12.0)
+    os32 = f32.dz_max[:, 0] / (0.2 / 12.0)
+    np.testing.assert_allclose(os32[0], os64[0], atol=1e-3)  # the x step: 0.1 point
+    np.testing.assert_allclose(f32.pose, np.asarray(ref.pose), atol=2e-5)
