@@ -1,0 +1,102 @@
+"""The main job: tune, verify, write the gains file and the plots, print the table."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from pathlib import Path
+
+import numpy as np
+
+import ragnar_jax as rj
+from ragnar_jax.controller import Gains
+from ragnar_jax.io import GainsFile, params_digest, save_gains
+from ragnar_jax.simulate import simulate_batch
+
+from . import tune_plots
+from .spec import TuneSpec
+from .tune import ScenarioSet, evaluate, format_table, heldout_set, summary_row, tune
+
+
+def gains_file(params, spec: TuneSpec, gains: Gains, heldout: dict, delays, command: str):
+    lo = spec.box_lower if spec.box_lower is not None else params.workspace.lower
+    hi = spec.box_upper if spec.box_upper is not None else params.workspace.upper
+    return GainsFile(
+        gains=gains, control_period_s=spec.control_period_s, delays_s=tuple(delays),
+        workspace_lower=tuple(np.asarray(lo, float).tolist()),
+        workspace_upper=tuple(np.asarray(hi, float).tolist()),
+        params_sha256=params_digest(params), tool_version=rj.__version__,
+        created=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), command=command,
+        metrics={"target_overshoot": np.asarray(spec.target_overshoot, float),
+                 "worst_abs_error": heldout["worst_abs_error"],
+                 "mean_abs_error": heldout["mean_abs_error"], "spread": heldout["spread"],
+                 "divergences": heldout["divergences"],
+                 "peak_torque_over_limit": heldout["peak_torque_over_limit"]})
+
+
+def _responses(params, gains: Gains, held: ScenarioSet, m: dict, spec: TuneSpec):
+    """Recorded step responses of the best and the worst held-out scenario."""
+    err = np.where(np.isfinite(m["abs_error"]), m["abs_error"], np.inf)
+    picks = [("best", int(np.nanargmin(err))), ("worst", int(np.argmax(np.where(
+        np.isfinite(err), err, -1))))]
+    idx = np.array([i for _, i in picks])
+    scn = held.scenarios
+    one = scn.replace(record_every=1)
+    part = type(scn)(*(np.asarray(getattr(scn, f))[idx] for f in
+                       ("start_pose", "reference", "wrench", "wrench_time", "measurement_delay",
+                        "actuation_delay", "payload")),
+                     **{k: getattr(one, k) for k in ("dt", "control_period", "duration",
+                                                     "quantise", "max_delay", "record_every",
+                                                     "margin_m", "margin_rad")})
+    traj = simulate_batch(params, gains, part)
+    runs = []
+    for (label, i), k in zip(picks, range(len(idx))):
+        a = held.axis[i]
+        dz = np.asarray(traj.pose[k, :, a]) - np.asarray(scn.start_pose)[i, a]
+        target = held.step[i] / float(np.asarray(gains.kp)[a])
+        runs.append((f"{label}: {'xyz'[a] if a < 3 else 'phi'} step at "
+                     f"{np.round(np.asarray(scn.start_pose)[i], 3).tolist()}, delay "
+                     f"{1e3 * held.delay[i]:.1f} ms, OS {100 * m['overshoot'][i]:.1f} %",
+                     dz, target))
+    return np.asarray(traj.t), runs
+
+
+def run_tune(params, spec: TuneSpec, out: Path, command: str, progress: bool = True) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    res = tune(params, spec, progress=progress)
+    report = Gains.report()
+    base = evaluate(params, report, res.heldout, spec)
+    rows = [summary_row("report", report, base), summary_row("tuned", res.gains, res.heldout_metrics)]
+    delays = sorted(set(res.heldout.delay.tolist()))
+    gf = gains_file(params, spec, res.gains, res.heldout_metrics, delays, command)
+    save_gains(gf, out / "gains.toml")
+    names = ("report gains", f"tuned ({spec.damping_law})")
+    target = np.asarray(spec.target_overshoot)
+    tune_plots.heatmaps(res.heldout.poses, base, res.heldout_metrics, names, target,
+                        out / "heatmap_overshoot.png")
+    tune_plots.histogram(base, res.heldout_metrics, names, target, out / "histogram_overshoot.png")
+    tune_plots.loss_curve(res.history, out / "loss.png")
+    tune_plots.overshoot_vs_delay(base, res.heldout_metrics, names, target,
+                                  out / "overshoot_vs_delay.png")
+    t, runs = _responses(params, res.gains, res.heldout, res.heldout_metrics, spec)
+    tune_plots.step_responses(t, runs, out / "step_responses.png")
+    summary = {"rows": rows, "history": res.history, "heldout_scenarios": len(res.heldout.axis),
+               "train_scenarios": len(res.train_metrics["axis"])}
+    (out / "tune.json").write_text(json.dumps(summary, indent=1, default=float))
+    print(f"\nheld-out set: {len(res.heldout.axis)} scenarios ({spec.heldout_poses} new poses x "
+          f"{len(delays)} delays {[round(1e3 * d, 1) for d in delays]} ms x {len(spec.axes)} axes)")
+    print(format_table(rows))
+    print(f"\nwrote {out / 'gains.toml'} and plots in {out}")
+    return summary
+
+
+def run_sweep(params, gains: Gains, spec: TuneSpec, progress: bool = True) -> list:
+    """Evaluate gains (and the report's) on the spec's held-out set and print the table."""
+    from .tune import sample_poses
+
+    train_poses = sample_poses(params, spec, spec.poses, seed=spec.seed)
+    held = heldout_set(params, spec, train_poses)
+    rows = [summary_row("report", Gains.report(), evaluate(params, Gains.report(), held, spec)),
+            summary_row("file", gains, evaluate(params, gains, held, spec, progress=progress))]
+    print(format_table(rows))
+    return rows

@@ -1,0 +1,170 @@
+"""What a user asks of the gains: the tuning spec (TOML or Python).
+
+    [tune]
+    damping_law = "scheduled"          # mass | scheduled | modal (report, listing also run)
+    target_overshoot = [0.05, 0.05, 0.05, 0.05]
+    delays_s = [0.0, 0.005, 0.01, 0.02]
+    kp_free = [true, true, true, true]  # false keeps kp_init on that axis
+    kp_min = [...]; kp_max = [...]
+
+Every key has a default (the fields of TuneSpec); unknown keys are errors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ragnar_jax.controller import DAMPING_LAWS
+
+TUNABLE_LAWS = ("mass", "scheduled", "modal", "report", "listing")
+
+
+def closed_form_zeta(overshoot: float) -> float:
+    """Damping ratio of a second-order system with the given step overshoot (fraction)."""
+    log_os = math.log(overshoot)
+    return -log_os / math.sqrt(math.pi ** 2 + log_os ** 2)
+
+
+@dataclass(frozen=True)
+class TuneSpec:
+    """Targets, scenario set and optimiser settings of a gain design (SI units)."""
+
+    damping_law: str = "scheduled"
+    target_overshoot: tuple = (0.05, 0.05, 0.05, 0.05)
+    # scenario set: workspace poses x delays x one step per axis
+    poses: int = 12
+    heldout_poses: int = 24
+    sampler: str = "sobol"  # or "lhs": scrambled, from `seed`
+    seed: int = 0
+    serial_margin: float = 0.15
+    parallel_margin: float = 0.06
+    box_lower: tuple | None = None  # default: the robot's workspace box
+    box_upper: tuple | None = None
+    delays_s: tuple = (0.0, 0.005, 0.01, 0.02)  # measurement delay (encoder read to control)
+    axes: tuple = (0, 1, 2, 3)  # which axes get a step (0 x, 1 y, 2 z, 3 phi)
+    wrench: tuple = (0.2, 0.2, 0.2, 0.01)  # step size per axis, N, N, N, N m
+    horizon_s: float = 1.6
+    dt: float = 0.001
+    control_period_s: float = 0.002
+    # decision variables
+    kp_init: tuple = (12.0, 8.0, 4.0, 0.25)
+    kp_free: tuple = (True, True, True, True)
+    kp_min: tuple = (0.5, 0.5, 0.5, 0.002)
+    kp_max: tuple = (60.0, 60.0, 60.0, 1.0)
+    stiffness_weight: float = 0.002  # loss - weight * mean(log kp): prefers stiffness
+    zeta_init: tuple | None = None  # default: the closed-form zeta of the target overshoot
+    zeta_min: float = 0.2
+    zeta_max: float = 1.5
+    # optimiser
+    optimizer: str = "adam"  # or "lbfgs"
+    steps: int = 40
+    learning_rate: float = 0.08
+    patience: int = 8
+    temperature: float = 0.004  # soft maximum over scenarios, in overshoot fraction
+    divergence_weight: float = 1.0
+    torque_weight: float = 1.0
+    settle_weight: float = 0.2
+    precision: str = "float64"  # or "float32" (faster, for large sets)
+
+    def replace(self, **kw) -> "TuneSpec":
+        return dataclasses.replace(self, **kw).check()
+
+    def check(self) -> "TuneSpec":
+        if self.damping_law not in TUNABLE_LAWS:
+            raise ValueError(f"damping_law must be one of {TUNABLE_LAWS}, got {self.damping_law!r}")
+        four = ("target_overshoot", "wrench", "kp_init", "kp_free", "kp_min", "kp_max")
+        for name in four:
+            if len(getattr(self, name)) != 4:
+                raise ValueError(f"{name} must have 4 entries (x, y, z, phi), got "
+                                 f"{getattr(self, name)!r}")
+        pos = lambda name, v: (_ for _ in ()).throw(  # noqa: E731
+            ValueError(f"{name} must be > 0, got {v!r}"))
+        for name in ("target_overshoot", "kp_init", "kp_min", "kp_max"):
+            arr = np.asarray(getattr(self, name), dtype=float)
+            if not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
+                pos(name, getattr(self, name))
+        if not np.all(np.asarray(self.target_overshoot) < 1):
+            raise ValueError(f"target_overshoot must be below 1 (a fraction: 0.05 is 5 %), got "
+                             f"{self.target_overshoot!r}")
+        lo, hi, k0 = (np.asarray(getattr(self, n), float) for n in ("kp_min", "kp_max", "kp_init"))
+        if np.any(lo > k0) or np.any(k0 > hi):
+            raise ValueError(f"kp_init {self.kp_init} must lie within kp_min {self.kp_min} and "
+                             f"kp_max {self.kp_max}")
+        if not 0 < self.zeta_min < self.zeta_max:
+            raise ValueError(f"need 0 < zeta_min < zeta_max, got {self.zeta_min}, {self.zeta_max}")
+        if self.zeta_init is not None:
+            z = np.asarray(self.zeta_init, float)
+            if z.shape != (4,) or np.any(z <= self.zeta_min) or np.any(z >= self.zeta_max):
+                raise ValueError(f"zeta_init must be 4 values inside (zeta_min, zeta_max), got "
+                                 f"{self.zeta_init!r}")
+        if not self.delays_s or any(d < 0 or not math.isfinite(d) for d in self.delays_s):
+            raise ValueError(f"delays_s must be a non-empty list of delays >= 0 s, got "
+                             f"{self.delays_s!r}")
+        if not self.axes or any(a not in (0, 1, 2, 3) for a in self.axes):
+            raise ValueError(f"axes must be a non-empty subset of 0..3, got {self.axes!r}")
+        if any(abs(self.wrench[a]) == 0 for a in self.axes):
+            raise ValueError(f"wrench must be non-zero on every stepped axis, got {self.wrench!r}")
+        for name in ("poses", "heldout_poses", "steps", "patience"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        for name in ("horizon_s", "dt", "control_period_s", "learning_rate", "temperature"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                pos(name, v)
+        if self.sampler not in ("sobol", "lhs"):
+            raise ValueError(f"sampler must be 'sobol' or 'lhs', got {self.sampler!r}")
+        if self.optimizer not in ("adam", "lbfgs"):
+            raise ValueError(f"optimizer must be 'adam' or 'lbfgs', got {self.optimizer!r}")
+        if self.precision not in ("float64", "float32"):
+            raise ValueError(f"precision must be 'float64' or 'float32', got {self.precision!r}")
+        if (self.box_lower is None) != (self.box_upper is None):
+            raise ValueError("give both box_lower and box_upper, or neither")
+        assert set(TUNABLE_LAWS) <= set(DAMPING_LAWS)
+        return self
+
+    def initial_zeta(self) -> np.ndarray:
+        if self.zeta_init is not None:
+            return np.asarray(self.zeta_init, float)
+        return np.array([closed_form_zeta(o) for o in self.target_overshoot])
+
+
+_TUPLES = {f.name for f in dataclasses.fields(TuneSpec)
+           if "tuple" in str(f.type)}
+
+
+def spec_from_dict(data: dict, *, source: str = "spec") -> TuneSpec:
+    if not isinstance(data, dict):
+        raise ValueError(f"{source}: expected a table")
+    unknown = set(data) - {"tune"}
+    if unknown:
+        raise ValueError(f"{source}: unknown table(s) {sorted(unknown)}; expected [tune]")
+    table = dict(data.get("tune", {}))
+    names = {f.name for f in dataclasses.fields(TuneSpec)}
+    unknown = sorted(set(table) - names)
+    if unknown:
+        raise ValueError(f"{source}: unknown key(s) {unknown} in [tune]; expected some of "
+                         f"{sorted(names)}")
+    for key in list(table):
+        if key in _TUPLES and isinstance(table[key], list):
+            table[key] = tuple(table[key])
+    try:
+        return TuneSpec(**table).check()
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{source}: {err}") from None
+
+
+def load_spec(path) -> TuneSpec:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as err:
+        raise ValueError(f"cannot read {path}: {err.strerror}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not a valid TOML file ({err})") from None
+    return spec_from_dict(data, source=str(path))
