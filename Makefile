@@ -16,13 +16,17 @@ $(STAMP): $(BIN)/python pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/ragnar info
+	$(BIN)/ragnar tune --out out/tune
+	$(BIN)/ragnar hil --gains out/tune/gains.toml --virtual --period-ms 2 --duration 2
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_dynamics.py
+	$(BIN)/python benchmarks/bench_sweep.py
+	$(BIN)/python benchmarks/bench_tune.py
+	$(BIN)/python benchmarks/bench_hil.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

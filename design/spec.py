@@ -38,7 +38,7 @@ class TuneSpec:
     damping_law: str = "scheduled"
     target_overshoot: tuple = (0.05, 0.05, 0.05, 0.05)
     # scenario set: workspace poses x delays x one step per axis
-    poses: int = 12
+    poses: int = 8
     heldout_poses: int = 24
     sampler: str = "sobol"  # or "lhs": scrambled, from `seed`
     seed: int = 0
@@ -49,7 +49,7 @@ class TuneSpec:
     delays_s: tuple = (0.0, 0.005, 0.01, 0.02)  # measurement delay (encoder read to control)
     axes: tuple = (0, 1, 2, 3)  # which axes get a step (0 x, 1 y, 2 z, 3 phi)
     wrench: tuple = (0.2, 0.2, 0.2, 0.01)  # step size per axis, N, N, N, N m
-    horizon_s: float = 1.6
+    horizon_s: float = 2.0
     dt: float = 0.001
     control_period_s: float = 0.002
     # decision variables
@@ -63,14 +63,14 @@ class TuneSpec:
     zeta_max: float = 1.5
     # optimiser
     optimizer: str = "adam"  # or "lbfgs"
-    steps: int = 40
-    learning_rate: float = 0.08
+    steps: int = 30
+    learning_rate: float = 0.1
     patience: int = 8
     temperature: float = 0.004  # soft maximum over scenarios, in overshoot fraction
     divergence_weight: float = 1.0
     torque_weight: float = 1.0
     settle_weight: float = 0.2
-    precision: str = "float64"  # or "float32" (faster, for large sets)
+    precision: str = "float32"  # of the training runs (2.3x faster); held-out checks run in float64
 
     def replace(self, **kw) -> "TuneSpec":
         return dataclasses.replace(self, **kw).check()

@@ -35,7 +35,7 @@ def heatmaps(poses, before: dict, after: dict, names, target, path) -> Path:
             if div.any():
                 ax.scatter(p[div, 0], p[div, 1], marker="x", c="red", s=80, label="diverged")
                 ax.legend(loc="lower right", fontsize=7)
-            ax.set_title(f"{name}: {AXES[a]} step, OS {np.nanmin(os):.1f}-{np.nanmax(os):.1f} %",
+            ax.set_title(f"{name}\n{AXES[a]} step: OS {np.nanmin(os):.1f} to {np.nanmax(os):.1f} %",
                          fontsize=9)
             ax.set_xlabel("x (m)")
             ax.set_ylabel("y (m)")

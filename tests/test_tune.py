@@ -28,7 +28,7 @@ def test_tiny_spec_finds_the_closed_form_zeta(params):
                     kp_init=(48.0, 8.0, 4.0, 0.25), kp_max=(60.0, 60.0, 60.0, 1.0),
                     kp_free=(False,) * 4, horizon_s=0.66, dt=1e-4, control_period_s=1e-4,
                     zeta_init=(0.5,) * 4, steps=30, learning_rate=0.3, patience=30,
-                    temperature=1e-3)
+                    temperature=1e-3, precision="float64")
     res = tune(params, spec, progress=False)
     zeta = float(res.gains.zeta[0])
     assert abs(zeta - closed_form_zeta(target)) <= 1e-3, (zeta, closed_form_zeta(target), m_x)
