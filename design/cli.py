@@ -3,23 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
 
 def setup_jax() -> None:
-    """float64 for the model and the persistent compilation cache, so a second run starts fast."""
-    import jax
+    """float64 and the persistent compilation cache (see ragnar_jax.runtime)."""
+    from ragnar_jax.runtime import setup
 
-    jax.config.update("jax_enable_x64", True)
-    cache = Path(os.environ.get("RAGNAR_CACHE_DIR", Path.home() / ".cache" / "ragnar-jax" / "jax"))
-    try:
-        cache.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return  # a read-only home only costs compile time
-    jax.config.update("jax_compilation_cache_dir", str(cache))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    setup()
 
 
 def _load_params(path):
