@@ -30,9 +30,8 @@ jax.config.update("jax_enable_x64", True)
 import ragnar_jax as rj  # noqa: E402
 from ragnar_jax import kernels  # noqa: E402
 from ragnar_jax.controller import ControllerConfig, Gains, control_update, home_masses, init_state  # noqa: E402
-from ragnar_jax.integrate import plant_step  # noqa: E402
 from ragnar_jax.simulate import Scenario, simulate  # noqa: E402
-from ragnar_jax.sweep import _run_sharded, sweep  # noqa: E402
+from ragnar_jax.sweep import sweep  # noqa: E402
 from ragnar_jax.workspace import reachable_poses  # noqa: E402
 
 

@@ -224,7 +224,7 @@ def update_robot(ax, params, pose) -> dict:
 
 def _frame(ax, params, view):
     """Fixed, equal-scale limits that hold the whole robot anywhere in its workspace box."""
-    lo, hi = np.asarray(params.workspace.lower), np.asarray(params.workspace.upper)
+    lo = np.asarray(params.workspace.lower)
     a = np.asarray(params.geometry.base)
     reach = float(params.geometry.proximal_length) + 0.05
     xlim = (a[:, 0].min() - 0.1, a[:, 0].max() + 0.1)

@@ -30,7 +30,6 @@ import optax
 from scipy.stats import qmc
 
 import ragnar_jax as rj
-from ragnar_jax import metrics
 from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.simulate import Scenario, _run
 from ragnar_jax.sweep import sweep

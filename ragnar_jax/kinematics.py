@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linalg4 import inv4, matvec4, solve4
+from .linalg4 import inv4, solve4
 from .types import Array, Geometry, RobotParams
 
 

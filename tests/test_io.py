@@ -2,7 +2,6 @@ import jax
 import numpy as np
 import pytest
 
-import ragnar_jax as rj
 from ragnar_jax.io import load_params, params_digest, save_params
 
 

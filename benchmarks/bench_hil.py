@@ -1,0 +1,271 @@
+"""HIL loop timing on the virtual Ragnar in real time (figures printed, never asserted).
+
+    python benchmarks/bench_hil.py [--duration 60] [--period-ms 1] [--rpdo torque|combined]
+                                   [--same-process] [--no-pin]
+
+The host runs ``hil.loop.Runner`` with the ragnar_jax controller (``hil.model.make_controller``),
+paced at the period, against a ``VirtualRagnar`` in real-time mode around ``RagnarPlant``. By
+default the virtual drives run in a second process, joined to the host by ``PipeBus``, a
+point-to-point CAN "bus" over a multiprocessing pipe (no extra dependency; python-can's
+udp_multicast needs msgpack, and there is no vcan here), so the emulator does not compete with
+the loop for the interpreter lock; ``--same-process`` puts them on one python-can virtual bus.
+
+Printed: cycle period mean, p99 and max, the p99 period error; deadline misses and cycles with a
+late TPDO; controller compute p99 inside the loop and alone; the bus-time model per cycle at
+1 Mbit/s, nominal and worst-case stuffing, for both RPDO layouts. Targets (issue 5): p99 period
+error <= 200 us, no cycle over 2 ms, compute p99 <= 150 us, bus time <= 0.9 ms.
+The safety limits are loosened (watchdog 50 ms, 50 missed TPDO cycles) so that one stall is
+counted instead of ending the run. The host and the drives are pinned to CPUs 0 and 1
+(``--no-pin`` not), the GIL switch interval is 100 us in both processes, and the velocity
+estimate has a 50 Hz low-pass (``--velocity-cutoff-hz``). In real time the motion is no longer
+mirror-symmetric, and with quantised encoders the raw 1 ms difference destabilises phi.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import multiprocessing as mp
+import os
+import shutil
+import struct
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+HOME = (0.0, 0.0, -0.45, 0.0)
+_FRAME = struct.Struct("<IB?")  # arbitration id, dlc, extended id; the payload follows
+
+
+class PipeBus(can.BusABC):
+    """One end of a two-node CAN link over a ``multiprocessing`` connection.
+
+    What one end sends the other receives, in order; nothing is echoed back. Timestamps are the
+    receiver's ``time.time()``. Sending is thread-safe; one thread receives (the notifier).
+    """
+
+    def __init__(self, conn, channel: str = "pipe", **kwargs):
+        self._conn = conn
+        self._send_lock = threading.Lock()
+        self.channel_info = f"multiprocessing pipe {channel}"
+        super().__init__(channel=channel, **kwargs)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        frame = _FRAME.pack(msg.arbitration_id, msg.dlc, msg.is_extended_id) + bytes(msg.data)
+        try:
+            with self._send_lock:
+                self._conn.send_bytes(frame)
+        except (OSError, ValueError) as err:
+            raise can.CanOperationError(f"pipe send failed: {err}") from err
+
+    def _recv_internal(self, timeout: float | None):
+        try:
+            if not self._conn.poll(timeout):
+                return None, False
+            raw = self._conn.recv_bytes()
+        except (EOFError, OSError) as err:
+            raise can.CanOperationError(f"pipe closed: {err!r}") from err
+        arbitration_id, dlc, extended = _FRAME.unpack_from(raw)
+        msg = can.Message(timestamp=time.time(), arbitration_id=arbitration_id, is_extended_id=extended,
+                          dlc=dlc, data=raw[_FRAME.size:], is_rx=True)
+        return msg, False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._conn.close()
+
+
+def _setup_process(switch_interval_s: float) -> None:
+    """JAX as the CLI sets it, and a shorter GIL switch interval: a thread woken by a frame gets
+    the interpreter sooner from one that is computing."""
+    import jax
+
+    if switch_interval_s > 0:
+        sys.setswitchinterval(switch_interval_s)
+
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_cpu_enable_async_dispatch", False)  # small computations on the calling thread
+
+
+def _pin(cpu: int) -> str:
+    try:
+        os.sched_setaffinity(0, {cpu % os.cpu_count()})
+        return f"pinned to CPU {cpu % os.cpu_count()}"
+    except (AttributeError, OSError) as err:
+        return f"not pinned ({err})"
+
+
+def make_robot(bus: can.BusABC, period_s: float, wrench, k_wrench: int):
+    import ragnar_jax as rj
+    from hil.model import RagnarPlant
+    from hil.virtual import VirtualConfig, VirtualRagnar
+
+    plant = RagnarPlant(rj.default_params(), HOME, dt_s=min(period_s, 1e-3))
+    robot = VirtualRagnar(bus, plant, VirtualConfig(mode="realtime", period_s=period_s, realtime_tick_s=period_s))
+    robot.set_wrench(np.asarray(wrench), at_cycle=k_wrench)
+    return robot
+
+
+def robot_process(conn, ready, stop, result, period_s: float, wrench, k_wrench: int, pin: bool,
+                  switch_interval_s: float) -> None:
+    """The virtual drives in their own process until ``stop`` is set."""
+    _setup_process(switch_interval_s)
+    pinned = _pin(1) if pin else ""
+    bus = PipeBus(conn, "robot")
+    robot = make_robot(bus, period_s, wrench, k_wrench)
+    robot.start()
+    gc.collect()
+    gc.freeze()  # nothing allocated so far is ever collected: shorter pauses while running
+    ready.set()
+    stop.wait()
+    robot.stop()
+    result.put({"errors": robot.errors, "plant_error": robot.plant_error, "cycles": robot.cycle + 1,
+                "pinned": pinned})
+    bus.shutdown()
+
+
+def controller_alone(control_step, init_state, n: int = 5000) -> np.ndarray:
+    """Per-call time (s) of the controller on its own, on slightly moving angles."""
+    import ragnar_jax as rj
+
+    theta0 = np.asarray(rj.inverse_kinematics(rj.default_params(), np.array(HOME)).theta)
+    state = init_state(theta0)
+    out = np.empty(n)
+    for i in range(n):
+        theta = theta0 + 1e-4 * np.sin(1e-2 * i)
+        t0 = time.perf_counter()
+        state, tau = control_step(state, theta, i * 1e-3)
+        out[i] = time.perf_counter() - t0
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--duration", type=float, default=60.0, help="run time, s (default 60)")
+    ap.add_argument("--period-ms", type=float, default=1.0)
+    ap.add_argument("--rpdo", choices=("torque", "combined"), default="torque",
+                    help="RPDO layout: torque only (2 B, controlword in RPDO2 on change; default) or torque + "
+                         "controlword (4 B)")
+    ap.add_argument("--velocity-cutoff-hz", type=float, default=50.0,
+                    help="low-pass on the velocity estimate (default 50; 0 is off: with quantised encoders the raw "
+                         "1 ms difference destabilises phi once the motion is not mirror-symmetric)")
+    ap.add_argument("--same-process", action="store_true", help="virtual drives in this process")
+    ap.add_argument("--switch-interval-us", type=float, default=100.0,
+                    help="sys.setswitchinterval in both processes, us (default 100; 0 keeps Python's 5000)")
+    ap.add_argument("--no-pin", dest="pin", action="store_false",
+                    help="do not pin the host to CPU 0 and the drives to CPU 1 (pinning is the default)")
+    args = ap.parse_args(argv)
+    switch_s = args.switch_interval_us * 1e-6
+    _setup_process(switch_s)
+
+    import ragnar_jax as rj
+    from ragnar_jax.controller import ControllerConfig, Gains
+    from hil.bustime import pdo_cycle
+    from hil.drive import DriveSettings
+    from hil.loop import Runner, RunnerConfig
+    from hil.model import make_controller
+    from hil.safety import SafetyConfig
+
+    period_s = args.period_ms / 1e3
+    wrench, k_wrench = (0.2, 0.0, 0.0, 0.0), int(round(0.1 / period_s))
+    gains = Gains(np.array([12.0, 8.0, 4.0, 0.05]), np.full(4, 0.69), "scheduled")
+    controller = ControllerConfig(cutoff_hz=args.velocity_cutoff_hz or None)
+    init_state, control_step = make_controller(rj.default_params(), gains, period_s, config=controller)
+    alone = controller_alone(control_step, init_state)
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-hil-"))
+    config = RunnerConfig(
+        period_s=period_s, paced=True, tpdo_deadline_s=0.7 * period_s,
+        drive=DriveSettings(controlword_in_rpdo1=args.rpdo == "combined"),
+        safety=SafetyConfig(watchdog_s=0.05, max_missed_tpdo_cycles=50),
+        signal_log=tmp / "bench.npz")
+    host_pinned = _pin(0) if args.pin else ""
+    if args.same_process:
+        channel = f"bench-hil-{uuid.uuid4().hex}"
+        robot_bus = can.Bus(interface="virtual", channel=channel)
+        host_bus = can.Bus(interface="virtual", channel=channel)
+        robot = make_robot(robot_bus, period_s, wrench, k_wrench).start()
+    else:
+        ctx = mp.get_context("spawn")  # never fork a process that runs JAX threads
+        host_end, robot_end = ctx.Pipe(duplex=True)
+        ready, stop, result = ctx.Event(), ctx.Event(), ctx.Queue()
+        child = ctx.Process(target=robot_process, args=(robot_end, ready, stop, result, period_s, wrench, k_wrench,
+                                                        args.pin, switch_s), daemon=True)
+        child.start()
+        if not ready.wait(120):
+            print("the virtual drives did not start within 120 s")
+            child.kill()
+            return 1
+        host_bus = PipeBus(host_end, "host")
+    error = None
+    try:
+        report = Runner(host_bus, config, control_step, init_state).run(args.duration)
+    except Exception as exc:  # printed below with the figures the signal log holds
+        error, report = exc, None
+    finally:
+        if args.same_process:
+            robot.stop()
+            robot_bus.shutdown()
+            robot_info = {"errors": robot.errors, "plant_error": robot.plant_error, "cycles": robot.cycle + 1}
+        else:
+            stop.set()
+            robot_info = result.get(timeout=30)
+            child.join(10)
+        host_bus.shutdown()
+
+    with np.load(tmp / "bench.npz") as npz:
+        signals = {key: npz[key] for key in npz.files}
+    shutil.rmtree(tmp, ignore_errors=True)
+    pct = lambda x, q: float(np.percentile(x, q)) if x.size else float("nan")  # noqa: E731
+    periods = signals["cycle_period_s"]
+    periods = periods[np.isfinite(periods)]
+    compute = signals["compute_s"]
+    compute = compute[np.isfinite(compute)]
+    wait = signals["tpdo_wait_s"]
+    wait = wait[np.isfinite(wait)]
+    cycles = int(signals["t_s"].shape[0])
+    us = 1e6
+    where = "same process, python-can virtual bus" if args.same_process else "separate process, PipeBus"
+    print(f"bench_hil: {cycles} cycles at {args.period_ms:g} ms ({args.duration:g} s requested), virtual drives in "
+          f"real-time mode, {where}; RPDO layout {args.rpdo}; velocity low-pass "
+          f"{args.velocity_cutoff_hz or 'off'} Hz; GIL switch interval {1e6 * sys.getswitchinterval():g} us; "
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}"
+          + (f"; host {host_pinned}, drives {robot_info.get('pinned')}" if args.pin else ""))
+    if periods.size:
+        print(f"  cycle period   mean {us * periods.mean():8.1f} us   p99 {us * pct(periods, 99):8.1f} us   "
+              f"max {us * periods.max():8.1f} us")
+        print(f"  period error   p99 {us * pct(np.abs(periods - period_s), 99):8.1f} us   (target <= 200 us)")
+        print(f"  cycles > 2 ms  {int(np.sum(periods > 2e-3))}   (target 0); > 1.5 periods "
+              f"{int(np.sum(periods > 1.5 * period_s))}")
+    if report is not None:
+        print(f"  deadline misses {report.missed_deadlines}   cycles with a late TPDO {report.late_tpdo_cycles}")
+    else:
+        print(f"  cycles with a late TPDO {int(np.sum(~signals['tpdo_fresh'].all(axis=1)))}")
+    print(f"  controller compute in the loop   p99 {us * pct(compute, 99):7.1f} us   max "
+          f"{us * (compute.max() if compute.size else np.nan):7.1f} us   (target p99 <= 150 us)")
+    print(f"  controller compute alone         p50 {us * np.median(alone):7.1f} us   p99 "
+          f"{us * np.percentile(alone, 99):7.1f} us   ({alone.size} calls)")
+    print(f"  SYNC -> all TPDOs in             p50 {us * pct(wait, 50):7.1f} us   p99 {us * pct(wait, 99):7.1f} us")
+    for layout, rpdo_bytes in (("torque", 2), ("combined", 4)):
+        bt = pdo_cycle(1_000_000.0, rpdo_bytes=rpdo_bytes)
+        print(f"  bus-time model, RPDO {layout:8s} ({bt.frames} frames) at 1 Mbit/s: nominal "
+              f"{1e3 * bt.nominal_s:.3f} ms, worst case {1e3 * bt.worst_s:.3f} ms   (target <= 0.9 ms)")
+    if report is not None:
+        print(f"  trip: {report.trip or 'none'}; shutdown: all power off {report.shutdown.all_power_off}")
+    else:
+        print(f"  the run ended with {type(error).__name__}: {error}")
+    print(f"  virtual drives saw {robot_info['cycles']} SYNCs; emulator errors {len(robot_info['errors'])}; plant "
+          f"error {robot_info['plant_error'] or 'none'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

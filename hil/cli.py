@@ -1,0 +1,363 @@
+"""``ragnar hil``: run designed gains on the robot's drives, or on the virtual Ragnar.
+
+    ragnar hil --gains gains.toml [--interface socketcan --channel can0 --bitrate 1000000 | --virtual]
+               [--duration 10] [--period-ms 1] [--dry-run] [--log run.blf] [--signals run.npz]
+               [--params robot.toml] [--force] [--wrench FX FY FZ MPHI] [--wrench-at S]
+               [--node-ids 1 2 3 4] [--realtime]
+
+Everything is checked before a frame is sent: the gains file must parse, its control period must
+equal ``--period-ms`` and its robot parameters (sha256) those of ``--params`` (``--force``
+overrides the parameter check only). Exit codes: 0 a clean run, 1 a safety trip or an error
+during the run (drives disabled either way), 2 refused before any frame was sent, 130 stopped
+by Ctrl-C / SIGINT / SIGTERM (drives disabled, logs complete).
+
+Without ``--virtual`` or ``--interface`` the bus comes from python-can's own configuration
+(``~/.canrc``, ``CAN_INTERFACE`` ...). ``--virtual`` runs the virtual Ragnar (``hil.virtual``
+around ``hil.model.RagnarPlant``) on a private python-can virtual bus, in lockstep unless
+``--realtime``, applies the wrench step and prints the overshoot read from the signal log next
+to the offline ``simulate`` of the same scenario.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import tempfile
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+LOG_SUFFIXES = (".asc", ".blf", ".log")
+DEFAULT_WRENCH = (0.2, 0.0, 0.0, 0.0)
+AXES = ("x", "y", "z", "phi")
+
+
+class Refused(Exception):
+    """The run cannot start; nothing has been sent. Exit code 2."""
+
+
+def setup_jax() -> None:
+    """ragnar_jax.runtime.setup (float64, compilation cache) plus synchronous CPU dispatch,
+    which cuts the per-cycle latency of the controller call. Must run before JAX starts."""
+    import jax
+
+    from ragnar_jax.runtime import setup
+
+    setup()
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="ragnar hil", description="Run designed gains on the robot's drives, or on the virtual Ragnar.",
+        epilog="exit codes: 0 a clean run, 1 a safety trip or an error (drives disabled), 2 refused before any "
+               "frame was sent, 130 stopped by Ctrl-C / SIGINT / SIGTERM. See docs/running_on_the_robot.md.")
+    p.add_argument("--gains", required=True, help="gains file (schema ragnar-gains/1, from `ragnar tune`)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--virtual", action="store_true", help="run the virtual Ragnar instead of the drives")
+    where.add_argument("--interface", help="python-can interface (socketcan, pcan, kvaser, ...); default: "
+                                           "python-can's configuration")
+    p.add_argument("--channel", help="python-can channel (can0, PCAN_USBBUS1, ...)")
+    p.add_argument("--bitrate", type=int, help="bit rate, bit/s (default: the interface's configuration; the "
+                                               "bus-time model assumes 1000000)")
+    p.add_argument("--duration", type=float, default=10.0, help="run time, s (default 10)")
+    p.add_argument("--period-ms", type=float, default=1.0, help="control period, ms; must equal the gains "
+                                                               "file's (default 1)")
+    p.add_argument("--dry-run", action="store_true", help="drives stay SWITCHED ON, zero torque is sent")
+    p.add_argument("--log", help="every CAN frame, format by suffix: .asc, .blf or .log")
+    p.add_argument("--signals", help="signal log (.npz): t, counts, pose estimate, torques, timing")
+    p.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
+    p.add_argument("--force", action="store_true", help="run although the gains were designed for other "
+                                                         "robot parameters")
+    p.add_argument("--node-ids", type=int, nargs=4, default=[1, 2, 3, 4], metavar="ID",
+                   help="CANopen node ids of arms 1..4 (default 1 2 3 4)")
+    p.add_argument("--zero-offset-counts", type=int, nargs=4, default=[0, 0, 0, 0], metavar="N",
+                   help="position actual (counts) of each arm at theta = 0 (default 0 0 0 0)")
+    p.add_argument("--rpdo", choices=("combined", "torque"), default="combined",
+                   help="RPDO1 layout: torque + controlword, 4 B (default), or torque only, 2 B, with the "
+                        "controlword in RPDO2 when it changes (0.74 / 0.90 ms of bus time per cycle at 1 Mbit/s "
+                        "instead of 0.81 / 0.98)")
+    p.add_argument("--velocity-cutoff-hz", type=float,
+                   help="first-order low-pass on the controller's velocity estimate, Hz (default off, as the "
+                        "gains were designed)")
+    p.add_argument("--torque-limit-permille", type=int,
+                   help="software torque limit, per mille of rated torque (default and maximum: the "
+                        "parameters' max_torque_permille, also written to 0x6072)")
+    virtual = p.add_argument_group("virtual Ragnar (with --virtual)")
+    virtual.add_argument("--realtime", action="store_true", help="real-time plant and paced loop (default: "
+                                                                  "lockstep, deterministic)")
+    virtual.add_argument("--wrench", type=float, nargs=4, metavar=("FX", "FY", "FZ", "MPHI"),
+                         help="external wrench step, N and N·m (default 0.2 0 0 0)")
+    virtual.add_argument("--wrench-at", type=float, default=0.1, metavar="S",
+                         help="time of the wrench step, s (default 0.1)")
+    virtual.add_argument("--start-pose", type=float, nargs=4, metavar=("X", "Y", "Z", "PHI"),
+                         help="pose of the virtual robot at power on (default the home pose 0 0 -0.45 0)")
+    return p
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    if not args.virtual:
+        for flag, value in (("--realtime", args.realtime), ("--wrench", args.wrench is not None),
+                            ("--start-pose", args.start_pose is not None)):
+            if value:
+                raise Refused(f"{flag} applies to the virtual Ragnar only (add --virtual)")
+    elif args.channel is not None or args.bitrate is not None:
+        raise Refused("--channel and --bitrate select a real bus; --virtual uses its own")
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise Refused(f"--duration must be positive, got {args.duration}")
+    if not (math.isfinite(args.period_ms) and args.period_ms > 0):
+        raise Refused(f"--period-ms must be positive, got {args.period_ms}")
+    if args.log is not None and Path(args.log).suffix.lower() not in LOG_SUFFIXES:
+        raise Refused(f"--log {args.log}: the format comes from the suffix, one of {', '.join(LOG_SUFFIXES)}")
+    if args.signals is not None and Path(args.signals).suffix.lower() != ".npz":
+        raise Refused(f"--signals {args.signals}: the signal log is an .npz file")
+    if args.virtual and args.wrench is not None and not all(math.isfinite(w) for w in args.wrench):
+        raise Refused(f"--wrench must be finite, got {args.wrench}")
+    if args.velocity_cutoff_hz is not None and not (math.isfinite(args.velocity_cutoff_hz)
+                                                    and args.velocity_cutoff_hz > 0):
+        raise Refused(f"--velocity-cutoff-hz must be positive, got {args.velocity_cutoff_hz}")
+    if len(set(args.node_ids)) != 4 or not all(1 <= n <= 127 for n in args.node_ids):
+        raise Refused(f"--node-ids must be four distinct ids in 1..127, got {args.node_ids}")
+
+
+def _load(args: argparse.Namespace):
+    """(params, gains file, params source), checked against the run; Refused says why not."""
+    import ragnar_jax as rj
+    from ragnar_jax.io import load_gains, load_params, params_digest
+
+    try:
+        params = rj.default_params() if args.params is None else load_params(args.params)
+        gf = load_gains(args.gains)
+    except ValueError as err:
+        raise Refused(str(err)) from None
+    period_s = args.period_ms / 1e3
+    if abs(gf.control_period_s - period_s) > 1e-9 * period_s:
+        raise Refused(
+            f"{args.gains} was designed for a {1e3 * gf.control_period_s:g} ms control period, this run is "
+            f"{args.period_ms:g} ms (--period-ms): run at --period-ms {1e3 * gf.control_period_s:g} or tune "
+            f"the gains for {args.period_ms:g} ms")
+    source = "the built-in robot" if args.params is None else args.params
+    digest = params_digest(params)
+    if gf.params_sha256 != digest:
+        msg = (f"{args.gains} was designed for robot parameters sha256 {gf.params_sha256[:12]}..., "
+               f"{source} has {digest[:12]}...")
+        if not args.force:
+            raise Refused(msg + ": give the parameter file it was designed with (--params), or --force")
+        print(f"ragnar hil: warning: {msg}; running anyway (--force)", file=sys.stderr)
+    return params, gf, source
+
+
+def _configs(args: argparse.Namespace, params, gf):
+    from hil.drive import DriveSettings
+    from hil.loop import ConfigError, RunnerConfig
+    from hil.safety import SafetyConfig, WorkspaceBox
+    from hil.units import DriveUnits
+
+    drive_max = int(round(float(params.drive.max_torque_permille)))
+    limit = drive_max if args.torque_limit_permille is None else args.torque_limit_permille
+    if not 0 < limit <= drive_max:
+        raise Refused(f"--torque-limit-permille must be in 1..{drive_max} (the parameters' max_torque_permille), "
+                      f"got {limit}")
+    units = DriveUnits(counts_per_rev=int(round(float(params.drive.counts_per_rev))),
+                       belt_ratio=float(params.drive.belt_ratio), rated_torque_nm=float(params.drive.rated_torque),
+                       zero_offset_counts=tuple(args.zero_offset_counts))
+    try:
+        config = RunnerConfig(
+            node_ids=tuple(args.node_ids), period_s=args.period_ms / 1e3,
+            paced=not args.virtual or args.realtime, tpdo_deadline_s=0.7 * args.period_ms / 1e3, dry_run=args.dry_run,
+            bitrate_bps=float(args.bitrate or 1_000_000), units=units,
+            drive=DriveSettings(max_torque_permille=drive_max, controlword_in_rpdo1=args.rpdo == "combined"),
+            safety=SafetyConfig(torque_limit_permille=limit,
+                                workspace=WorkspaceBox(tuple(gf.workspace_lower), tuple(gf.workspace_upper))),
+            can_log=args.log, signal_log=args.signals)
+        config.check()
+    except (ConfigError, ValueError) as err:
+        raise Refused(str(err)) from None
+    return config
+
+
+def _open_bus(args: argparse.Namespace):
+    import can
+
+    kwargs = {k: v for k, v in (("interface", args.interface), ("channel", args.channel),
+                                ("bitrate", args.bitrate)) if v is not None}
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as err:
+        raise Refused(f"cannot open the CAN bus {kwargs or '(python-can configuration)'}: {err}") from None
+
+
+def _announcing(control_step, dry_run: bool):
+    """control_step that says once, on the first loop cycle, that the loop runs. The Runner's
+    call before enabling (compilation) is the first call, the loop's first cycle the second."""
+    calls = [0]
+
+    def step(state, theta, t_s):
+        out = control_step(state, theta, t_s)
+        calls[0] += 1
+        if calls[0] == 2:
+            what = "dry run, drives switched on, zero torque" if dry_run else "drives enabled"
+            print(f"ragnar hil: loop running ({what}); Ctrl-C stops it safely", flush=True)
+        return out
+
+    return step
+
+
+def _compare(params, gf, controller, start_pose, wrench, k_wrench: int, period_s: float, dt_s: float,
+             signals_path: Path, cycles: int) -> list[str]:
+    """Overshoot per loaded axis from the HIL signal log and from the offline simulate."""
+    from ragnar_jax.metrics import overshoot
+    from ragnar_jax.simulate import simulate, step_scenario
+
+    signals = np.load(signals_path)
+    pose = signals["pose"][:cycles]
+    scenario = step_scenario(start_pose, wrench, wrench_time=k_wrench * period_s, control_period=period_s,
+                             dt=dt_s, duration=cycles * period_s, quantise=True, record_every=1)
+    traj = simulate(params, gf.gains, scenario, config=controller)
+    plant, estimate = np.asarray(traj.pose), np.asarray(traj.pose_estimate)
+    kp = np.asarray(gf.gains.kp, dtype=np.float64)
+    lines = [f"overshoot of the {np.round(wrench, 4).tolist()} step at {k_wrench * period_s:.3f} s "
+             f"(lockstep equivalent: simulate, control period {1e3 * period_s:g} ms, dt {1e3 * dt_s:g} ms, "
+             "no delay, quantised):"]
+    for a in np.flatnonzero(wrench):
+        target = wrench[a] / kp[a]
+        hil = float(overshoot(pose[:, a] - pose[0, a], target))
+        off_plant = float(overshoot(plant[:, a] - start_pose[a], target))
+        off_est = float(overshoot(estimate[:, a] - estimate[0, a], target))
+        unit = "mm" if a < 3 else "mrad"
+        lines.append(f"  {AXES[a]}: HIL (pose estimate in the log) {100 * hil:.2f} %;  offline simulate "
+                     f"{100 * off_plant:.2f} % (plant pose), {100 * off_est:.2f} % (pose estimate);  "
+                     f"target {1e3 * target:.3f} {unit}")
+    if traj.diverged:
+        lines.append(f"  offline simulate diverged (status {int(traj.status)}) at {float(traj.t_diverged):.3f} s")
+    return lines
+
+
+def _run(args: argparse.Namespace) -> int:
+    _check_args(args)
+    setup_jax()
+    import ragnar_jax as rj
+    from ragnar_jax.controller import ControllerConfig
+
+    from hil.loop import Runner
+    from hil.model import make_controller
+
+    params, gf, source = _load(args)
+    config = _configs(args, params, gf)
+    period_s = config.period_s
+    start_pose = np.asarray(args.start_pose if args.start_pose is not None else rj.HOME_POSE, dtype=np.float64)
+    if args.virtual:
+        reason = rj.explain_unreachable(params, start_pose)
+        if reason is not None:
+            raise Refused(f"--start-pose: {reason}")
+
+    # compile the controller (and the plant) before any frame is sent
+    controller = ControllerConfig(cutoff_hz=args.velocity_cutoff_hz)
+    init_state, control_step = make_controller(params, gf.gains, period_s, config=controller)
+    theta_warm = np.asarray(rj.inverse_kinematics(params, start_pose).theta, dtype=np.float64)
+    control_step(init_state(theta_warm), theta_warm, 0.0)
+
+    law = gf.gains.damping_law
+    print(f"ragnar hil: gains {args.gains} (kp {np.asarray(gf.gains.kp).tolist()}, zeta "
+          f"{np.asarray(gf.gains.zeta).tolist()}, {law} law) on {source}; period {args.period_ms:g} ms, "
+          f"{args.duration:g} s; torque limit {config.safety.torque_limit_permille} per mille; RPDO {args.rpdo}"
+          + (f"; velocity low-pass {args.velocity_cutoff_hz:g} Hz" if args.velocity_cutoff_hz else "")
+          + (", dry run" if args.dry_run else ""), flush=True)
+
+    with tempfile.TemporaryDirectory(prefix="ragnar-hil-") as tmp:
+        if args.virtual and config.signal_log is None:
+            config = dataclasses.replace(config, signal_log=Path(tmp) / "signals.npz")
+        if args.virtual:
+            return _run_virtual(args, params, gf, controller, config, start_pose, init_state, control_step)
+        bus = _open_bus(args)
+        try:
+            print(f"ragnar hil: bus {bus.channel_info}; node ids {list(config.node_ids)}", flush=True)
+            report = Runner(bus, config, _announcing(control_step, args.dry_run), init_state).run(args.duration)
+        finally:
+            bus.shutdown()
+        return _finish(report)
+
+
+def _run_virtual(args, params, gf, controller, config, start_pose, init_state, control_step) -> int:
+    import can
+
+    from hil.loop import Runner
+    from hil.model import RagnarPlant
+    from hil.virtual import VirtualConfig, VirtualRagnar
+
+    period_s = config.period_s
+    dt_s = period_s / math.ceil(period_s / 1e-3 - 1e-9)  # substeps of at most 1 ms that divide the period
+    wrench = np.asarray(args.wrench if args.wrench is not None else DEFAULT_WRENCH, dtype=np.float64)
+    k_wrench = int(round(args.wrench_at / period_s))
+    mode = "realtime" if args.realtime else "lockstep"
+    plant_params = params
+    if args.dry_run:  # no torque: the virtual robot is held where it is, as a real one would be supported
+        plant_params = params._replace(inertia=params.inertia._replace(gravity=np.asarray(0.0)))
+        wrench = np.zeros(4)
+    plant = RagnarPlant(plant_params, start_pose, dt_s=dt_s)
+    channel = f"ragnar-hil-{uuid.uuid4().hex}"
+    robot_bus = can.Bus(interface="virtual", channel=channel)
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    robot = VirtualRagnar(robot_bus, plant, VirtualConfig(node_ids=config.node_ids, mode=mode, period_s=period_s,
+                                                          units=config.units))
+    try:
+        robot.start()
+        robot.set_wrench(wrench, at_cycle=k_wrench)
+        print(f"ragnar hil: virtual Ragnar ({mode}) at pose {start_pose.tolist()}; "
+              + ("dry run: no gravity, no wrench" if args.dry_run else
+                 f"wrench {wrench.tolist()} from {k_wrench * period_s:.3f} s"), flush=True)
+        report = Runner(host_bus, config, _announcing(control_step, args.dry_run), init_state).run(args.duration)
+    finally:
+        robot.stop()
+        states = [(n, robot.state(n), int(robot.target_torque_permille()[i])) for i, n in enumerate(config.node_ids)]
+        robot_bus.shutdown()
+        host_bus.shutdown()
+    code = _finish(report)
+    print("virtual drives: " + "; ".join(f"node {n} {s}, target torque {t}" for n, s, t in states))
+    if robot.plant_error:
+        print(f"virtual plant: {robot.plant_error}")
+    if mode == "lockstep" and report.cycles:
+        print("timing: lockstep, the loop ran as fast as the emulator answered (not real time)")
+    if code == 0 and np.any(wrench) and report.cycles > k_wrench:
+        for line in _compare(params, gf, controller, start_pose, wrench, k_wrench, period_s, dt_s, report.signal_log,
+                             report.cycles):
+            print(line)
+    return code
+
+
+def _finish(report) -> int:
+    print(report.summary())
+    if report.can_log is not None:
+        print(f"CAN log: {report.can_log} ({report.frames_logged} frames)")
+    if report.trip is not None and report.trip.startswith("interrupted"):
+        return 130
+    return 0 if report.clean else 1
+
+
+def main(argv=None) -> int:
+    """``ragnar hil ARGS``; returns the exit code (see the module docstring)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help, or a usage error (argparse printed it)
+        return int(exc.code or 0)
+    try:
+        return _run(args)
+    except Refused as err:
+        print(f"ragnar hil: error: {err}; nothing was sent", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ragnar hil: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:  # the Runner shut the drives down first; its summary is in the notes
+        print(f"ragnar hil: error: {type(err).__name__}: {err}", file=sys.stderr)
+        for note in getattr(err, "__notes__", ()):
+            print(note, file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,265 @@
+"""The ragnar_jax model in the HIL: the plant behind the virtual drives, and the controller.
+
+- ``RagnarPlant`` implements ``hil.virtual.ArmPlant`` on the reduced dynamics: RK4 substeps of
+  at most ``dt_s`` (one jitted substep per parameter set), an external wrench, theta = IK of the
+  pose. A step that leaves the reachable set (an arm at full stretch) raises
+  ``PlantLeftReachableSet`` and keeps the last valid state.
+- ``make_controller`` builds the ``(init_state, control_step)`` pair that ``hil.loop.Runner``
+  takes: ragnar_jax's ``control_update`` with B = 1, jitted once, its state carried explicitly.
+
+With VirtualRagnar in lockstep, a run is the offline ``simulate`` with control_period = period_s,
+dt = the plant's substep, no delays and quantise=True (see ``hil.virtual``).
+
+Latency: on the CPU, JAX runs a small computation faster on the calling thread. The entry
+points (``ragnar hil``, the benchmark) set ``jax_cpu_enable_async_dispatch = False`` before JAX
+starts; this module changes no global setting.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ragnar_jax as rj
+from ragnar_jax import kernels
+from ragnar_jax.controller import ControllerConfig, ControllerState, Gains, control_update, home_masses
+from ragnar_jax.controller import init_state as controller_init_state
+from ragnar_jax.integrate import plant_step
+from ragnar_jax.io import params_digest
+from ragnar_jax.kinematics import explain_unreachable
+from ragnar_jax.types import RobotParams
+
+
+class PlantLeftReachableSet(RuntimeError):
+    """An RK4 stage of the plant left the reachable set, or its state stopped being finite."""
+
+
+class EstimateLost(RuntimeError):
+    """The controller's forward kinematics found no pose for the measured arm angles."""
+
+
+# ---- plant ---------------------------------------------------------------------------------
+
+
+def _col(x) -> jax.Array:
+    return jnp.asarray(np.asarray(x, dtype=np.float64).reshape(4, 1))
+
+
+def _joint_state(params: RobotParams, ar: kernels.Arms, z, zd):
+    """theta (4,) by IK and theta_dot (4,) from J_a z_dot = J_b theta_dot, z and zd 4 x (1,)."""
+    kin = kernels.kinematics(params, ar, z)
+    theta = kernels.joint_angles(kin)[:, 0]
+    theta_dot = jnp.stack([
+        (kin.rod[0][i] * zd[0] + kin.rod[1][i] * zd[1] + kin.rod[2][i] * zd[2] + kin.ja_phi[i] * zd[3])
+        / kin.jb[i] for i in range(4)])[:, 0]
+    return theta, theta_dot
+
+
+def _substep(params: RobotParams, z, zd, tau, wrench, h):
+    """One RK4 step of h s. z, zd, tau, wrench (4, 1). Returns (z, zd, packed (17,)): the new pose,
+    pose rate, theta, theta_dot (4 each) and 1.0 if the step is valid (it stayed in the
+    reachable set and finite), for one transfer to the host."""
+    ar = kernels.arms(params)
+    z1, zd1, disc = plant_step(params, ar, tuple(z), tuple(zd), tau, tuple(wrench), h)
+    z1, zd1 = jnp.stack(z1), jnp.stack(zd1)
+    theta, theta_dot = _joint_state(params, ar, z1, zd1)
+    ok = (disc[0] >= 0) & jnp.all(jnp.isfinite(z1)) & jnp.all(jnp.isfinite(zd1))
+    return z1, zd1, jnp.concatenate([z1[:, 0], zd1[:, 0], theta, theta_dot, ok[None].astype(z1.dtype)])
+
+
+def _at_rest(params: RobotParams, z, zd):
+    """The packed (17,) layout of ``_substep`` for a state that does not move."""
+    theta, theta_dot = _joint_state(params, kernels.arms(params), z, zd)
+    return jnp.concatenate([z[:, 0], zd[:, 0], theta, theta_dot, jnp.ones(1, z.dtype)])
+
+
+_at_rest_jit = jax.jit(_at_rest)
+_SUBSTEPS: dict[str, Callable] = {}
+
+
+def _substep_for(params: RobotParams) -> Callable:
+    """``_substep`` jitted with the parameters folded in (a pytree argument costs tens of us a
+    call), once per parameter set: plants of the same robot share it."""
+    key = params_digest(params)
+    fn = _SUBSTEPS.get(key)
+    if fn is None:
+        pj = jax.tree_util.tree_map(jnp.asarray, params)
+        fn = _SUBSTEPS[key] = jax.jit(lambda z, zd, tau, wrench, h: _substep(pj, z, zd, tau, wrench, h))
+    return fn
+
+
+class RagnarPlant:
+    """The Ragnar as the drives see it (``hil.virtual.ArmPlant``), on ragnar_jax's dynamics.
+
+    pose (4,) [x, y, z, phi] m/rad and pose_dot (4,) start the plant; dt_s is the largest RK4
+    substep: ``step(tau, d)`` takes ceil(d / dt_s) equal substeps (d = k * dt_s gives exactly
+    dt_s, as ``simulate`` does). Arrays in and out are (4,), arm side, SI units. The jitted
+    substep is compiled here (once per parameter set).
+    """
+
+    def __init__(self, params: RobotParams, pose, pose_dot=None, dt_s: float = 1e-3):
+        if not dt_s > 0:
+            raise ValueError(f"dt_s must be positive, got {dt_s}")
+        pose = np.asarray(pose, dtype=np.float64).reshape(4)
+        reason = explain_unreachable(params, pose)
+        if reason is not None:
+            raise ValueError(f"start pose: {reason}")
+        params = rj.validate_params(params)
+        self.params = jax.tree_util.tree_map(jnp.asarray, params)
+        self._substep = _substep_for(params)
+        self.dt_s = float(dt_s)
+        self.time_s = 0.0
+        self.error: str | None = None
+        self._z, self._zd = _col(pose), _col(np.zeros(4) if pose_dot is None else pose_dot)
+        self._wrench = _col(np.zeros(4))
+        self._unpack(np.asarray(_at_rest_jit(self.params, self._z, self._zd)))
+        self._substep(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)  # compiles it, result unused
+
+    # ArmPlant
+    def theta(self) -> np.ndarray:
+        return self._theta.copy()
+
+    def theta_dot(self) -> np.ndarray:
+        return self._theta_dot.copy()
+
+    def step(self, tau_arm: np.ndarray, duration_s: float) -> None:
+        """Advance ``duration_s`` holding arm torques ``tau_arm`` (4,) N·m and the wrench.
+
+        Raises PlantLeftReachableSet (the state stays at the last valid substep) if a substep
+        leaves the reachable set, and on every later call.
+        """
+        if self.error is not None:
+            raise PlantLeftReachableSet(self.error)
+        if duration_s <= 0:
+            return
+        n = max(1, math.ceil(duration_s / self.dt_s - 1e-9))
+        self._run(tau_arm, duration_s / n, n)
+
+    def set_wrench(self, w: np.ndarray) -> None:
+        self._wrench = _col(w)
+
+    # observation
+    def pose(self) -> np.ndarray:
+        """Platform pose (4,) [x, y, z, phi]."""
+        return self._pose.copy()
+
+    def pose_dot(self) -> np.ndarray:
+        return self._pose_dot.copy()
+
+    def _unpack(self, packed: np.ndarray) -> None:
+        self._pose, self._pose_dot = packed[0:4], packed[4:8]
+        self._theta, self._theta_dot = packed[8:12], packed[12:16]
+
+    def _run(self, tau_arm, h: float, n: int) -> None:
+        tau = np.asarray(tau_arm, dtype=np.float64).reshape(4, 1)
+        for _ in range(n):
+            z, zd, packed = self._substep(self._z, self._zd, tau, self._wrench, h)
+            packed = np.asarray(packed)
+            if packed[16] != 1.0:
+                margin = np.asarray(rj.inverse_kinematics(self.params, self._pose).margin)
+                arm = int(np.argmin(margin))
+                self.error = (f"the plant left the reachable set at t = {self.time_s:.4f} s: an RK4 substep from "
+                              f"pose {np.round(self._pose, 5).tolist()} crossed an arm's full stretch (arm "
+                              f"{arm + 1} was {1e3 * margin[arm]:.2f} mm inside its reach) or became non-finite")
+                raise PlantLeftReachableSet(self.error)
+            self._z, self._zd = z, zd
+            self._unpack(packed)
+            self.time_s += h
+
+
+# ---- controller ----------------------------------------------------------------------------
+
+
+class HilControllerState(NamedTuple):
+    """What the HIL controller carries from cycle to cycle.
+
+    ctrl: ragnar_jax's ControllerState in the kernels' layout (4, 1), on the device;
+    pose (4,): host copy of the estimate [x, y, z, phi] (``hil.loop.pose_from_state`` reads it);
+    fk_residual_m: the estimate's FK residual; reference (4, 1): the pose held, on the device.
+    """
+
+    ctrl: ControllerState
+    pose: np.ndarray
+    fk_residual_m: float
+    reference: jax.Array
+
+
+InitState = Callable[[np.ndarray], HilControllerState]
+ControlStep = Callable[[HilControllerState, np.ndarray, float], tuple[HilControllerState, np.ndarray]]
+
+
+_CYCLES: dict[tuple, Callable] = {}
+
+
+def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, config: ControllerConfig) -> Callable:
+    """One control cycle jitted with the model and the gains folded in, once per robot, gains,
+    period and configuration: (state, theta (4,), reference (4, 1)) -> (state, packed (10,)) =
+    tau (4), pose estimate (4), FK residual, 1.0 if the estimate is good."""
+    key = (params_digest(params), tuple(np.asarray(kp).ravel()), tuple(np.asarray(zeta).ravel()), law, period, config)
+    fn = _CYCLES.get(key)
+    if fn is None:
+        def cycle(state: ControllerState, theta, ref):
+            state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period)
+            flags = jnp.stack([out.fk_residual[0], out.fk_ok[0].astype(theta.dtype)])
+            return state, jnp.concatenate([out.tau[:, 0], state.pose[:, 0], flags])
+
+        fn = _CYCLES[key] = jax.jit(cycle)
+    return fn
+
+
+def make_controller(params: RobotParams, gains: Gains, period_s: float, reference=None,
+                    config: ControllerConfig = ControllerConfig()) -> tuple[InitState, ControlStep]:
+    """ragnar_jax's impedance controller as ``(init_state, control_step)`` for ``hil.loop.Runner``.
+
+    init_state(theta0 (4,) rad): the pose estimate by forward kinematics, warm-started from
+    ``reference`` (4,) if given (as ``simulate`` starts), else cold (power on); the controller
+    then holds ``reference``, by default that start estimate.
+    control_step(state, theta (4,) rad, t_s) -> (state, tau (4,) N·m requested arm torque); t_s is
+    unused (the reference is held). The cycle is jitted with every model constant and gain folded
+    in, once per robot, gains, period and config (later controllers reuse it); the first call
+    compiles it. Raises EstimateLost if FK does not converge.
+    """
+    if not period_s > 0:
+        raise ValueError(f"period_s must be positive, got {period_s}")
+    params = rj.validate_params(params)
+    pj = jax.tree_util.tree_map(jnp.asarray, params)
+    ar = kernels.arms(pj)
+    kp, zeta = _col(gains.kp), _col(gains.zeta)
+    mass_home = home_masses(pj)[:, None]
+    law, period = gains.damping_law, float(period_s)
+    fixed_reference = None if reference is None else np.asarray(reference, dtype=np.float64).reshape(4)
+
+    cycle_jit = _cycle_for(params, pj, ar, kp, zeta, mass_home, law, period, config)
+
+    def init_state(theta0: np.ndarray) -> HilControllerState:
+        theta0 = np.asarray(theta0, dtype=np.float64).reshape(4)
+        if fixed_reference is not None:
+            c, s = np.cos(theta0)[:, None], np.sin(theta0)[:, None]
+            pose, residual = kernels.fk_newton(pj, ar, jnp.asarray(c), jnp.asarray(s),
+                                               tuple(_col(fixed_reference)), config.fk_iterations + 5)
+            pose, residual = np.asarray(jnp.stack(pose))[:, 0], float(residual[0])
+            ok = residual < config.fk_tolerance
+        else:
+            fk = rj.forward_kinematics_cold(params, theta0)
+            pose, residual, ok = np.asarray(fk.pose), float(fk.residual), bool(fk.converged)
+        if not ok:
+            raise EstimateLost(f"no pose found for the measured arm angles {np.round(theta0, 5).tolist()} rad "
+                               f"(FK residual {residual:.3g} m); check the encoder zero offsets")
+        reference = _col(pose if fixed_reference is None else fixed_reference)
+        ctrl = controller_init_state(pj, _col(pose), _col(theta0))
+        return HilControllerState(ctrl, pose, residual, reference)
+
+    def control_step(state: HilControllerState, theta: np.ndarray, t_s: float):
+        ctrl, packed = cycle_jit(state.ctrl, theta, state.reference)
+        packed = np.asarray(packed)
+        if packed[9] != 1.0:
+            raise EstimateLost(f"forward kinematics lost the pose at t = {t_s:.4f} s: residual {packed[8]:.3g} m "
+                               f"(tolerance {config.fk_tolerance:g} m) for theta {np.round(theta, 5).tolist()} rad, "
+                               f"or the torque {np.round(packed[:4], 4).tolist()} N·m is not finite")
+        return HilControllerState(ctrl, packed[4:8], float(packed[8]), state.reference), packed[:4]
+
+    return init_state, control_step

@@ -1,0 +1,203 @@
+"""`ragnar hil` (hil.cli): refusals before any frame, the virtual run against simulate, SIGINT."""
+
+import os
+import queue
+import re
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+import tomli_w
+
+import ragnar_jax as rj
+from ragnar_jax.controller import Gains
+from ragnar_jax.io import GainsFile, gains_file_to_dict, params_digest, save_gains
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_hil_support import frames, last_rpdo, read_log, rpdo_torques  # noqa: E402
+
+from hil.cli import main  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+TUNED = Gains(np.array([12.0, 8.0, 4.0, 0.05]), np.full(4, 0.69), "scheduled")
+OVERSHOOT_LINE = re.compile(r"x: HIL \(pose estimate in the log\) (-?[\d.]+) %;  offline simulate (-?[\d.]+) % "
+                            r"\(plant pose\), (-?[\d.]+) % \(pose estimate\)")
+
+
+def write_gains(path, params, period_s=2e-3, digest=None):
+    save_gains(GainsFile(
+        gains=TUNED, control_period_s=period_s, delays_s=(0.0,),
+        workspace_lower=tuple(params.workspace.lower.tolist()), workspace_upper=tuple(params.workspace.upper.tolist()),
+        params_sha256=digest or params_digest(params), tool_version=rj.__version__,
+        created="2026-01-01T00:00:00+00:00", command="test"), path)
+    return path
+
+
+@pytest.fixture
+def gains_2ms(tmp_path, params):
+    return write_gains(tmp_path / "gains.toml", params)
+
+
+def sniff(bus, settle_s=0.1):
+    time.sleep(settle_s)
+    out = []
+    while (msg := bus.recv(0)) is not None:
+        out.append(msg)
+    return out
+
+
+def _malformed(tmp_path, params):
+    data = gains_file_to_dict(GainsFile(TUNED, 2e-3, (0.0,), (-0.1,) * 4, (0.1,) * 4, params_digest(params),
+                                        "0", "now", "test"))
+    del data["kp"]
+    f = tmp_path / "malformed.toml"
+    f.write_text(tomli_w.dumps(data))
+    return [str(f)], "missing key 'kp'"
+
+
+def _not_toml(tmp_path, params):
+    f = tmp_path / "garbage.toml"
+    f.write_text("kp = [1, 2,\n")
+    return [str(f)], "not a valid TOML file"
+
+
+def _wrong_period(tmp_path, params):
+    return [str(write_gains(tmp_path / "g.toml", params))], \
+        "designed for a 2 ms control period, this run is 1 ms (--period-ms)"
+
+
+def _other_robot(tmp_path, params):
+    robot = tmp_path / "robot.toml"
+    robot.write_text("[inertia]\neffector_mass = 0.25\n")
+    return [str(write_gains(tmp_path / "g.toml", params)), "--period-ms", "2", "--params", str(robot)], \
+        "designed for robot parameters sha256"
+
+
+def _bad_log_suffix(tmp_path, params):
+    return [str(write_gains(tmp_path / "g.toml", params)), "--period-ms", "2", "--log", str(tmp_path / "run.mf4")], \
+        "the format comes from the suffix"
+
+
+REFUSALS = {"malformed": _malformed, "not toml": _not_toml, "wrong period": _wrong_period,
+            "other robot": _other_robot, "log suffix": _bad_log_suffix}
+
+
+@pytest.mark.parametrize("case", list(REFUSALS))
+def test_a_refused_gains_file_sends_no_frame(tmp_path, params, capsys, case):
+    argv, reason = REFUSALS[case](tmp_path, params)
+    channel = f"hil-cli-{uuid.uuid4().hex}"
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    try:
+        code = main(["--gains", *argv, "--interface", "virtual", "--channel", channel, "--duration", "0.1"])
+        seen = sniff(sniffer)
+    finally:
+        sniffer.shutdown()
+    err = capsys.readouterr().err
+    assert code == 2
+    assert reason in err and "nothing was sent" in err, err
+    assert seen == []
+
+
+def test_force_runs_other_parameters_and_the_sniffer_sees_it(tmp_path, params, capsys):
+    """The positive control of the test above: with --force the mismatched file is used, the
+    host starts bring-up (no drive answers here, so it stops with an SDO error, exit 1)."""
+    argv, _ = _other_robot(tmp_path, params)
+    channel = f"hil-cli-{uuid.uuid4().hex}"
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    try:
+        code = main(["--gains", *argv, "--force", "--interface", "virtual", "--channel", channel, "--duration", "0.1"])
+        seen = frames(sniff(sniffer))
+    finally:
+        sniffer.shutdown()
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "running anyway (--force)" in err and "DriveSdoError" in err
+    assert seen[0] == (0x000, bytes([0x80, 1]))  # NMT pre-operational to node 1 comes first
+    assert any(cob == 0x601 for cob, _ in seen)
+    assert not any(cob == 0x080 for cob, _ in seen)  # no SYNC: the loop never started
+
+
+def test_virtual_run_prints_its_overshoot_next_to_simulate(tmp_path, gains_2ms, capsys):
+    log, signals = tmp_path / "run.log", tmp_path / "run.npz"
+    code = main(["--gains", str(gains_2ms), "--virtual", "--period-ms", "2", "--duration", "1.4",
+                 "--log", str(log), "--signals", str(signals)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    hil, offline_plant, offline_estimate = map(float, OVERSHOOT_LINE.search(out).groups())
+    assert 1.0 < offline_plant < 20.0
+    assert abs(hil - offline_plant) <= 1.0, out
+    assert abs(hil - offline_estimate) <= 1.0, out
+    assert "virtual drives: node 1 READY TO SWITCH ON, target torque 0" in out
+    assert "cycles 700 " in out and "trip: none" in out
+    s = np.load(signals)
+    assert s["pose"].shape == (700, 4) and float(s["meta_period_s"]) == 2e-3
+    assert s["pose"][:, 0].max() > 0.2 / 12  # it overshot the static deflection
+    messages = read_log(log)
+    assert f"CAN log: {log} ({len(messages)} frames)" in out
+    assert all(abs(t) <= 1000 for torques in rpdo_torques(messages).values() for t in torques)
+
+
+def _reader(stream, lines):
+    for line in stream:
+        lines.put(line)
+    lines.put(None)
+
+
+def test_sigint_ends_with_drives_disabled_and_the_log_complete(tmp_path, gains_2ms):
+    log, signals = tmp_path / "run.log", tmp_path / "run.npz"
+    env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "design.cli", "hil", "--gains", str(gains_2ms), "--virtual", "--period-ms", "2",
+         "--duration", "120", "--log", str(log), "--signals", str(signals)],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=_reader, args=(proc.stdout, lines), daemon=True).start()
+    out = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            line = lines.get(timeout=max(deadline - time.monotonic(), 0.1))
+            assert line is not None, "".join(out)
+            out.append(line)
+            if "loop running" in line:
+                break
+        time.sleep(0.5)  # let it cycle
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    while (line := lines.get(timeout=10)) is not None:
+        out.append(line)
+    text = "".join(out)
+    assert code == 130, text
+    assert "trip: interrupted (SIGINT)" in text
+    for node_id in (1, 2, 3, 4):
+        assert f"node {node_id} READY TO SWITCH ON, target torque 0" in text  # the emulated drives themselves
+
+    s = np.load(signals)
+    cycles = s["t_s"].shape[0]
+    assert cycles > 10 and str(s["meta_trip"]) == "interrupted (SIGINT)"
+    messages = read_log(log)
+    assert f"({len(messages)} frames)" in text
+    f = frames(messages)
+    syncs = [i for i, (cob, _) in enumerate(f) if cob == 0x080]
+    assert len(syncs) == cycles
+    for node_id in (1, 2, 3, 4):  # every SYNC answered by each drive's position TPDO, and all logged
+        assert sum(cob == 0x180 + node_id for cob, _ in f) == cycles
+    torques = rpdo_torques(messages)
+    assert all(len(t) >= cycles for t in torques.values())
+    assert all(abs(t) <= 1000 for t_node in torques.values() for t in t_node)
+    for node_id in (1, 2, 3, 4):
+        assert last_rpdo(messages, node_id) == (0, 0x06)
+    after_loop = f[syncs[-1]:]
+    controlwords = [struct.unpack("<hH", d)[1] for cob, d in after_loop if cob == 0x201]
+    assert controlwords[-2:] == [0x02, 0x06]  # quick stop, then disable

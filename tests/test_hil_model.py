@@ -1,0 +1,173 @@
+"""hil.model: the ragnar_jax plant behind the virtual drives and the controller in the loop."""
+
+import os
+import sys
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+import ragnar_jax as rj
+from ragnar_jax.controller import ControllerConfig, Gains, control_update, home_masses
+from ragnar_jax.controller import init_state as controller_init_state
+from ragnar_jax import kernels
+from ragnar_jax.integrate import PlantState, rk4_step
+from ragnar_jax.metrics import overshoot
+from ragnar_jax.simulate import simulate, step_scenario
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_hil_support import assert_log_complete, last_rpdo, read_log, rpdo_torques  # noqa: E402
+
+from hil.drive import DriveSettings  # noqa: E402
+from hil.loop import Runner, RunnerConfig  # noqa: E402
+from hil.model import EstimateLost, PlantLeftReachableSet, RagnarPlant, make_controller  # noqa: E402
+from hil.virtual import VirtualConfig, VirtualRagnar  # noqa: E402
+
+HOME = np.array([0.0, 0.0, -0.45, 0.0])
+OFF_HOME = np.array([0.1, -0.1, -0.4, 0.1])
+TUNED = Gains(np.array([12.0, 8.0, 4.0, 0.05]), np.full(4, 0.69), "scheduled")
+PERIOD = 2e-3
+FAST = DriveSettings(sdo_timeout_s=0.05, state_timeout_s=0.2, shutdown_timeout_s=0.05)
+
+
+def test_plant_step_is_the_library_rk4(params):
+    """Two substeps of 1 ms are ragnar_jax's rk4_step twice; theta is the IK of the pose and
+    theta_dot its derivative along the motion."""
+    tau, wrench = np.array([0.3, -0.2, 0.1, 0.4]), np.array([0.5, -0.3, 0.2, 0.01])
+    plant = RagnarPlant(params, OFF_HOME, pose_dot=[0.01, 0.02, -0.01, 0.1], dt_s=1e-3)
+    plant.set_wrench(wrench)
+    plant.step(tau, 2e-3)
+    state = PlantState(OFF_HOME, np.array([0.01, 0.02, -0.01, 0.1]))
+    for _ in range(2):
+        state, disc = rk4_step(params, state, tau, wrench, 1e-3)
+        assert float(disc) > 0
+    np.testing.assert_allclose(plant.pose(), np.asarray(state.pose), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(plant.pose_dot(), np.asarray(state.pose_dot), rtol=0, atol=1e-11)
+    assert plant.time_s == pytest.approx(2e-3)
+    ik = lambda z: np.asarray(rj.inverse_kinematics(params, z).theta)  # noqa: E731
+    np.testing.assert_allclose(plant.theta(), ik(plant.pose()), atol=1e-13)
+    eps = 1e-6
+    fd = (ik(plant.pose() + eps * plant.pose_dot()) - ik(plant.pose() - eps * plant.pose_dot())) / (2 * eps)
+    np.testing.assert_allclose(plant.theta_dot(), fd, rtol=1e-6, atol=1e-9)
+
+
+def test_plant_splits_any_duration_into_equal_substeps(params):
+    plant = RagnarPlant(params, HOME, dt_s=1e-3)
+    plant.step(np.zeros(4), 1.5e-3)  # two substeps of 0.75 ms
+    state = PlantState(HOME, np.zeros(4))
+    for _ in range(2):
+        state, _ = rk4_step(params, state, np.zeros(4), np.zeros(4), 0.75e-3)
+    np.testing.assert_allclose(plant.pose(), np.asarray(state.pose), atol=1e-14)
+    assert plant.pose()[2] < HOME[2]  # it falls
+
+
+def test_plant_that_falls_to_full_stretch_says_so_and_stays_put(params):
+    """No torque: the robot falls from home and its arms reach full stretch after about 0.33 s
+    (MODEL.md section 4); the step that crosses it raises, and the state stays the last valid one."""
+    plant = RagnarPlant(params, HOME, dt_s=1e-3)
+    with pytest.raises(PlantLeftReachableSet, match="left the reachable set at t = 0.3") as err:
+        for _ in range(1000):
+            plant.step(np.zeros(4), 1e-3)
+    assert "full stretch" in str(err.value)
+    assert 0.3 <= plant.time_s < 0.4
+    pose = plant.pose()
+    assert np.all(np.isfinite(pose)) and np.all(np.isfinite(plant.theta()))
+    with pytest.raises(PlantLeftReachableSet):
+        plant.step(np.zeros(4), 1e-3)
+    np.testing.assert_array_equal(plant.pose(), pose)
+
+
+def test_plant_refuses_an_unreachable_start(params):
+    with pytest.raises(ValueError, match="unreachable: arm"):
+        RagnarPlant(params, [0.0, 0.0, -0.1, 0.0])
+
+
+def test_controller_is_control_update_and_holds_the_robot(params):
+    """At rest at the reference the torque is the static holding torque: the same numbers as
+    ragnar_jax's control_update, and it keeps the plant still."""
+    theta = np.asarray(rj.inverse_kinematics(params, OFF_HOME).theta)
+    init_state, control_step = make_controller(params, TUNED, PERIOD, reference=OFF_HOME)
+    state = init_state(theta)
+    np.testing.assert_allclose(state.pose, OFF_HOME, atol=1e-10)
+    state, tau = control_step(state, theta, 0.0)
+    assert tau.shape == (4,) and isinstance(tau, np.ndarray)
+    ar = kernels.arms(params)
+    col = lambda x: np.asarray(x, dtype=np.float64).reshape(4, 1)  # noqa: E731
+    ref_state = controller_init_state(params, col(OFF_HOME), col(theta))
+    _, out = control_update(params, ar, "scheduled", col(TUNED.kp), col(TUNED.zeta), home_masses(params)[:, None],
+                            ControllerConfig(), ref_state, col(theta), col(OFF_HOME), PERIOD)
+    np.testing.assert_allclose(tau, np.asarray(out.tau)[:, 0], rtol=1e-9, atol=1e-12)
+    plant = RagnarPlant(params, OFF_HOME)
+    for _ in range(100):
+        plant.step(tau, 1e-3)
+    np.testing.assert_allclose(plant.pose(), OFF_HOME, atol=1e-9)
+
+
+def test_controller_estimate_starts_cold_and_is_carried(params):
+    """Without a reference the start estimate is a cold-start FK, and it becomes the reference."""
+    theta = np.asarray(rj.inverse_kinematics(params, OFF_HOME).theta)
+    init_state, control_step = make_controller(params, TUNED, PERIOD)
+    state = init_state(theta)
+    np.testing.assert_allclose(state.pose, OFF_HOME, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(state.reference)[:, 0], state.pose)
+    moved = np.asarray(rj.inverse_kinematics(params, OFF_HOME + [0.001, 0, 0, 0]).theta)
+    state, tau = control_step(state, moved, 0.0)
+    np.testing.assert_allclose(state.pose, OFF_HOME + [0.001, 0, 0, 0], atol=1e-9)
+    state, tau_again = control_step(state, moved, PERIOD)
+    assert np.all(np.isfinite(tau)) and not np.allclose(tau, tau_again)  # the velocity estimate is carried
+
+
+def test_controller_says_when_it_loses_the_pose(params):
+    init_state, control_step = make_controller(params, TUNED, PERIOD)
+    with pytest.raises(EstimateLost, match="no pose found for the measured arm angles"):
+        init_state(np.array([1.5, -1.6, 1.6, -1.5]))  # no pose below the base on these IK branches
+    state = init_state(np.asarray(rj.inverse_kinematics(params, HOME).theta))
+    with pytest.raises(EstimateLost, match="forward kinematics lost the pose at t = 0.0100 s"):
+        control_step(state, np.array([0.2, 0.3, -0.2, -0.3]), 0.01)
+
+
+def test_lockstep_step_response_is_the_offline_simulate(params, tmp_path):
+    """A 0.2 N step on x at home with tuned-like gains, over the virtual bus in lockstep: the
+    logged pose estimates are simulate's (same period, no delay, quantised), and the overshoot
+    is within 1 percentage point of the offline plant's."""
+    n_cycles, k_wrench, wrench = 700, 50, np.array([0.2, 0.0, 0.0, 0.0])
+    channel = f"hil-model-{uuid.uuid4().hex}"
+    buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
+    robot = VirtualRagnar(buses[0], RagnarPlant(params, HOME, dt_s=1e-3),
+                          VirtualConfig(mode="lockstep", period_s=PERIOD))
+    config = RunnerConfig(period_s=PERIOD, paced=False, drive=FAST, can_log=tmp_path / "run.blf",
+                          signal_log=tmp_path / "run.npz")
+    init_state, control_step = make_controller(params, TUNED, PERIOD, reference=HOME)
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    try:
+        robot.start()
+        robot.set_wrench(wrench, at_cycle=k_wrench)
+        report = Runner(buses[1], config, control_step, init_state).run(n_cycles * PERIOD)
+        states = [robot.state(n) for n in (1, 2, 3, 4)]
+    finally:
+        robot.stop()
+        sniffed = []
+        while (msg := sniffer.recv(0)) is not None:
+            sniffed.append(msg)
+        for bus in (*buses, sniffer):
+            bus.shutdown()
+    assert report.clean and report.cycles == n_cycles, report.summary()
+    assert set(states) == {"READY TO SWITCH ON"}
+
+    scenario = step_scenario(HOME, wrench, wrench_time=k_wrench * PERIOD, control_period=PERIOD, dt=1e-3,
+                             duration=n_cycles * PERIOD, quantise=True, record_every=1)
+    traj = simulate(params, TUNED, scenario)
+    signals = np.load(tmp_path / "run.npz")
+    np.testing.assert_allclose(signals["pose"], np.asarray(traj.pose_estimate), atol=1e-9)
+    target = wrench[0] / TUNED.kp[0]
+    hil = float(overshoot(signals["pose"][:, 0] - signals["pose"][0, 0], target))
+    offline = float(overshoot(np.asarray(traj.pose)[:, 0] - HOME[0], target))
+    assert 0.01 < offline < 0.2  # a real overshoot, not a flat line
+    assert abs(hil - offline) <= 0.01, (hil, offline)
+
+    log = read_log(tmp_path / "run.blf")
+    assert_log_complete(log, sniffed)
+    for node_id, torques in rpdo_torques(log).items():
+        assert max(abs(t) for t in torques) <= 1000
+        assert last_rpdo(log, node_id) == (0, 0x06)
