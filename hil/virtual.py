@@ -635,22 +635,12 @@ class VirtualRagnar:
 
     # ---- object access ------------------------------------------------------------------
 
+    _LIVE = (0x6041, 0x6064, 0x606C, 0x6077, 0x6060, 0x6061, 0x6040, 0x6071)
+
     def _on_read(self, drv: _Drive, index: int, subindex: int):
         with self._lock:
-            if index == 0x6041:
-                return drv.statusword
-            if index == 0x6064:
-                return drv.counts
-            if index == 0x606C:
-                return drv.velocity_raw
-            if index == 0x6077:
-                return int(round(drv.applied_permille))
-            if index in (0x6060, 0x6061):
-                return drv.mode
-            if index == 0x6040:
-                return drv.controlword
-            if index == 0x6071:
-                return drv.target_permille
+            if index in self._LIVE:
+                return self._live(drv, index)
             if index == 0x603F:
                 return drv.fault_code
             if index == 0x1001:
