@@ -143,16 +143,17 @@ def transform_for(spec: TuneSpec) -> Transform:
 
 # ---------------------------------------------------------------- metrics and objective
 
-def scenario_metrics(params, traj, sset: ScenarioSet, kp):
-    """Exact step metrics per scenario from a run: overshoot (fraction), final error (fraction
-    of the static deflection), peak torque / limit, diverged."""
-    s = jnp.arange(len(sset.axis))
-    axis = jnp.asarray(sset.axis)
-    target = jnp.asarray(sset.step) / kp[axis]
+def scenario_metrics(params, traj, start_pose, axis, step, kp):
+    """Exact step metrics per scenario from a run of scenarios starting at start_pose (S, 4),
+    stepped on `axis` (S,) by `step` (S,): overshoot (fraction), final error (fraction of the
+    static deflection), peak torque / limit, diverged."""
+    s = jnp.arange(len(axis))
+    axis = jnp.asarray(axis)
+    target = jnp.asarray(step) / kp[axis]
     up = target > 0
     peak = jnp.where(up, traj.dz_max[s, axis], -traj.dz_min[s, axis])
     overshoot = peak / jnp.abs(target) - 1.0
-    final = traj.final_pose[s, axis] - jnp.asarray(sset.scenarios.start_pose)[s, axis]
+    final = traj.final_pose[s, axis] - jnp.asarray(start_pose)[s, axis]
     final_err = jnp.abs(final - target) / jnp.abs(target)
     torque = jnp.max(traj.peak_tau, axis=-1) / rj.arm_torque_limit(params)
     return overshoot, final_err, torque, traj.diverged
@@ -162,8 +163,8 @@ def _loss(u, params, scn: Scenario, axis, step, spec: TuneSpec, config: Controll
     tr = transform_for(spec)
     gains = tr.gains(u)
     traj = _run(params, params, gains, scn, config)
-    sset = ScenarioSet(scn, axis, step, None, None, None)
-    os, final_err, torque, div = scenario_metrics(params, traj, sset, gains.kp)
+    os, final_err, torque, div = scenario_metrics(params, traj, scn.start_pose, axis, step,
+                                                  gains.kp)
     target = jnp.asarray(spec.target_overshoot)[axis]
     err = jnp.sqrt((os - target) ** 2 + 1e-10)
     soft = spec.temperature * jax.nn.logsumexp(err / spec.temperature)
@@ -214,7 +215,8 @@ def evaluate(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec,
     """Exact metrics of gains on a scenario set (numpy), plus summary figures."""
     traj = sweep(params, gains, sset.scenarios, config=config, progress=progress)
     os, final_err, torque, div = (np.asarray(x) for x in
-                                  scenario_metrics(params, traj, sset, jnp.asarray(gains.kp)))
+                                  scenario_metrics(params, traj, sset.scenarios.start_pose,
+                                                   sset.axis, sset.step, jnp.asarray(gains.kp)))
     target = np.asarray(spec.target_overshoot)[sset.axis]
     err = np.abs(os - target)
     ok = ~div

@@ -254,7 +254,11 @@ def joint_angles(kin: Kinematics):
 
 def fk_newton(params: RobotParams, ar: Arms, cos_t, sin_t, guess, iterations: int,
               step_m: float = 0.05, step_rad: float = 0.3):
-    """Forward kinematics of a batch by damped Newton (see `kinematics.fk_core`).
+    """Forward kinematics of a batch by damped Newton, z <- z - s (2 J_a)^-1 g.
+
+    The step is scaled down so it moves the platform at most `step_m` and phi at most
+    `step_rad`: far from the solution it follows the Newton direction without overshooting,
+    near it the full quadratic step is taken.
 
     cos_t[i], sin_t[i] (B,) of the measured theta; guess 4 x (B,). Returns (pose 4 x (B,),
     residual (B,) m: max_i | |C_i - B_i| - l_d |).

@@ -13,7 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linalg4 import inv4, solve4
+from . import kernels
+from .linalg4 import inv4
 from .types import Array, Geometry, RobotParams
 
 
@@ -141,36 +142,13 @@ def constraint_core(geom: Geometry, theta, pose):
     return jnp.sum(u * u, axis=-1) - geom.distal_length ** 2
 
 
-def fk_core(geom: Geometry, theta, guess, iterations: int, step_m: float = 0.05,
-            step_rad: float = 0.3):
-    """Damped Newton z <- z - s (2 J_a)^-1 g with a static iteration count (MODEL.md section 3).
-
-    The step is scaled down so it moves the platform at most `step_m` and phi at most
-    `step_rad`: far from the solution it follows the Newton direction without overshooting,
-    near it the full quadratic step is taken. Returns (pose, residual m, converged).
-    """
-    b, _ = elbows_core(geom, jnp.cos(theta), jnp.sin(theta))
-    ld = geom.distal_length
-
-    def newton(z, _):
-        c, _, hd = _attachments(geom, z)
-        u = c - b
-        g = jnp.sum(u * u, axis=-1) - ld * ld
-        ja = jnp.concatenate([u, jnp.sum(u * hd, axis=-1, keepdims=True)], axis=-1)
-        dz, det = solve4(2.0 * ja, g)
-        ok = jnp.all(jnp.isfinite(dz)) & (jnp.abs(det) > 1e-300)
-        dz = jnp.where(ok, dz, 0.0)
-        norm_p = jnp.sqrt(jnp.maximum(jnp.sum(dz[:3] ** 2), 1e-30))
-        scale = jnp.minimum(step_m / jnp.maximum(norm_p, step_m),
-                            step_rad / jnp.maximum(jnp.abs(dz[3]), step_rad))
-        return z - scale * dz, None
-
-    z, _ = jax.lax.scan(newton, guess, None, length=iterations)
-    c, _, _ = _attachments(geom, z)
-    rod = jnp.sqrt(jnp.sum((c - b) ** 2, axis=-1))
-    residual = jnp.max(jnp.abs(rod - ld))
-    residual = jnp.where(jnp.all(jnp.isfinite(z)), residual, jnp.inf)
-    return z, residual
+def fk_core(params: RobotParams, theta, guess, iterations: int):
+    """Damped Newton z <- z - s (2 J_a)^-1 g with a static iteration count (MODEL.md section 3),
+    for one configuration: theta (4,), guess (4,) -> (pose (4,), residual m). The iteration is
+    `kernels.fk_newton`, the one the controller runs."""
+    z, residual = kernels.fk_newton(params, kernels.arms(params), jnp.cos(theta),
+                                    jnp.sin(theta), tuple(guess[k] for k in range(4)), iterations)
+    return jnp.stack(z), residual
 
 
 # ---------------------------------------------------------------- batching and input checks
@@ -341,7 +319,7 @@ FK_ITERATIONS = 10
 
 
 def _fk_full(params, theta, guess, iterations, tol):
-    z, residual = fk_core(params.geometry, theta, guess, iterations)
+    z, residual = fk_core(params, theta, guess, iterations)
     return FKResult(z, residual, residual < tol)
 
 
@@ -375,7 +353,7 @@ def cold_start_seeds(params: RobotParams, per_axis: int = 3):
 
 def _fk_cold_core(params, theta, seeds, iterations, tol):
     geom = params.geometry
-    z, residual = jax.vmap(lambda s: fk_core(geom, theta, s, iterations))(seeds)
+    z, residual = jax.vmap(lambda s: fk_core(params, theta, s, iterations))(seeds)
     back = jax.vmap(lambda zz: _ik_full(geom, zz))(z)
     dtheta = jnp.arctan2(jnp.sin(back.theta - theta), jnp.cos(back.theta - theta))
     mismatch = jnp.max(jnp.abs(dtheta), axis=-1)
