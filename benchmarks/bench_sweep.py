@@ -13,8 +13,11 @@ from __future__ import annotations
 
 import os
 
-# one XLA host device per core, before JAX starts: the sweep shards its batch over them
-os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count()}")
+from ragnar_jax.runtime import cpu_flags  # noqa: E402
+
+# the `ragnar` command's CPU flags, before JAX starts: one host device per core (the sweep
+# shards its batch over them)
+os.environ["XLA_FLAGS"] = cpu_flags()
 
 import argparse  # noqa: E402
 import re  # noqa: E402
@@ -104,7 +107,7 @@ def main() -> None:
     steps = int(round(args.duration / 1e-3))
     print(f"jax {jax.__version__}, {jax.device_count()} CPU device(s) on {os.cpu_count()} cores; "
           f"batch {n} x {args.duration} s, dt 1 ms, control period 2 ms, 'mass' law, "
-          f"delays 0/2/4 ms")
+          f"delays 0/2/4 ms; XLA_FLAGS={os.environ['XLA_FLAGS']}")
 
     results = {}
     for name, dtype in (("float64", None), ("float32", np.float32)):

@@ -31,6 +31,7 @@ from scipy.stats import qmc
 
 import ragnar_jax as rj
 from ragnar_jax.controller import ControllerConfig, Gains
+from ragnar_jax.integrate import has_friction
 from ragnar_jax.simulate import Scenario, _run
 from ragnar_jax.sweep import sweep
 from ragnar_jax.workspace import reachable_poses
@@ -159,10 +160,11 @@ def scenario_metrics(params, traj, start_pose, axis, step, kp):
     return overshoot, final_err, torque, traj.diverged
 
 
-def _loss(u, params, scn: Scenario, axis, step, spec: TuneSpec, config: ControllerConfig):
+def _loss(u, params, scn: Scenario, axis, step, spec: TuneSpec, config: ControllerConfig,
+          friction: bool = True):
     tr = transform_for(spec)
     gains = tr.gains(u)
-    traj = _run(params, params, gains, scn, config)
+    traj = _run(params, params, gains, scn, config, friction)
     os, final_err, torque, div = scenario_metrics(params, traj, scn.start_pose, axis, step,
                                                   gains.kp)
     target = jnp.asarray(spec.target_overshoot)[axis]
@@ -178,11 +180,12 @@ def _loss(u, params, scn: Scenario, axis, step, spec: TuneSpec, config: Controll
     return value, (jnp.max(err), jnp.mean(err), jnp.sum(div))
 
 
-@partial(jax.jit, static_argnames=("spec", "config"))
-def _value_and_grad(u, params, scn, axis, step, spec, config):
+@partial(jax.jit, static_argnames=("spec", "config", "friction"))
+def _value_and_grad(u, params, scn, axis, step, spec, config, friction=True):
     """Loss, its aux figures and its gradient by forward mode: one jvp per parameter."""
     def jvp(t):
-        return jax.jvp(lambda v: _loss(v, params, scn, axis, step, spec, config), (u,), (t,))
+        return jax.jvp(lambda v: _loss(v, params, scn, axis, step, spec, config, friction),
+                       (u,), (t,))
 
     (val, aux), (tan, _) = jax.vmap(jvp)(jnp.eye(u.shape[0], dtype=u.dtype))
     return val[0], jax.tree_util.tree_map(lambda a: a[0], aux), tan
@@ -194,7 +197,8 @@ def make_objective(params, spec: TuneSpec, sset: ScenarioSet,
     dtype = np.float32 if spec.precision == "float32" else np.float64
     scn = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), sset.scenarios)
     axis, step = jnp.asarray(sset.axis), jnp.asarray(sset.step, dtype)
-    return lambda u: _value_and_grad(u, params, scn, axis, step, spec, config)
+    friction = has_friction(params)
+    return lambda u: _value_and_grad(u, params, scn, axis, step, spec, config, friction)
 
 
 def optimizer_for(spec: TuneSpec):

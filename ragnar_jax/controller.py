@@ -171,7 +171,7 @@ def control_update(params: RobotParams, ar: kernels.Arms, law: str, kp, zeta, ma
     """
     pose, residual = kernels.fk_newton(params, ar, jnp.cos(theta), jnp.sin(theta),
                                        tuple(state.pose), config.fk_iterations)
-    pose = jnp.stack(pose)
+    pose = kernels.stack_rows(pose)
     if config.velocity == "difference":
         vel = (pose - state.pose) / period
         kin = None
@@ -181,7 +181,7 @@ def control_update(params: RobotParams, ar: kernels.Arms, law: str, kp, zeta, ma
         rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]  # J_a z_dot = J_b theta_dot
         vel, _ = solve4_entries([[rows[k][i] for k in range(4)] for i in range(4)],
                                 [kin.jb[i] * theta_dot[i] for i in range(4)])
-        vel = jnp.stack(vel)
+        vel = kernels.stack_rows(vel)
     if config.cutoff_hz is not None:
         alpha = 1.0 - np.exp(-2.0 * np.pi * config.cutoff_hz * period)
         vel = state.velocity + alpha * (vel - state.velocity)
@@ -197,12 +197,12 @@ def control_update(params: RobotParams, ar: kernels.Arms, law: str, kp, zeta, ma
                            jnp.broadcast_to(zeta[0], (bsz,)))
         damp = -jnp.einsum("bij,jb->ib", kv, vel)
     else:
-        diag = jnp.stack([tm.mass[(k, k)] for k in range(4)])
+        diag = kernels.stack_rows([tm.mass[(k, k)] for k in range(4)])
         damp = -damping_gains(law, kp, zeta, mass_home, diag) * vel
     force = [tm.coriolis[k] + tm.gravity[k] + damp[k] + kp[k] * err[k] for k in range(4)]
     # tau = J^T f = J_b J_a^-T f
     rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]
     y, _ = solve4_entries([[rows[r][c] for c in range(4)] for r in range(4)], force)  # J_a^T
-    tau = jnp.stack([kin.jb[i] * y[i] for i in range(4)])
+    tau = kernels.stack_rows([kin.jb[i] * y[i] for i in range(4)])
     ok = (residual < config.fk_tolerance) & jnp.all(jnp.isfinite(tau), axis=0)
     return ControllerState(pose, vel, theta), ControlOutput(tau, residual, ok)

@@ -53,18 +53,29 @@ def rk4(deriv, x, dt, unroll: bool = False):
     return _TM(lambda p, s: p + s, x, acc), aux
 
 
-def plant_step(params: RobotParams, ar: kernels.Arms, z, zd, tau, wrench, dt):
+def plant_step(params: RobotParams, ar: kernels.Arms, z, zd, tau, wrench, dt,
+               friction: bool = True):
     """RK4 of the plant in the kernels' layout: z, zd 4 x (B,), tau (4, B), wrench 4 x (B,).
 
-    Returns (z, zd, min discriminant over the four stages (B,)): negative means a stage
-    left the reachable set (a singularity), so the step is not valid.
+    friction=False leaves the joint friction out (static; for plants without it, see
+    `has_friction`). Returns (z, zd, min discriminant over the four stages (B,)): negative
+    means a stage left the reachable set (a singularity), so the step is not valid.
     """
     def deriv(x):
-        acc, disc = kernels.acceleration(params, ar, x[0], x[1], tau, wrench)
+        acc, disc = kernels.acceleration(params, ar, x[0], x[1], tau, wrench, friction)
         return (x[1], acc), disc
 
     (z, zd), discs = rk4(deriv, (tuple(z), tuple(zd)), dt)
     return z, zd, jnp.min(discs, axis=0)
+
+
+def has_friction(params: RobotParams) -> bool:
+    """False only when the friction coefficients are concrete zeros (the default robot): a
+    run may then leave the friction terms out. Traced coefficients count as friction."""
+    f = params.friction
+    if any(isinstance(x, jax.core.Tracer) for x in (f.coulomb, f.viscous)):
+        return True
+    return bool(np.any(np.asarray(f.coulomb) != 0) or np.any(np.asarray(f.viscous) != 0))
 
 
 def _rk4_flat(params, pose, pose_dot, tau, wrench, dt):

@@ -142,7 +142,9 @@ def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
     geo, inr = params.geometry, params.inertia
     lp, grav = geo.proximal_length, inr.gravity
     md, mp = inr.distal_mass, inr.proximal_mass
-    kin = kinematics(params, ar, z)
+    # one barrier per layer: without it XLA fuses the shared kinematics (and below, each
+    # arm's accelerations) into every consumer, so each entry of M and h recomputes them
+    kin = jax.lax.optimization_barrier(kinematics(params, ar, z))
     phid = zd[3]
     phid2 = phid * phid
     i_arm = inr.proximal_inertia + mp * lp * lp / 4.0
@@ -169,6 +171,7 @@ def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
         thdd = (rod[1] * c_bias[1] + rod[2] * c_bias[2] - td2 * dot3(rod, ddb)
                 + dot3(rod_dot, rod_dot)) * inv_jb
         acc = tuple(db[k] * thdd + ddb[k] * td2 + c_bias[k] for k in range(3))  # B + C bias
+        gm, thdd, acc = jax.lax.optimization_barrier((gm, thdd, acc))
         w = (db[0], db[1], db[2], db[1] * hd[1] + db[2] * hd[2])  # [I, hd]^T dB
         # proximal link (1/2 I_arm theta_dot^2) and distal rod (point mass at (B + C)/2)
         for a, b in SYM:
@@ -239,6 +242,19 @@ def acceleration(params: RobotParams, ar: Arms, z, zd, tau, wrench, with_frictio
     return tuple(acc), arm_min(tm.disc)
 
 
+def stack_rows(rows):
+    """Stack 4 (B,) rows into (4, B), each row computed once in its own vector loop.
+
+    Without the barrier XLA fuses the rows' whole expressions into the concatenation, whose
+    per-element row select keeps the loop from vectorising (3x slower end to end).
+    """
+    rows = [jnp.asarray(r) for r in rows]
+    out = jnp.zeros((len(rows),) + rows[0].shape, rows[0].dtype)
+    for i, r in enumerate(rows):
+        out = jax.lax.dynamic_update_index_in_dim(out, r, i, 0)
+    return out
+
+
 def mass_matrix(mass: dict):
     """Full (B, 4, 4) array from the upper entries."""
     full = lambda v: jnp.asarray(v)  # noqa: E731
@@ -249,7 +265,7 @@ def mass_matrix(mass: dict):
 
 def joint_angles(kin: Kinematics):
     """theta (4, B) rad from a kinematics evaluation."""
-    return jnp.stack([2.0 * jnp.arctan(t) for t in kin.tan_half])
+    return stack_rows([2.0 * jnp.arctan(t) for t in kin.tan_half])
 
 
 def fk_newton(params: RobotParams, ar: Arms, cos_t, sin_t, guess, iterations: int,

@@ -10,9 +10,25 @@ import os
 from pathlib import Path
 
 
-def setup(cache_dir: str | os.PathLike | None = None) -> None:
-    """float64 for the model, and JAX's persistent compilation cache so a second run starts
-    fast (default `~/.cache/ragnar-jax/jax`, or $RAGNAR_CACHE_DIR)."""
+def cpu_flags(devices: int | None = None) -> str:
+    """XLA_FLAGS for the CPU backend: one host device per core, which `sweep` and `tune`
+    shard their batches over. Flags already in $XLA_FLAGS win.
+
+    (`--xla_cpu_prefer_vector_width=512` was tried on AVX-512 and rejected: with jax 0.10.2
+    it miscompiles the batched controller, every run loses its FK estimate at t = 0.)
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return flags
+    return f"{flags} --xla_force_host_platform_device_count={devices or os.cpu_count() or 1}".strip()
+
+
+def setup(cache_dir: str | os.PathLike | None = None, cpu_devices: int | None = None) -> None:
+    """float64 for the model, the CPU flags of `cpu_flags` (cpu_devices host devices, default
+    one per core), and JAX's persistent compilation cache so a second run starts fast
+    (default `~/.cache/ragnar-jax/jax`, or $RAGNAR_CACHE_DIR). Call before JAX starts its
+    backend (the first array made)."""
+    os.environ["XLA_FLAGS"] = cpu_flags(cpu_devices)
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import kernels, sampled
 from .controller import ControllerConfig, Gains, control_update, home_masses, init_state
-from .integrate import plant_step
+from .integrate import has_friction, plant_step
 from .kinematics import as_batch
 from .types import Array, RobotParams
 
@@ -187,8 +187,9 @@ def _measure(params, ar, z, quantise):
 
 
 def _run(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
-         config: ControllerConfig) -> Trajectory:
-    """The batched core: scenario leaves (B, ...), gains (B, 4) or (4,)."""
+         config: ControllerConfig, friction: bool = True) -> Trajectory:
+    """The batched core: scenario leaves (B, ...), gains (B, 4) or (4,). friction (static):
+    whether the plant's friction terms are computed (`has_friction(params)`)."""
     dt, period, n_sub = scn.dt, scn.control_period, scn.substeps
     batch = scn.start_pose.shape[0]
     dtype = jnp.asarray(scn.start_pose).dtype  # float64, or float32 for fast sweeps
@@ -240,20 +241,21 @@ def _run(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
         running = status == 0
         cmd = jnp.where(running, sampled.torque_command(drive, out.tau, scn.quantise), 0.0)
         ctrl = jax.tree_util.tree_map(lambda new, old: jnp.where(running, new, old), ctrl, c.ctrl)
-        act = c.act
-        if delayed:  # before t = 0 the first command was in force
-            act = act._replace(buffer=jnp.where(c.k == 0, cmd[None], act.buffer))
+
         def substep(sc, j):
             z, zd, meas, act, status, t_div, dz_max, dz_min, peak = sc
             if delayed:
                 act = sampled.delay_push(act, cmd)
-                tau = sampled.delay_read(act, d_act)
+                # before t = 0 the first command was in force: read no further back than
+                # the first sample pushed (c.k * n_sub + j steps ago)
+                pushed = (c.k * n_sub + j).astype(dtype)
+                tau = sampled.delay_read(act, jnp.minimum(d_act, pushed))
             else:
                 tau = cmd
             t_j = t_now + j.astype(dtype) * dt
             w = jnp.where(t_j >= t_wrench - 1e-9 * dt, wrench, 0.0)
-            z1, zd1, disc = plant_step(plant, ar_p, z, zd, tau, w, dt)
-            z1, zd1 = jnp.stack(z1), jnp.stack(zd1)
+            z1, zd1, disc = plant_step(plant, ar_p, z, zd, tau, w, dt, friction)
+            z1, zd1 = kernels.stack_rows(z1), kernels.stack_rows(zd1)
             finite = jnp.all(jnp.isfinite(z1), axis=0) & jnp.all(jnp.isfinite(zd1), axis=0)
             inside = jnp.all((z1 >= lo) & (z1 <= hi), axis=0)
             code = jnp.where(~finite, int(Status.NONFINITE),
@@ -272,7 +274,7 @@ def _run(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
                 meas = sampled.delay_push(meas, _measure(params, ar_p, z, scn.quantise))
             return (z, zd, meas, act, status, t_div, dz_max, dz_min, peak), None
 
-        sub = (c.z, c.zd, c.meas, act, status, t_div, c.dz_max, c.dz_min, c.peak_tau)
+        sub = (c.z, c.zd, c.meas, c.act, status, t_div, c.dz_max, c.dz_min, c.peak_tau)
         sub, _ = jax.lax.scan(substep, sub, jnp.arange(n_sub))
         z, zd, meas, act, status, t_div, dz_max, dz_min, peak = sub
         new = _Carry(z, zd, ctrl, meas, act, cmd, status, t_div, dz_max, dz_min, peak, c.k + 1)
@@ -293,7 +295,7 @@ def _run(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
         final_pose=carry.z.T, final_pose_dot=carry.zd.T)
 
 
-_run_jit = jax.jit(_run, static_argnames=("config",))
+_run_jit = jax.jit(_run, static_argnames=("config", "friction"))
 
 
 def _check_inputs(gains: Gains, scenario: Scenario):
@@ -311,7 +313,7 @@ def simulate_batch(params: RobotParams, gains: Gains, scenarios: Scenario,
     gains kp/zeta (B, 4) or (4,). Returns a Trajectory with leading axis B."""
     _check_inputs(gains, scenarios)
     cparams = params if controller_params is None else controller_params
-    return _run_jit(params, cparams, gains, scenarios, config)
+    return _run_jit(params, cparams, gains, scenarios, config, has_friction(params))
 
 
 def simulate(params: RobotParams, gains: Gains, scenario: Scenario,
@@ -323,5 +325,5 @@ def simulate(params: RobotParams, gains: Gains, scenario: Scenario,
     cparams = params if controller_params is None else controller_params
     one = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], scenario)
     g1 = Gains(jnp.asarray(gains.kp)[None], jnp.asarray(gains.zeta)[None], gains.damping_law)
-    traj = _run_jit(params, cparams, g1, one, config)
+    traj = _run_jit(params, cparams, g1, one, config, has_friction(params))
     return traj._replace(**{k: v[0] for k, v in traj._asdict().items() if k != "t"})

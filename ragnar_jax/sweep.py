@@ -23,10 +23,11 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .controller import ControllerConfig, Gains
+from .integrate import has_friction
 from .simulate import Scenario, Trajectory, _check_inputs, _run
 from .types import RobotParams
 
-_run_sharded = jax.jit(_run, static_argnames=("config",))
+_run_sharded = jax.jit(_run, static_argnames=("config", "friction"))
 
 
 def batch_size(scenarios: Scenario) -> int:
@@ -77,6 +78,7 @@ def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
     gains_all = Gains(np.asarray(gains.kp, real), np.asarray(gains.zeta, real),
                       gains.damping_law)
     n_chunks = math.ceil(n / size)
+    friction = has_friction(params)
     show = n_chunks > 1 if progress is None else progress
     outs = []
     from tqdm.auto import tqdm
@@ -87,7 +89,7 @@ def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
         g = gains_all
         if per_row:
             g = shard(_pad(_take(gains_all, sl), size))
-        traj = _run_sharded(params, cparams, g, part, config)
+        traj = _run_sharded(params, cparams, g, part, config, friction)
         outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x), traj))
     keep = lambda xs: np.concatenate(xs, axis=0)[:n]  # noqa: E731
     fields = {k: keep([o._asdict()[k] for o in outs]) for k in Trajectory._fields if k != "t"}
