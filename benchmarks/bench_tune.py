@@ -9,12 +9,17 @@ persistent cache is off here so the figure includes compilation).
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import time
 from pathlib import Path
 
-import jax
-import numpy as np
+from ragnar_jax.runtime import cpu_flags
+
+os.environ["XLA_FLAGS"] = cpu_flags()  # as `ragnar tune`: one CPU device per core
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -56,7 +61,7 @@ def main() -> None:
     print(f"held-out ({summary['heldout_scenarios']} scenarios): worst |OS - OS*| "
           f"{tuned['worst_pp']:.2f} pp, mean {tuned['mean_pp']:.2f} pp, "
           f"{tuned['divergences']} divergences; kp = {tuned['kp']}")
-    print(f"peak memory (max RSS) {rss:.2f} GiB")
+    print(f"peak memory (max RSS) {rss:.2f} GiB; {jax.device_count()} CPU device(s)")
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ import numpy as np
 import ragnar_jax as rj
 from ragnar_jax.controller import Gains
 from ragnar_jax.io import GainsFile, params_digest, save_gains
-from ragnar_jax.simulate import simulate_batch
 
 from . import tune_plots
 from .spec import TuneSpec
@@ -34,28 +33,19 @@ def gains_file(params, spec: TuneSpec, gains: Gains, heldout: dict, delays, comm
                  "peak_torque_over_limit": heldout["peak_torque_over_limit"]})
 
 
-def _responses(params, gains: Gains, held: ScenarioSet, m: dict, spec: TuneSpec):
+def _responses(gains: Gains, held: ScenarioSet, m: dict):
     """Recorded step responses of the best and the worst held-out scenario."""
     err = np.where(np.isfinite(m["abs_error"]), m["abs_error"], np.inf)
     picks = [("best", int(np.nanargmin(err))), ("worst", int(np.argmax(np.where(
         np.isfinite(err), err, -1))))]
-    idx = np.array([i for _, i in picks])
-    scn = held.scenarios
-    one = scn.replace(record_every=1)
-    part = type(scn)(*(np.asarray(getattr(scn, f))[idx] for f in
-                       ("start_pose", "reference", "wrench", "wrench_time", "measurement_delay",
-                        "actuation_delay", "payload")),
-                     **{k: getattr(one, k) for k in ("dt", "control_period", "duration",
-                                                     "quantise", "max_delay", "record_every",
-                                                     "margin_m", "margin_rad")})
-    traj = simulate_batch(params, gains, part)
+    traj, start = m["trajectory"], np.asarray(held.scenarios.start_pose)
     runs = []
-    for (label, i), k in zip(picks, range(len(idx))):
+    for label, i in picks:
         a = held.axis[i]
-        dz = np.asarray(traj.pose[k, :, a]) - np.asarray(scn.start_pose)[i, a]
+        dz = np.asarray(traj.pose[i, :, a]) - start[i, a]
         target = held.step[i] / float(np.asarray(gains.kp)[a])
         runs.append((f"{label}: {'xyz'[a] if a < 3 else 'phi'} step at "
-                     f"{np.round(np.asarray(scn.start_pose)[i], 3).tolist()}, delay "
+                     f"{np.round(start[i], 3).tolist()}, delay "
                      f"{1e3 * held.delay[i]:.1f} ms, OS {100 * m['overshoot'][i]:.1f} %",
                      dz, target))
     return np.asarray(traj.t), runs
@@ -78,7 +68,7 @@ def run_tune(params, spec: TuneSpec, out: Path, command: str, progress: bool = T
     tune_plots.loss_curve(res.history, out / "loss.png")
     tune_plots.overshoot_vs_delay(base, res.heldout_metrics, names, target,
                                   out / "overshoot_vs_delay.png")
-    t, runs = _responses(params, res.gains, res.heldout, res.heldout_metrics, spec)
+    t, runs = _responses(res.gains, res.heldout, res.heldout_metrics)
     tune_plots.step_responses(t, runs, out / "step_responses.png")
     summary = {"rows": rows, "history": res.history, "heldout_scenarios": len(res.heldout.axis),
                "train_scenarios": len(res.train_metrics["axis"])}

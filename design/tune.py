@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from scipy.stats import qmc
 
 import ragnar_jax as rj
@@ -83,8 +84,14 @@ def sample_poses(params, spec: TuneSpec, n: int, seed: int) -> np.ndarray:
                      f"{spec.parallel_margin}; widen the box or lower the margins")
 
 
-def scenario_set(spec: TuneSpec, poses, delays) -> ScenarioSet:
-    """Every pose x delay x stepped axis, one step at t = 0, reference held at the pose."""
+def _divisor_near(n: int, x: float) -> int:
+    """The divisor of n closest to x (at least 1)."""
+    return min((d for d in range(1, n + 1) if n % d == 0), key=lambda d: abs(d - x))
+
+
+def scenario_set(spec: TuneSpec, poses, delays, record: bool = False) -> ScenarioSet:
+    """Every pose x delay x stepped axis, one step at t = 0, reference held at the pose.
+    record=True keeps about 100 samples of every run (for plots); otherwise one."""
     rows = [(p, d, a) for p in range(len(poses)) for d in delays for a in spec.axes]
     pidx = np.array([r[0] for r in rows])
     delay = np.array([r[1] for r in rows], dtype=float)
@@ -99,6 +106,8 @@ def scenario_set(spec: TuneSpec, poses, delays) -> ScenarioSet:
                    control_period=spec.control_period_s,
                    duration=periods * spec.control_period_s, quantise=False,
                    max_delay=float(max(delays)), record_every=periods).check()
+    if record:  # about 100 samples per run, for plots (the metrics need none)
+        scn = scn.replace(record_every=_divisor_near(periods, periods / 100)).check()
     return ScenarioSet(scn, axis, step, pidx, delay, np.asarray(poses, float))
 
 
@@ -195,10 +204,23 @@ def make_objective(params, spec: TuneSpec, sset: ScenarioSet,
                    config: ControllerConfig = ControllerConfig()):
     """u -> (loss, (worst, mean, divergences), gradient), compiled once per spec and shape."""
     dtype = np.float32 if spec.precision == "float32" else np.float64
-    scn = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), sset.scenarios)
-    axis, step = jnp.asarray(sset.axis), jnp.asarray(sset.step, dtype)
+    scn = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), sset.scenarios)
+    axis, step = np.asarray(sset.axis), np.asarray(sset.step, dtype)
+    devices = jax.devices()
+    if len(devices) > 1 and len(axis) % len(devices) == 0:
+        # the scenarios split over every device (one per core on a CPU); the loss's sums
+        # over scenarios become a cross-device reduction
+        rows = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+        put = lambda x: jax.device_put(x, rows)  # noqa: E731
+    else:
+        put = jnp.asarray
+    scn = jax.tree_util.tree_map(put, scn)
+    axis, step = put(axis), put(step)
     friction = has_friction(params)
-    return lambda u: _value_and_grad(u, params, scn, axis, step, spec, config, friction)
+    # u goes in as a host array: after an optimiser step it is replicated over the devices,
+    # and a new input sharding would compile the objective a second time
+    return lambda u: _value_and_grad(np.asarray(u), params, scn, axis, step, spec, config,
+                                     friction)
 
 
 def optimizer_for(spec: TuneSpec):
@@ -216,8 +238,28 @@ def optimizer_for(spec: TuneSpec):
 
 def evaluate(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec,
              config: ControllerConfig = ControllerConfig(), progress: bool = False) -> dict:
-    """Exact metrics of gains on a scenario set (numpy), plus summary figures."""
-    traj = sweep(params, gains, sset.scenarios, config=config, progress=progress)
+    """Exact metrics of gains on a scenario set (numpy), plus summary figures; "trajectory"
+    holds the runs."""
+    return evaluate_sets(params, gains, [sset], spec, config, progress)[0]
+
+
+def evaluate_sets(params, gains: Gains, sets, spec: TuneSpec,
+                  config: ControllerConfig = ControllerConfig(), progress: bool = False) -> list:
+    """`evaluate` on each of several scenario sets with the same static settings, in one
+    sweep (one compilation)."""
+    scn = jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]),
+                                 *[s.scenarios for s in sets])
+    traj = sweep(params, gains, scn, config=config, progress=progress)
+    out, start = [], 0
+    for sset in sets:
+        sl = slice(start, start + len(sset.axis))
+        start = sl.stop
+        part = traj._replace(**{k: v[sl] for k, v in traj._asdict().items() if k != "t"})
+        out.append(_summary(params, gains, sset, spec, part))
+    return out
+
+
+def _summary(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec, traj) -> dict:
     os, final_err, torque, div = (np.asarray(x) for x in
                                   scenario_metrics(params, traj, sset.scenarios.start_pose,
                                                    sset.axis, sset.step, jnp.asarray(gains.kp)))
@@ -234,6 +276,7 @@ def evaluate(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec,
         "divergences": int(div.sum()),
         "peak_torque_over_limit": float(max(0.0, np.max(torque) - 1.0)),
         "settled": float(np.mean(final_err[ok] <= 0.02)) if ok.any() else 0.0,
+        "trajectory": traj,
     }
 
 
@@ -244,7 +287,7 @@ def heldout_set(params, spec: TuneSpec, train_poses) -> ScenarioSet:
     mids = [(a + b) / 2 for a, b in zip(d[:-1], d[1:])]
     dist = np.min(np.linalg.norm(poses[:, None, :] - np.asarray(train_poses)[None], axis=-1))
     assert dist > 0, "held-out poses must differ from the training poses"
-    return scenario_set(spec, poses, sorted(d + mids))
+    return scenario_set(spec, poses, sorted(d + mids), record=True)
 
 
 # ---------------------------------------------------------------- the tuner
@@ -285,9 +328,10 @@ def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig = Cont
     bar.close()
     g = tr.gains(best[1])
     gains = Gains(np.asarray(g.kp, np.float64), np.asarray(g.zeta, np.float64), spec.damping_law)
-    train_metrics = evaluate(params, gains, train, spec, config)
     held = heldout_set(params, spec, train_poses)
-    heldout_metrics = evaluate(params, gains, held, spec, config, progress=progress)
+    train_rec = scenario_set(spec, train_poses, list(spec.delays_s), record=True)
+    train_metrics, heldout_metrics = evaluate_sets(params, gains, [train_rec, held], spec, config,
+                                                   progress=progress)
     return TuneResult(gains, history, train_metrics, heldout_metrics, spec, held)
 
 

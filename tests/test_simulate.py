@@ -228,3 +228,22 @@ def test_float32_sweep_is_single_precision_throughout_and_close(params):
     os32 = f32.dz_max[:, 0] / (0.2 / 12.0)
     np.testing.assert_allclose(os32[0], os64[0], atol=1e-3)  # the x step: 0.1 point
     np.testing.assert_allclose(f32.pose, np.asarray(ref.pose), atol=2e-5)
+
+
+def test_frictionless_plants_skip_the_friction_terms_exactly(params):
+    """`has_friction` is False only for concrete zero coefficients; leaving the terms out of
+    such a plant changes nothing."""
+    from ragnar_jax.integrate import has_friction
+    from ragnar_jax.simulate import _run_jit
+
+    assert not has_friction(params)
+    assert has_friction(rj.params.with_report_friction(params))
+    scn = step_scenario(POSE, (0.2, 0.0, 0.0, 0.0), duration=0.1, measurement_delay=0.004)
+    one = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], scn)
+    g1 = Gains(GAINS.kp[None], GAINS.zeta[None], GAINS.damping_law)
+    with_terms = _run_jit(params, params, g1, one, ControllerConfig(), True)
+    without = _run_jit(params, params, g1, one, ControllerConfig(), False)
+    np.testing.assert_allclose(np.asarray(without.pose), np.asarray(with_terms.pose), rtol=0,
+                               atol=1e-15)
+    rough = simulate(rj.params.with_report_friction(params), GAINS, scn)
+    assert np.abs(np.asarray(rough.pose) - np.asarray(without.pose[0])).max() > 1e-6
