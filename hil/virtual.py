@@ -22,7 +22,8 @@ so 0x6064 read by SDO before the first SYNC is theta(0).
 
 ``mode="realtime"``: a clock thread advances the plant by the wall-clock time elapsed since its
 last tick (ticks every realtime_tick_s, from the first SYNC on) with the torque applied at that
-moment; an RPDO takes effect at the next tick; SYNC samples the plant as of its last tick.
+moment, in whole ticks (the remainder carries over); an RPDO takes effect at the next tick; the encoders are read at every tick, so SYNC
+reports the plant as of its last tick (and answers without touching the plant).
 
 Heartbeats are sent by wall clock in both modes. A quick stop completes at once (option code 2
 with an instantaneous ramp): QUICK STOP ACTIVE passes straight to SWITCH ON DISABLED.
@@ -34,7 +35,7 @@ import struct
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, NamedTuple, Protocol
+from typing import Any, Callable, Iterable, NamedTuple, Protocol
 
 import can
 import canopen
@@ -248,7 +249,7 @@ class _Drive:
     heartbeat_stopped: bool = False
     tpdo: list[_TpdoState] = field(default_factory=lambda: [_TpdoState() for _ in range(4)])
     rpdo_cob_ids: dict[int, int] = field(default_factory=dict)  # cob id -> rpdo number 0..3
-    pdo_cache: dict[tuple[str, int], _PdoConfig] = field(default_factory=dict)
+    pdo_cache: dict[tuple[str, int], Any] = field(default_factory=dict)  # _PdoConfig, and the TPDO plan
     max_torque_permille: int = 0  # 0x6072
     torque_slope_permille_per_s: int = 0  # 0x6087
     mode: int = 0  # 0x6060
@@ -485,8 +486,13 @@ class VirtualRagnar:
                             task.next_due = max(task.next_due + task.period_s, now)
                             self._outgoing(task.can_id, task.data)
                     if self.config.mode == "realtime" and self._last_tick is not None:
-                        self._advance(now - self._last_tick)
-                        self._last_tick = now
+                        # whole ticks only (the rest carries over): one plant substep per tick
+                        # when the tick is the plant's dt, instead of two short ones
+                        n_ticks = int((now - self._last_tick) / tick)
+                        if n_ticks > 0:
+                            self._advance(n_ticks * tick)
+                            self._last_tick += n_ticks * tick
+                            self._sample()  # what the next SYNC reports: the plant as of now
                         self._release_delayed(now)
                         for drv in self.drives:
                             self._event_tpdos(drv)
@@ -494,7 +500,7 @@ class VirtualRagnar:
                     self.errors.append(f"clock thread: {exc!r}")
                 due = [task.next_due for task in self._tasks]
                 if self.config.mode == "realtime" and self._last_tick is not None:
-                    due.append(now + tick)
+                    due.append(self._last_tick + tick)
                 wait = min(due) - time.monotonic() if due else 0.05
                 self._wake.wait(min(max(wait, 0.0), 0.05))
 
@@ -565,16 +571,16 @@ class VirtualRagnar:
             elif self._last_tick is None:
                 self._last_tick = time.monotonic()  # the real-time plant clock starts at SYNC 0
                 self._wake.notify_all()
-            for action in self._scheduled.pop(k, []):
+            actions = self._scheduled.pop(k, [])
+            for action in actions:
                 action()
-            self._sample()
+            if self.config.mode == "lockstep" or actions:
+                self._sample()  # in real time the clock thread samples after every tick
             for drv in self.drives:
                 if drv.node.nmt.state != "OPERATIONAL":
                     continue
-                for n in range(4):
-                    tt = self._tpdo_transmission(drv, n)
-                    if tt is None or tt > 240:
-                        continue
+                sync_plan, _ = self._tpdo_plan(drv)
+                for n, tt in sync_plan:
                     st = drv.tpdo[n]
                     if tt == 0:
                         data_now = self._pack(drv, n)
@@ -777,14 +783,22 @@ class VirtualRagnar:
         st.last_data, st.last_time = data, self._now()
         self._outgoing(self._pdo(drv, "tpdo", n).cob_id, data)
 
+    def _tpdo_plan(self, drv: _Drive) -> tuple[tuple[tuple[int, int], ...], tuple[int, ...]]:
+        """The valid TPDOs as ((n, transmission type) of the SYNC ones, n of the event-driven
+        ones), cached with the PDO parameters."""
+        plan = drv.pdo_cache.get(("plan", 0))
+        if plan is None:
+            types = [(n, self._tpdo_transmission(drv, n)) for n in range(4)]
+            plan = drv.pdo_cache[("plan", 0)] = (
+                tuple((n, tt) for n, tt in types if tt is not None and tt <= 240),
+                tuple(n for n, tt in types if tt in (254, 255)))
+        return plan
+
     def _event_tpdos(self, drv: _Drive) -> None:
         """Event-driven TPDOs (254/255): sent on a change of their data or when the event timer expires."""
         if drv.node.nmt.state != "OPERATIONAL":
             return
-        for n in range(4):
-            tt = self._tpdo_transmission(drv, n)
-            if tt not in (254, 255):
-                continue
+        for n in self._tpdo_plan(drv)[1]:
             data = self._pack(drv, n)
             st = drv.tpdo[n]
             timer_ms = self._pdo(drv, "tpdo", n).event_timer_ms

@@ -147,7 +147,7 @@ def read_log(path: Path) -> list[can.Message]:
 
 
 def rpdo_torques(messages, node_ids=(1, 2, 3, 4)):
-    """Every RPDO1 torque per node, in order (combined layout: <hH)."""
+    """Every RPDO1 torque per node, in order (either layout: the torque is its first INT16)."""
     out = {n: [] for n in node_ids}
     for cob, data in frames(messages):
         if 0x201 <= cob <= 0x27F and cob - 0x200 in out:
@@ -156,9 +156,17 @@ def rpdo_torques(messages, node_ids=(1, 2, 3, 4)):
 
 
 def last_rpdo(messages, node_id):
+    """(torque, controlword) last sent to a node: RPDO1 <hH, or RPDO1 <h plus RPDO2 <H."""
+    torque = controlword = None
     for cob, data in reversed(frames(messages)):
-        if cob == 0x200 + node_id:
-            return struct.unpack("<hH", data)
+        if cob == 0x200 + node_id and torque is None:
+            torque = struct.unpack_from("<h", data)[0]
+            if len(data) == 4 and controlword is None:
+                controlword = struct.unpack_from("<H", data, 2)[0]
+        elif cob == 0x300 + node_id and controlword is None:
+            controlword = struct.unpack("<H", data)[0]
+        if torque is not None and controlword is not None:
+            return torque, controlword
     return None
 
 
