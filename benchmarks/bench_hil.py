@@ -163,10 +163,12 @@ def main(argv=None) -> int:
                     help="low-pass on the velocity estimate (default 50; 0 is off: with quantised encoders the raw "
                          "1 ms difference destabilises phi once the motion is not mirror-symmetric)")
     ap.add_argument("--same-process", action="store_true", help="virtual drives in this process")
-    ap.add_argument("--drive-spin-ms", type=float, default=1000.0,
+    ap.add_argument("--drive-spin-ms", type=float, default=0.0,
                     help="the drives' process polls its pipe without sleeping for up to this long per "
-                         "receive (default 1000: always; real drives answer in microseconds, a sleeping "
-                         "process wakes in 50-100 us on this VM; 0 sleeps)")
+                         "receive (default 0: it sleeps). Spinning answers a SYNC sooner (TPDOs in at "
+                         "p50 183 us instead of 300 us here) but starves the plant's clock thread of the "
+                         "interpreter: ticks come late and in pairs, and the closed loop went unstable "
+                         "within 6 s")
     ap.add_argument("--switch-interval-us", type=float, default=100.0,
                     help="sys.setswitchinterval in both processes, us (default 100; 0 keeps Python's 5000)")
     ap.add_argument("--no-pin", dest="pin", action="store_false",
