@@ -245,8 +245,9 @@ def acceleration(params: RobotParams, ar: Arms, z, zd, tau, wrench, with_frictio
 def stack_rows(rows):
     """Stack 4 (B,) rows into (4, B), each row computed once in its own vector loop.
 
-    Without the barrier XLA fuses the rows' whole expressions into the concatenation, whose
-    per-element row select keeps the loop from vectorising (3x slower end to end).
+    Built by in-place updates: from `jnp.stack`, XLA fuses the rows' whole expressions into
+    one concatenation whose per-element row select keeps the loop from vectorising (on one
+    device that fusion was a third of the closed-loop run; the run is 1.7x faster without it).
     """
     rows = [jnp.asarray(r) for r in rows]
     out = jnp.zeros((len(rows),) + rows[0].shape, rows[0].dtype)
