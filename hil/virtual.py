@@ -22,8 +22,9 @@ so 0x6064 read by SDO before the first SYNC is theta(0).
 
 ``mode="realtime"``: a clock thread advances the plant by the wall-clock time elapsed since its
 last tick (ticks every realtime_tick_s, from the first SYNC on) with the torque applied at that
-moment, in whole ticks (the remainder carries over); an RPDO takes effect at the next tick; the encoders are read at every tick, so SYNC
-reports the plant as of its last tick (and answers without touching the plant).
+moment, in whole ticks (the remainder carries over); an RPDO takes effect at the next tick;
+the encoders are read at every tick, so SYNC reports the plant as of its last tick (and is
+answered without touching the plant).
 
 Heartbeats are sent by wall clock in both modes. A quick stop completes at once (option code 2
 with an instantaneous ramp): QUICK STOP ACTIVE passes straight to SWITCH ON DISABLED.
