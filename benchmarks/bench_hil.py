@@ -52,9 +52,8 @@ class PipeBus(can.BusABC):
     receiver's ``time.time()``. Sending is thread-safe; one thread receives (the notifier).
     """
 
-    def __init__(self, conn, channel: str = "pipe", spin_s: float = 0.0, **kwargs):
+    def __init__(self, conn, channel: str = "pipe", **kwargs):
         self._conn = conn
-        self._spin_s = spin_s  # poll without sleeping this long first: no wake-up latency
         self._send_lock = threading.Lock()
         self.channel_info = f"multiprocessing pipe {channel}"
         super().__init__(channel=channel, **kwargs)
@@ -69,11 +68,7 @@ class PipeBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None):
         try:
-            end = time.perf_counter() + min(self._spin_s, timeout if timeout is not None else self._spin_s)
-            ready = self._conn.poll(0)
-            while not ready and time.perf_counter() < end:
-                ready = self._conn.poll(0)
-            if not ready and not self._conn.poll(timeout):
+            if not self._conn.poll(timeout):
                 return None, False
             raw = self._conn.recv_bytes()
         except (EOFError, OSError) as err:
@@ -114,17 +109,17 @@ def make_robot(bus: can.BusABC, period_s: float, wrench, k_wrench: int):
     from hil.virtual import VirtualConfig, VirtualRagnar
 
     plant = RagnarPlant(rj.default_params(), HOME, dt_s=min(period_s, 1e-3))
-    robot = VirtualRagnar(bus, plant, VirtualConfig(mode="realtime", period_s=period_s, realtime_tick_s=float(os.environ.get("TICK", period_s))))
+    robot = VirtualRagnar(bus, plant, VirtualConfig(mode="realtime", period_s=period_s, realtime_tick_s=period_s))
     robot.set_wrench(np.asarray(wrench), at_cycle=k_wrench)
     return robot
 
 
 def robot_process(conn, ready, stop, result, period_s: float, wrench, k_wrench: int, pin: bool,
-                  switch_interval_s: float, spin_s: float) -> None:
+                  switch_interval_s: float) -> None:
     """The virtual drives in their own process until ``stop`` is set."""
     _setup_process(switch_interval_s)
     pinned = _pin(1) if pin else ""
-    bus = PipeBus(conn, "robot", spin_s=spin_s)
+    bus = PipeBus(conn, "robot")
     robot = make_robot(bus, period_s, wrench, k_wrench)
     robot.start()
     gc.collect()
@@ -163,12 +158,6 @@ def main(argv=None) -> int:
                     help="low-pass on the velocity estimate (default 50; 0 is off: with quantised encoders the raw "
                          "1 ms difference destabilises phi once the motion is not mirror-symmetric)")
     ap.add_argument("--same-process", action="store_true", help="virtual drives in this process")
-    ap.add_argument("--drive-spin-ms", type=float, default=0.0,
-                    help="the drives' process polls its pipe without sleeping for up to this long per "
-                         "receive (default 0: it sleeps). Spinning answers a SYNC sooner (TPDOs in at "
-                         "p50 183 us instead of 300 us here) but starves the plant's clock thread of the "
-                         "interpreter: ticks come late and in pairs, and the closed loop went unstable "
-                         "within 6 s")
     ap.add_argument("--switch-interval-us", type=float, default=100.0,
                     help="sys.setswitchinterval in both processes, us (default 100; 0 keeps Python's 5000)")
     ap.add_argument("--no-pin", dest="pin", action="store_false",
@@ -209,7 +198,7 @@ def main(argv=None) -> int:
         host_end, robot_end = ctx.Pipe(duplex=True)
         ready, stop, result = ctx.Event(), ctx.Event(), ctx.Queue()
         child = ctx.Process(target=robot_process, args=(robot_end, ready, stop, result, period_s, wrench, k_wrench,
-                                                        args.pin, switch_s, args.drive_spin_ms / 1e3), daemon=True)
+                                                        args.pin, switch_s), daemon=True)
         child.start()
         if not ready.wait(120):
             print("the virtual drives did not start within 120 s")

@@ -27,14 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from scipy.stats import qmc
 
 import ragnar_jax as rj
 from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.integrate import has_friction
 from ragnar_jax.simulate import Scenario, _run
-from ragnar_jax.sweep import sweep
+from ragnar_jax.sweep import batch_sharding, sweep
 from ragnar_jax.workspace import reachable_poses
 
 from .spec import TuneSpec
@@ -210,7 +209,7 @@ def make_objective(params, spec: TuneSpec, sset: ScenarioSet,
     if len(devices) > 1 and len(axis) % len(devices) == 0:
         # the scenarios split over every device (one per core on a CPU); the loss's sums
         # over scenarios become a cross-device reduction
-        rows = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+        rows = batch_sharding(devices)
         put = lambda x: jax.device_put(x, rows)  # noqa: E731
     else:
         put = jnp.asarray

@@ -30,6 +30,12 @@ from .types import RobotParams
 _run_sharded = jax.jit(_run, static_argnames=("config", "friction"))
 
 
+def batch_sharding(devices=None) -> NamedSharding:
+    """The leading (batch) axis split over `devices` (default: all of them)."""
+    devices = list(jax.devices() if devices is None else devices)
+    return NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+
+
 def batch_size(scenarios: Scenario) -> int:
     return int(np.shape(scenarios.start_pose)[0])
 
@@ -69,8 +75,7 @@ def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
     devices = list(jax.devices() if devices is None else devices)
     size = min(chunk, n)
     size = int(math.ceil(size / len(devices)) * len(devices))
-    mesh = Mesh(np.array(devices), ("batch",))
-    rows = NamedSharding(mesh, PartitionSpec("batch"))
+    rows = batch_sharding(devices)
     shard = lambda tree: jax.tree_util.tree_map(lambda x: jax.device_put(x, rows), tree)  # noqa
     if dtype is not None:
         scenarios = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), scenarios)
