@@ -1,7 +1,8 @@
 """HIL loop timing on the virtual Ragnar in real time (figures printed, never asserted).
 
     python benchmarks/bench_hil.py [--duration 60] [--period-ms 1] [--rpdo torque|combined]
-                                   [--same-process] [--no-pin]
+                                   [--same-process] [--no-pin] [--spin-us US] [--floor-s 10]
+                                   [--signal-log run.npz]
 
 The host runs ``hil.loop.Runner`` with the ragnar_jax controller (``hil.model.make_controller``),
 paced at the period, against a ``VirtualRagnar`` in real-time mode around ``RagnarPlant``. By
@@ -14,6 +15,10 @@ Printed: cycle period mean, p99 and max, the p99 period error; deadline misses a
 late TPDO; controller compute p99 inside the loop and alone; the bus-time model per cycle at
 1 Mbit/s, nominal and worst-case stuffing, for both RPDO layouts. Targets (issue 5): p99 period
 error <= 200 us, no cycle over 2 ms, compute p99 <= 150 us, bus time <= 0.9 ms.
+The loop never sleeps (``RunnerConfig.spin_s`` = the period; ``--spin-us`` to sleep): it spins
+between cycles and polls the bus for the TPDOs, on its own CPU. Before the run a thread spins on
+the host's CPU for ``--floor-s`` and counts how often the machine itself took the CPU away for
+more than 2 ms: on a virtual machine no loop can do better than that.
 The safety limits are loosened (watchdog 50 ms, 50 missed TPDO cycles) so that one stall is
 counted instead of ending the run. The host and the drives are pinned to CPUs 0 and 1
 (``--no-pin`` not), the GIL switch interval is 100 us in both processes, and the velocity
@@ -117,8 +122,8 @@ def make_robot(bus: can.BusABC, period_s: float, wrench, k_wrench: int):
 def robot_process(conn, ready, stop, result, period_s: float, wrench, k_wrench: int, pin: bool,
                   switch_interval_s: float) -> None:
     """The virtual drives in their own process until ``stop`` is set."""
+    pinned = _pin(1) if pin else ""  # before JAX starts its threads: they inherit the CPU set
     _setup_process(switch_interval_s)
-    pinned = _pin(1) if pin else ""
     bus = PipeBus(conn, "robot")
     robot = make_robot(bus, period_s, wrench, k_wrench)
     robot.start()
@@ -130,6 +135,19 @@ def robot_process(conn, ready, stop, result, period_s: float, wrench, k_wrench: 
     result.put({"errors": robot.errors, "plant_error": robot.plant_error, "cycles": robot.cycle + 1,
                 "pinned": pinned})
     bus.shutdown()
+
+
+def machine_stalls(duration_s: float) -> np.ndarray:
+    """Pauses (s) over 0.5 ms that a thread spinning on the clock sees in ``duration_s``: how often
+    this machine takes the CPU away from a process that wants it (the floor under any loop)."""
+    gaps, t_end = [], time.monotonic() + duration_s
+    last = time.monotonic()
+    while last < t_end:
+        now = time.monotonic()
+        if now - last > 5e-4:
+            gaps.append(now - last)
+        last = now
+    return np.asarray(gaps)
 
 
 def controller_alone(control_step, init_state, n: int = 5000) -> np.ndarray:
@@ -162,8 +180,14 @@ def main(argv=None) -> int:
                     help="sys.setswitchinterval in both processes, us (default 100; 0 keeps Python's 5000)")
     ap.add_argument("--no-pin", dest="pin", action="store_false",
                     help="do not pin the host to CPU 0 and the drives to CPU 1 (pinning is the default)")
+    ap.add_argument("--spin-us", type=float, default=None,
+                    help="the host spins this long before each cycle instead of sleeping (default: the whole period)")
+    ap.add_argument("--signal-log", type=Path, default=None, help="keep the run's signal log (NPZ) here")
+    ap.add_argument("--floor-s", type=float, default=10.0,
+                    help="first measure the machine's own stalls with a spinning thread for this long (default 10)")
     args = ap.parse_args(argv)
     switch_s = args.switch_interval_us * 1e-6
+    host_pinned = _pin(0) if args.pin else ""  # before JAX starts its threads: they inherit the CPU set
     _setup_process(switch_s)
 
     import ragnar_jax as rj
@@ -180,14 +204,14 @@ def main(argv=None) -> int:
     controller = ControllerConfig(cutoff_hz=args.velocity_cutoff_hz or None)
     init_state, control_step = make_controller(rj.default_params(), gains, period_s, config=controller)
     alone = controller_alone(control_step, init_state)
+    stalls = machine_stalls(args.floor_s) if args.floor_s > 0 else np.zeros(0)
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-hil-"))
     config = RunnerConfig(
         period_s=period_s, paced=True, tpdo_deadline_s=0.7 * period_s,
         drive=DriveSettings(controlword_in_rpdo1=args.rpdo == "combined"),
         safety=SafetyConfig(watchdog_s=0.05, max_missed_tpdo_cycles=50),
-        signal_log=tmp / "bench.npz")
-    host_pinned = _pin(0) if args.pin else ""
+        signal_log=tmp / "bench.npz", spin_s=period_s if args.spin_us is None else args.spin_us * 1e-6)
     if args.same_process:
         channel = f"bench-hil-{uuid.uuid4().hex}"
         robot_bus = can.Bus(interface="virtual", channel=channel)
@@ -223,6 +247,8 @@ def main(argv=None) -> int:
 
     with np.load(tmp / "bench.npz") as npz:
         signals = {key: npz[key] for key in npz.files}
+    if args.signal_log is not None:
+        shutil.copyfile(tmp / "bench.npz", args.signal_log)
     shutil.rmtree(tmp, ignore_errors=True)
     pct = lambda x, q: float(np.percentile(x, q)) if x.size else float("nan")  # noqa: E731
     periods = signals["cycle_period_s"]
@@ -245,6 +271,10 @@ def main(argv=None) -> int:
         print(f"  period error   p99 {us * pct(np.abs(periods - period_s), 99):8.1f} us   (target <= 200 us)")
         print(f"  cycles > 2 ms  {int(np.sum(periods > 2e-3))}   (target 0); > 1.5 periods "
               f"{int(np.sum(periods > 1.5 * period_s))}")
+    if args.floor_s > 0:
+        print(f"  machine floor: a thread spinning on the host's CPU for {args.floor_s:g} s alone lost the CPU "
+              f"{int(np.sum(stalls > 2e-3))} times for > 2 ms ({60 / args.floor_s * np.sum(stalls > 2e-3):.0f} per "
+              f"minute), {int(np.sum(stalls > 1e-3))} times for > 1 ms, longest {1e3 * stalls.max(initial=0):.1f} ms")
     if report is not None:
         print(f"  deadline misses {report.missed_deadlines}   cycles with a late TPDO {report.late_tpdo_cycles}")
     else:

@@ -80,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="RPDO1 layout: torque + controlword, 4 B (default), or torque only, 2 B, with the "
                         "controlword in RPDO2 when it changes (0.74 / 0.90 ms of bus time per cycle at 1 Mbit/s "
                         "instead of 0.81 / 0.98)")
+    p.add_argument("--busy-wait", action="store_true",
+                   help="the loop never sleeps: it spins between cycles and polls for the TPDOs (the lowest "
+                        "jitter; it takes a CPU core, so pin the process to one, e.g. taskset -c 3)")
     p.add_argument("--velocity-cutoff-hz", type=float,
                    help="first-order low-pass on the controller's velocity estimate, Hz (default off, as the "
                         "gains were designed)")
@@ -172,7 +175,8 @@ def _configs(args: argparse.Namespace, params, gf):
             drive=DriveSettings(max_torque_permille=drive_max, controlword_in_rpdo1=args.rpdo == "combined"),
             safety=SafetyConfig(torque_limit_permille=limit,
                                 workspace=WorkspaceBox(tuple(gf.workspace_lower), tuple(gf.workspace_upper))),
-            can_log=args.log, signal_log=args.signals)
+            can_log=args.log, signal_log=args.signals,
+            spin_s=args.period_ms / 1e3 if args.busy_wait else RunnerConfig.spin_s)
         config.check()
     except (ConfigError, ValueError) as err:
         raise Refused(str(err)) from None

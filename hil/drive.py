@@ -395,7 +395,11 @@ class Feedback:
             self._all_fresh.clear()
 
     def wait_all_fresh(self, timeout_s: float) -> bool:
+        """Block until every TPDO1 of this cycle is in (another thread receives); False on timeout."""
         return self._all_fresh.wait(max(timeout_s, 0.0))
+
+    def all_fresh(self) -> bool:
+        return self._all_fresh.is_set()
 
     def snapshot(self) -> Snapshot:
         now = time.monotonic()
@@ -444,6 +448,9 @@ class ShutdownReport:
         )
 
 
+BUSY_POLL_S = 2e-5  # wait_tpdos(busy=True): time between two receive polls
+
+
 class DriveGroup:
     """The robot's drives on one bus: bring-up, cyclic SYNC/PDO I/O and shutdown.
 
@@ -470,6 +477,7 @@ class DriveGroup:
         self._sent_rpdo2 = [None] * len(node_ids)
         self._operational = False
         self._open = False
+        self._polling = False
 
     # ---- connection ---------------------------------------------------------------------
 
@@ -488,15 +496,79 @@ class DriveGroup:
 
     def close(self) -> None:
         """Stop receiving; leaves the bus open."""
-        if self.network.notifier is not None:
-            self.network.notifier.stop(1.0)
-            self.network.notifier = None
-        self._open = False
+        self._stop_notifier()
+        self._open = self._polling = False
 
     def check_bus(self) -> None:
         """Raise the receive thread's exception, if the bus failed."""
         if self.network.notifier is not None and self.network.notifier.exception is not None:
             raise DriveError(None, "receive", f"CAN bus receive failed: {self.network.notifier.exception!r}")
+
+    def _stop_notifier(self) -> None:
+        if self.network.notifier is not None:
+            self.network.notifier.stop(1.0)
+            self.network.notifier = None
+
+    # ---- polled reception: the cyclic phase -----------------------------------------------
+    # Between begin_polling() and end_polling() no receive thread runs: the loop's own thread
+    # takes the frames off the bus (drain, wait_tpdos) and hands them to the same canopen
+    # listeners, so nothing competes with the cycle for the interpreter lock. Frames that
+    # arrive while the loop sleeps wait in the bus's receive queue until the next drain().
+
+    def begin_polling(self) -> None:
+        """Stop the receive thread; the caller's thread receives from now on."""
+        self.check_bus()
+        self._stop_notifier()
+        self._polling = True
+
+    def end_polling(self) -> None:
+        """Hand what is queued to the listeners and start the receive thread again."""
+        if not self._polling:
+            return
+        self._polling = False
+        if self._open:
+            try:
+                self.drain()
+            finally:
+                self.network.notifier = can.Notifier(self.network.bus, self.network.listeners,
+                                                     self.network.NOTIFIER_CYCLE)
+
+    def _receive(self, timeout_s: float) -> can.Message | None:
+        try:
+            return self.network.bus.recv(max(timeout_s, 0.0))
+        except can.CanError as exc:
+            raise DriveError(None, "receive", f"CAN bus receive failed: {exc!r}") from exc
+
+    def _dispatch(self, msg: can.Message) -> None:
+        for listener in self.network.listeners:
+            listener.on_message_received(msg)
+
+    def drain(self) -> int:
+        """(Polling) dispatch every frame already received; returns how many."""
+        n = 0
+        while (msg := self._receive(0.0)) is not None:
+            self._dispatch(msg)
+            n += 1
+        return n
+
+    def wait_tpdos(self, timeout_s: float, busy: bool = False) -> bool:
+        """(Polling) receive and dispatch frames until every drive's TPDO1 of this cycle is in,
+        or ``timeout_s`` has passed (then False). ``busy``: poll without blocking (the thread
+        never sleeps, so it is not woken late, nor with cold caches)."""
+        deadline = time.monotonic() + timeout_s
+        while not self.feedback.all_fresh():
+            msg = self._receive(0.0 if busy else deadline - time.monotonic())
+            if msg is not None:
+                self._dispatch(msg)
+                continue
+            now = time.monotonic()
+            if now >= deadline:
+                return False
+            if busy:  # a few us between polls, not a system call in a tight loop
+                pause = min(now + BUSY_POLL_S, deadline)
+                while time.monotonic() < pause:
+                    pass
+        return True
 
     # ---- SDO with clear errors ----------------------------------------------------------
 
@@ -727,6 +799,8 @@ class DriveGroup:
 
         if self._operational:
             attempt("zero torque (RPDO)", lambda: self.send_torques([0] * n))
+        attempt("receive thread restart", self.end_polling)  # the confirmations below need it
+        if self._operational:
             attempt("quick stop 0x02 (RPDO)", lambda: self.send_controlwords(CW_QUICK_STOP, all_nodes))
             time.sleep(self.settings.poll_interval_s)
             attempt("disable 0x06 (RPDO)", lambda: self.send_controlwords(CW_SHUTDOWN, all_nodes))

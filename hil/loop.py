@@ -15,7 +15,9 @@ jitted controller is compiled. Each cycle k:
 1. (paced) wait for t0 + k * period_s; watchdog on the time since the last cycle;
 2. send SYNC (the loop itself: a stalled host sends no SYNC, so it cannot look alive);
 3. wait for every drive's TPDO1 until ``tpdo_deadline_s`` after SYNC (unpaced:
-   ``tpdo_timeout_s``); a missing one keeps its last value and is counted;
+   ``tpdo_timeout_s``); a missing one keeps its last value and is counted. During the loop its
+   own thread takes the frames off the bus (``DriveGroup.begin_polling``): no receive thread
+   competes with the cycle; frames that came while it slept are handled at the cycle start;
 4. safety checks on the feedback (EMCY, statusword, missing TPDOs, encoder jump, heartbeat);
 5. control_step, torque clamp (units), pose check;
 6. send the 4 RPDOs (zero torque in a dry run); log the cycle; write the frames logged so far.
@@ -27,9 +29,11 @@ in a ``finally``.
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import queue
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -91,6 +95,10 @@ class RunnerConfig:
     can_log: str | Path | None = None  # every frame; format from the suffix (.asc, .blf, .log)
     signal_log: str | Path | None = None  # .npz
     disable_gc: bool = True  # no garbage-collector pauses inside the loop (restored after)
+    # paced: the loop sleeps until spin_s before each cycle, then spins. spin_s >= period_s: it never
+    # sleeps, and polls the bus for the TPDOs without blocking (the lowest jitter: a thread woken
+    # from sleep starts late and runs slow; this takes a CPU, pin the process to one)
+    spin_s: float = 3e-4
 
     def check(self) -> BusTime:
         """Raise ConfigError if this cannot run; return the modelled bus time of one cycle."""
@@ -98,6 +106,8 @@ class RunnerConfig:
             raise ConfigError(f"the Ragnar has 4 drives, got node ids {self.node_ids}")
         if self.period_s <= 0:
             raise ConfigError(f"period_s must be positive, got {self.period_s}")
+        if not self.spin_s >= 0:
+            raise ConfigError(f"spin_s must be >= 0 s, got {self.spin_s}")
         if self.paced and not 0 < self.tpdo_deadline_s < self.period_s:
             raise ConfigError(f"tpdo_deadline_s {self.tpdo_deadline_s} must lie inside the period {self.period_s}")
         if self.safety.torque_limit_permille > self.drive.max_torque_permille:
@@ -250,12 +260,33 @@ class _StopRequest:
         self._previous.clear()
 
 
-def _sleep_until(t_s: float) -> None:
+def _sleep_until(t_s: float, spin_s: float = 3e-4) -> None:
+    """Sleep until ``spin_s`` before ``t_s`` (monotonic clock), then spin: a sleeping thread is
+    woken late by up to a few hundred microseconds on a busy or virtual machine."""
     while True:
         remaining = t_s - time.monotonic()
         if remaining <= 0:
             return
-        time.sleep(remaining - 2e-4 if remaining > 3e-4 else 0)
+        if remaining > spin_s:
+            time.sleep(remaining - spin_s)
+
+
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
+
+
+def _set_timer_slack_ns(slack_ns: int) -> int | None:
+    """Linux: set the calling thread's timer slack (how late the kernel may end its sleeps,
+    50 us by default); returns the previous value, or None where it cannot be set."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        previous = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        if previous < 0 or libc.prctl(_PR_SET_TIMERSLACK, max(int(slack_ns), 1), 0, 0, 0) != 0:
+            return None
+        return int(previous)
+    except (OSError, AttributeError):
+        return None
 
 
 class Runner:
@@ -306,6 +337,7 @@ class Runner:
             if cfg.disable_gc:
                 gc.collect()
                 gc.disable()
+            drives.begin_polling()  # the loop's thread receives; shutdown restarts the receive thread
             self._loop(drives, safety, ctrl_state, n_cycles, signals, frame_log, report, stop)
         except KeyboardInterrupt:
             report.trip = "interrupted (KeyboardInterrupt)"
@@ -351,6 +383,16 @@ class Runner:
     def _loop(self, drives: DriveGroup, safety: Safety, ctrl_state: Any, n_cycles: int, signals: SignalLog,
               frame_log: FrameLog | None, report: RunReport, stop: "_StopRequest") -> None:
         cfg = self.config
+        previous_slack = _set_timer_slack_ns(1_000) if cfg.paced else None
+        try:
+            self._cycles(drives, safety, ctrl_state, n_cycles, signals, frame_log, report, stop)
+        finally:
+            if previous_slack is not None:
+                _set_timer_slack_ns(previous_slack)
+
+    def _cycles(self, drives: DriveGroup, safety: Safety, ctrl_state: Any, n_cycles: int, signals: SignalLog,
+                frame_log: FrameLog | None, report: RunReport, stop: "_StopRequest") -> None:
+        cfg = self.config
         period = cfg.period_s
         limit = cfg.safety.torque_limit_permille
         feedback = drives.feedback
@@ -358,18 +400,18 @@ class Runner:
         t_last_sync = None
         for k in range(n_cycles):
             if cfg.paced:
-                _sleep_until(t_next)
+                _sleep_until(t_next, cfg.spin_s)
             t_cycle = time.monotonic()
             if stop.signal_name is not None:
                 report.trip = f"interrupted ({stop.signal_name})"
                 break
             reason = safety.check_cycle_start(t_cycle)
-            drives.check_bus()
+            drives.drain()  # heartbeats, EMCYs, late TPDOs: before this cycle's freshness starts
             feedback.begin_cycle()
             drives.send_sync()
             t_sync = time.monotonic()
             wait = t_sync + cfg.tpdo_deadline_s - time.monotonic() if cfg.paced else cfg.tpdo_timeout_s
-            all_in = feedback.wait_all_fresh(wait)
+            all_in = drives.wait_tpdos(wait, busy=cfg.paced and cfg.spin_s >= period)
             t_feedback = time.monotonic()
             snap = feedback.snapshot()
             report.late_tpdo_cycles += not all_in

@@ -201,3 +201,16 @@ def test_sigint_ends_with_drives_disabled_and_the_log_complete(tmp_path, gains_2
     after_loop = f[syncs[-1]:]
     controlwords = [struct.unpack("<hH", d)[1] for cob, d in after_loop if cob == 0x201]
     assert controlwords[-2:] == [0x02, 0x06]  # quick stop, then disable
+
+
+def test_busy_wait_makes_the_loop_spin_the_whole_period(gains_2ms):
+    from hil.cli import _configs, _load, build_parser
+
+    base = ["--gains", str(gains_2ms), "--virtual", "--realtime", "--period-ms", "2"]
+    configs = []
+    for extra in ([], ["--busy-wait"]):
+        args = build_parser().parse_args(base + extra)
+        params, gf, _ = _load(args)
+        configs.append(_configs(args, params, gf))
+    assert configs[0].spin_s < 2e-3 <= configs[1].spin_s
+    assert configs[1].paced

@@ -318,9 +318,10 @@ def test_bad_configuration_sends_nothing(tmp_path):
         assert [f for f in frames(rig.sniffed()) if HOST_SENT(f[0])] == []  # the drives' boot-ups only
 
 
-def test_paced_run_on_the_realtime_robot(tmp_path):
+@pytest.mark.parametrize("spin_s", [3e-4, PERIOD])  # sleeping between cycles; never sleeping
+def test_paced_run_on_the_realtime_robot(tmp_path, spin_s):
     """Loose: a 1 kHz paced run completes and stops cleanly; the timing figures are plausible."""
-    config = RunnerConfig(drive=FAST, can_log=tmp_path / "rt.blf", signal_log=tmp_path / "rt.npz",
+    config = RunnerConfig(drive=FAST, can_log=tmp_path / "rt.blf", signal_log=tmp_path / "rt.npz", spin_s=spin_s,
                           safety=SafetyConfig(watchdog_s=0.2, max_missed_tpdo_cycles=10_000))
     init_state, control_step = make_pd()
     with Rig(mode="realtime") as rig:

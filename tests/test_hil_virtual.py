@@ -171,6 +171,32 @@ def test_heartbeat_and_emcy():
     assert (0x282, struct.pack("<H", 0x0208)) in f
 
 
+@pytest.mark.parametrize("busy", [False, True])
+def test_polled_reception_leaves_frames_queued_until_drained(busy):
+    """While polling no receive thread runs: heartbeats wait on the bus until drain(); wait_tpdos
+    receives the TPDOs itself; end_polling() starts the thread again."""
+    with Rig() as rig:
+        group = up(rig, DriveSettings(heartbeat_ms=10), enable=False)
+        group.begin_polling()
+        assert group.network.notifier is None
+        before = group.feedback.heartbeat_times().copy()
+        time.sleep(0.05)
+        assert np.array_equal(group.feedback.heartbeat_times(), before)  # queued, not handled
+        assert group.drain() >= 4
+        assert np.all(group.feedback.heartbeat_times() > before)
+        group.feedback.begin_cycle()
+        group.send_sync()
+        assert group.wait_tpdos(0.5, busy=busy)
+        assert group.feedback.snapshot().fresh.all()
+        group.feedback.begin_cycle()
+        assert not group.wait_tpdos(0.005, busy=busy)  # no SYNC, no TPDO: the deadline ends the wait
+        group.end_polling()
+        assert group.network.notifier is not None
+        report = group.shutdown()
+        group.close()
+    assert report.all_power_off
+
+
 def test_freeze_encoder_and_scheduled_actions():
     plant = DecoupledArms(damping=0.0)
     plant.w[:] = 1.0  # all arms turning at 1 rad/s
