@@ -5,13 +5,15 @@ Classic CAN, 11-bit identifiers. A data frame with n payload bytes is 47 + 8n bi
 the CRC and adds at most floor((34 + 8n - 1) / 4) bits.
 
 Per-cycle frame sets, at 1 Mbit/s:
-- ``pdo_cycle()`` with the defaults is the runner's own mapping: SYNC, 4 TPDO1 (position +
-  velocity, 8 B) and 4 RPDO1 (target torque + controlword, 4 B). That is 0.807 ms nominal and
-  0.975 ms worst case.
-- ``pdo_cycle(rpdo_bytes=2)`` sends torque only and is the set in MODEL.md: 0.743 / 0.895 ms.
+- ``pdo_cycle()`` with the defaults is the runner's default mapping and the set in MODEL.md:
+  SYNC, 4 TPDO1 (position + velocity, 8 B) and 4 RPDO1 (target torque, 2 B). That is 0.743 ms
+  nominal and 0.895 ms worst case. The controlword goes in RPDO2, only when it changes (enable,
+  quick stop, disable), so it is not in the per-cycle budget.
+- ``pdo_cycle(rpdo_bytes=4)`` is the runner's other layout, RPDO1 = target torque + controlword
+  on every cycle: 0.807 / 0.975 ms.
 - The statusword TPDO2 (2 B) is event-driven by default, so it is not in the per-cycle budget.
   If it were sent on every SYNC (``statusword_bytes=2``), it would add 0.252 / 0.300 ms, and
-  the cycle would no longer fit 1 ms.
+  the cycle would no longer fit 1 ms in the worst case (0.995 / 1.195 ms).
 - ``sdo_cycle()`` is the report's Teensy scheme: per drive, a position read and a torque write,
   each an 8-byte request and an 8-byte response, so 16 frames. That is 1.776 / 2.160 ms.
 """
@@ -51,7 +53,7 @@ def bus_time(payloads: Sequence[int], bitrate_bps: float = 1_000_000.0) -> BusTi
 
 
 def pdo_cycle_payloads(
-    n_drives: int = 4, tpdo_bytes: int = 8, rpdo_bytes: int = 4, statusword_bytes: int = 0
+    n_drives: int = 4, tpdo_bytes: int = 8, rpdo_bytes: int = 2, statusword_bytes: int = 0
 ) -> list[int]:
     """Payload sizes in one SYNC cycle: SYNC, per drive a TPDO (and a statusword TPDO if
     ``statusword_bytes`` > 0), then per drive an RPDO."""
@@ -63,7 +65,7 @@ def pdo_cycle(
     bitrate_bps: float = 1_000_000.0,
     n_drives: int = 4,
     tpdo_bytes: int = 8,
-    rpdo_bytes: int = 4,
+    rpdo_bytes: int = 2,
     statusword_bytes: int = 0,
 ) -> BusTime:
     """Bus time of one SYNC/PDO cycle (see the module docstring for the frame sets)."""

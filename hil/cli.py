@@ -76,10 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CANopen node ids of arms 1..4 (default 1 2 3 4)")
     p.add_argument("--zero-offset-counts", type=int, nargs=4, default=[0, 0, 0, 0], metavar="N",
                    help="position actual (counts) of each arm at theta = 0 (default 0 0 0 0)")
-    p.add_argument("--rpdo", choices=("combined", "torque"), default="combined",
-                   help="RPDO1 layout: torque + controlword, 4 B (default), or torque only, 2 B, with the "
-                        "controlword in RPDO2 when it changes (0.74 / 0.90 ms of bus time per cycle at 1 Mbit/s "
-                        "instead of 0.81 / 0.98)")
+    p.add_argument("--rpdo", choices=("torque", "combined"), default="torque",
+                   help="RPDO1 layout: torque only, 2 B, with the controlword in RPDO2 when it changes (default; "
+                        "0.74 / 0.90 ms of bus time per cycle at 1 Mbit/s), or torque + controlword, 4 B, every "
+                        "cycle (0.81 / 0.98 ms)")
     p.add_argument("--busy-wait", action="store_true",
                    help="the loop never sleeps: it spins between cycles and polls for the TPDOs (the lowest "
                         "jitter; it takes a CPU core, so pin the process to one, e.g. taskset -c 3)")

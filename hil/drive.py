@@ -12,8 +12,8 @@ Bring-up, per node, every SDO write confirmed by the SDO response and the values
 3. PDO mapping, each PDO disabled (COB-ID bit 31) while its map is written (CiA 301):
    TPDO1 on every SYNC: 0x6064 position actual INT32 + 0x606C velocity actual INT32 (8 B);
    TPDO2: 0x6041 statusword, event-driven (on change, plus an event timer) by default;
-   RPDO1: 0x6071 target torque INT16 + 0x6040 controlword UINT16 (4 B), or with
-   ``controlword_in_rpdo1=False`` torque only (2 B) and the controlword alone in RPDO2;
+   RPDO1: 0x6071 target torque INT16 (2 B) and RPDO2: 0x6040 controlword UINT16, sent when
+   it changes (MODEL.md's frame set); or with ``controlword_in_rpdo1=True`` both in RPDO1 (4 B);
    every other PDO disabled.
 4. 0x1017 heartbeat producer written and read back; NMT operational; a heartbeat seen from each.
 5. CiA 402: fault reset (0x00 then 0x80) if faulted, 0x06 -> 0x21, 0x07 -> 0x23, and
@@ -184,9 +184,9 @@ class DriveSettings:
     # n-th SYNC (1 every cycle: it then no longer fits 1 ms at 1 Mbit/s, see bustime).
     statusword_transmission_type: int = 255
     statusword_event_timer_ms: int = 50
-    # True: RPDO1 = torque + controlword (4 B). False: RPDO1 = torque (2 B), RPDO2 = controlword,
-    # sent only when it changes; this is the 0.74-0.90 ms frame set of MODEL.md section 9.
-    controlword_in_rpdo1: bool = True
+    # False: RPDO1 = torque (2 B), RPDO2 = controlword, sent only when it changes; this is the
+    # 0.74-0.90 ms frame set of MODEL.md section 9. True: RPDO1 = torque + controlword (4 B).
+    controlword_in_rpdo1: bool = False
     sdo_timeout_s: float = 0.1
     state_timeout_s: float = 0.5
     shutdown_timeout_s: float = 0.2
@@ -564,10 +564,10 @@ class DriveGroup:
             now = time.monotonic()
             if now >= deadline:
                 return False
-            if busy:  # a few us between polls, not a system call in a tight loop
+            if busy:  # a few us between polls; other threads of this process get the interpreter
                 pause = min(now + BUSY_POLL_S, deadline)
                 while time.monotonic() < pause:
-                    pass
+                    time.sleep(0)
         return True
 
     # ---- SDO with clear errors ----------------------------------------------------------

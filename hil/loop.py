@@ -117,10 +117,11 @@ class RunnerConfig:
             )
         tpdo, rpdo, statusword = cyclic_payload_bytes(self.drive)
         busy = bus_time(pdo_cycle_payloads(len(self.node_ids), tpdo, rpdo, statusword), self.bitrate_bps)
-        if busy.nominal_s >= self.period_s:
+        if busy.worst_s >= self.period_s:
             raise ConfigError(
-                f"one cycle needs {1e3 * busy.nominal_s:.3f} ms of bus time at {self.bitrate_bps:g} bit/s "
-                f"({busy.frames} frames), more than the {1e3 * self.period_s:g} ms period"
+                f"one cycle needs up to {1e3 * busy.worst_s:.3f} ms of bus time at {self.bitrate_bps:g} bit/s "
+                f"({busy.frames} frames, worst-case bit stuffing; {1e3 * busy.nominal_s:.3f} ms nominal), more "
+                f"than the {1e3 * self.period_s:g} ms period"
             )
         return busy
 
@@ -262,13 +263,13 @@ class _StopRequest:
 
 def _sleep_until(t_s: float, spin_s: float = 3e-4) -> None:
     """Sleep until ``spin_s`` before ``t_s`` (monotonic clock), then spin: a sleeping thread is
-    woken late by up to a few hundred microseconds on a busy or virtual machine."""
+    woken late by up to a few hundred microseconds on a busy or virtual machine. The spin hands
+    the interpreter lock on at every turn (``sleep(0)``), so threads of this process still run."""
     while True:
         remaining = t_s - time.monotonic()
         if remaining <= 0:
             return
-        if remaining > spin_s:
-            time.sleep(remaining - spin_s)
+        time.sleep(remaining - spin_s if remaining > spin_s else 0)
 
 
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30

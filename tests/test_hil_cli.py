@@ -199,7 +199,7 @@ def test_sigint_ends_with_drives_disabled_and_the_log_complete(tmp_path, gains_2
     for node_id in (1, 2, 3, 4):
         assert last_rpdo(messages, node_id) == (0, 0x06)
     after_loop = f[syncs[-1]:]
-    controlwords = [struct.unpack("<hH", d)[1] for cob, d in after_loop if cob == 0x201]
+    controlwords = [struct.unpack("<H", d)[0] for cob, d in after_loop if cob == 0x301]  # RPDO2
     assert controlwords[-2:] == [0x02, 0x06]  # quick stop, then disable
 
 

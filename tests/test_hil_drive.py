@@ -38,16 +38,25 @@ def r(index, sub, size, value):
     return bytes([0x40]) + head + bytes(4), bytes([0x43 | (4 - size) << 2]) + head + value.to_bytes(4, "little")
 
 
-def expected_sdo(node_id):
-    """Every SDO request/response pair of node ``node_id`` from bring-up to OPERATION ENABLED."""
+def expected_sdo(node_id, combined=False):
+    """Every SDO request/response pair of node ``node_id`` from bring-up to OPERATION ENABLED.
+    RPDO1 maps the target torque, and with ``combined`` the controlword too; else RPDO2 maps it."""
     n = node_id
     pairs = [r(0x6041, 0, 2, 0x0240), w(0x6071, 0, 2, 0),
              w(0x6060, 0, 1, 4), r(0x6061, 0, 1, 4),
              w(0x6072, 0, 2, 1000), r(0x6072, 0, 2, 1000),
              w(0x6087, 0, 4, 100_000), r(0x6087, 0, 4, 100_000)]
-    pairs += [w(0x1400, 1, 4, 0x8000_0200 + n), w(0x1400, 2, 1, 255), w(0x1600, 0, 1, 0),
-              w(0x1600, 1, 4, 0x6071_0010), w(0x1600, 2, 4, 0x6040_0010), w(0x1600, 0, 1, 2), w(0x1400, 1, 4, 0x200 + n)]
-    pairs += [w(0x1400 + k, 1, 4, 0x8000_0000 + base + n) for k, base in ((1, 0x300), (2, 0x400), (3, 0x500))]
+    if combined:
+        pairs += [w(0x1400, 1, 4, 0x8000_0200 + n), w(0x1400, 2, 1, 255), w(0x1600, 0, 1, 0),
+                  w(0x1600, 1, 4, 0x6071_0010), w(0x1600, 2, 4, 0x6040_0010), w(0x1600, 0, 1, 2),
+                  w(0x1400, 1, 4, 0x200 + n)]
+        pairs += [w(0x1400 + k, 1, 4, 0x8000_0000 + base + n) for k, base in ((1, 0x300), (2, 0x400), (3, 0x500))]
+    else:
+        pairs += [w(0x1400, 1, 4, 0x8000_0200 + n), w(0x1400, 2, 1, 255), w(0x1600, 0, 1, 0),
+                  w(0x1600, 1, 4, 0x6071_0010), w(0x1600, 0, 1, 1), w(0x1400, 1, 4, 0x200 + n)]
+        pairs += [w(0x1401, 1, 4, 0x8000_0300 + n), w(0x1401, 2, 1, 255), w(0x1601, 0, 1, 0),
+                  w(0x1601, 1, 4, 0x6040_0010), w(0x1601, 0, 1, 1), w(0x1401, 1, 4, 0x300 + n)]
+        pairs += [w(0x1400 + k, 1, 4, 0x8000_0000 + base + n) for k, base in ((2, 0x400), (3, 0x500))]
     pairs += [w(0x1800, 1, 4, 0x8000_0180 + n), w(0x1800, 2, 1, 1), w(0x1A00, 0, 1, 0),
               w(0x1A00, 1, 4, 0x6064_0020), w(0x1A00, 2, 4, 0x606C_0020), w(0x1A00, 0, 1, 2), w(0x1800, 1, 4, 0x180 + n)]
     pairs += [w(0x1801, 1, 4, 0x8000_0280 + n), w(0x1801, 2, 1, 255), w(0x1801, 5, 2, 50), w(0x1A01, 0, 1, 0),
@@ -67,9 +76,19 @@ def sdo_channel(sniffed, node_id):
     return [(cob, data) for cob, data in frames(sniffed) if cob in (0x600 + node_id, 0x580 + node_id)]
 
 
-def test_bring_up_and_shutdown_frames_are_byte_exact():
+def rpdo(n, torque, controlword, combined, controlword_changed=True):
+    """The frames of one RPDO update: RPDO1 torque + controlword, or RPDO1 torque and, when the
+    controlword changed, RPDO2."""
+    if combined:
+        return [(0x200 + n, struct.pack("<hH", torque, controlword))]
+    return [(0x200 + n, struct.pack("<h", torque))] + (
+        [(0x300 + n, struct.pack("<H", controlword))] if controlword_changed else [])
+
+
+@pytest.mark.parametrize("combined", [False, True], ids=["torque-rpdo1", "combined-rpdo1"])
+def test_bring_up_and_shutdown_frames_are_byte_exact(combined):
     with Rig() as rig:
-        group = DriveGroup(rig.host_bus, settings=DriveSettings())
+        group = DriveGroup(rig.host_bus, settings=DriveSettings(controlword_in_rpdo1=combined))
         group.open()
         group.bring_up()
         group.enable_operation()
@@ -80,19 +99,17 @@ def test_bring_up_and_shutdown_frames_are_byte_exact():
         sniffed = rig.sniffed()
     for n in (1, 2, 3, 4):
         sdo = sdo_channel(sniffed[:n_enable], n)
-        want = [frame for req, resp in expected_sdo(n) for frame in ((0x600 + n, req), (0x580 + n, resp))]
+        want = [frame for req, resp in expected_sdo(n, combined) for frame in ((0x600 + n, req), (0x580 + n, resp))]
         assert sdo == want, f"node {n}"
         # NMT pre-operational first, start after the configuration, statusword confirmations in between
-        cycle = [
-            (0x000, bytes([0x80, n])), (0x600 + n, r(0x6041, 0, 2, 0)[0]),
-            (0x000, bytes([0x01, n])),
-            (0x200 + n, bytes([0, 0, 0x06, 0])), (0x280 + n, bytes([0x31, 0x02])), (0x580 + n, r(0x6041, 0, 2, 0x0231)[1]),
-            (0x200 + n, bytes([0, 0, 0x07, 0])), (0x280 + n, bytes([0x33, 0x02])), (0x580 + n, r(0x6041, 0, 2, 0x0233)[1]),
-            (0x200 + n, bytes([0, 0, 0x0F, 0])), (0x280 + n, bytes([0x37, 0x02])), (0x580 + n, r(0x6041, 0, 2, 0x0237)[1]),
-            # shutdown: zero torque, quick stop, disable; confirmed READY TO SWITCH ON; NMT pre-operational
-            (0x200 + n, bytes([0, 0, 0x0F, 0])), (0x200 + n, bytes([0, 0, 0x02, 0])), (0x200 + n, bytes([0, 0, 0x06, 0])),
-            (0x580 + n, r(0x6041, 0, 2, 0x0231)[1]), (0x000, bytes([0x80, n])),
-        ]
+        cycle = [(0x000, bytes([0x80, n])), (0x600 + n, r(0x6041, 0, 2, 0)[0]), (0x000, bytes([0x01, n]))]
+        for controlword, statusword in ((0x06, 0x0231), (0x07, 0x0233), (0x0F, 0x0237)):
+            cycle += rpdo(n, 0, controlword, combined)
+            cycle += [(0x280 + n, struct.pack("<H", statusword)), (0x580 + n, r(0x6041, 0, 2, statusword)[1])]
+        # shutdown: zero torque, quick stop, disable; confirmed READY TO SWITCH ON; NMT pre-operational
+        cycle += rpdo(n, 0, 0x0F, combined, controlword_changed=False)
+        cycle += rpdo(n, 0, 0x02, combined) + rpdo(n, 0, 0x06, combined)
+        cycle += [(0x580 + n, r(0x6041, 0, 2, 0x0231)[1]), (0x000, bytes([0x80, n]))]
         assert is_subsequence(cycle, frames(sniffed)), f"node {n}"
     assert report.all_power_off and {x.path for x in report.nodes} == {"pdo"}
 
@@ -174,7 +191,7 @@ def test_fault_is_reset_at_bring_up_unless_it_persists():
         group.bring_up()
         assert rig.robot.state(2) == "SWITCHED ON"
         sniffed = frames(rig.sniffed())
-        assert is_subsequence([(0x202, bytes([0, 0, 0x00, 0])), (0x202, bytes([0, 0, 0x80, 0])), (0x82, bytes(8))], sniffed)
+        assert is_subsequence([(0x302, bytes([0x00, 0])), (0x302, bytes([0x80, 0])), (0x82, bytes(8))], sniffed)
         rig.robot.set_fault(4, error_code=0x2310, persistent=True)
         with pytest.raises(DriveFaultError, match=r"node 4: fault reset \(controlword 0x80\).*0x0208 \(FAULT\), error code 0x2310"):
             group.bring_up()

@@ -33,6 +33,8 @@ from hil.units import counts_to_arm_rad  # noqa: E402
 
 PERIOD = 1e-3
 FAST = DriveSettings(sdo_timeout_s=0.05, state_timeout_s=0.2, shutdown_timeout_s=0.05)
+FAST_COMBINED = DriveSettings(sdo_timeout_s=0.05, state_timeout_s=0.2, shutdown_timeout_s=0.05,
+                              controlword_in_rpdo1=True)
 POWER_OFF = {"SWITCH ON DISABLED", "READY TO SWITCH ON", "FAULT", "NOT READY TO SWITCH ON"}
 NEAR_HOME = WorkspaceBox(lo=(-0.05, -0.05, -0.5, -0.2), hi=(0.05, 0.05, -0.4, 0.2))
 
@@ -125,7 +127,8 @@ def test_one_period_actuation_delay_is_reproduced(tmp_path):
         robot.delay_frames(PERIOD / 2, kind="rpdo1", at_cycle=0)
         robot.set_wrench(wrench, at_cycle=10)
 
-    out = run(tmp_path, setup=setup, duration=0.2)
+    # torque and controlword in one RPDO, so the shutdown's controlwords are delayed too
+    out = run(tmp_path, setup=setup, duration=0.2, drive=FAST_COMBINED)
     offline = offline_lockstep(DecoupledArms(), init_state, control_step, 200, PERIOD, 1000,
                                actions={10: [lambda plant: plant.set_wrench(wrench)]}, actuation_delay=1)
     np.testing.assert_array_equal(out.signals["counts"], offline)
@@ -156,7 +159,8 @@ def test_dry_run_keeps_drives_switched_on_with_zero_torque(tmp_path):
     assert out.report.clean and out.report.cycles == 100
     assert all(t == 0 for torques in rpdo_torques(out.log).values() for t in torques)
     f = frames(out.sniffed)
-    assert not [d for c, d in f if 0x201 <= c <= 0x204 and struct.unpack("<hH", d)[1] == 0x0F]
+    controlwords = [struct.unpack("<H", d)[0] for c, d in f if 0x301 <= c <= 0x304]  # RPDO2
+    assert controlwords and 0x0F not in controlwords  # never "enable operation"
     assert not [d for c, d in f if 0x281 <= c <= 0x284 and struct.unpack("<H", d)[0] & 0x6F == 0x27]
     assert np.all(out.signals["statusword"] == 0x0233)
     assert np.all(out.signals["counts"] == out.signals["counts"][0])
@@ -217,7 +221,11 @@ def test_saturating_controller_never_sends_beyond_the_limit(tmp_path):
 
 
 def test_lost_rpdos_end_disabled_through_sdo(tmp_path):
-    out = run(tmp_path, setup=lambda r: r.drop_frames(kind="rpdo1", node_id=3, at_cycle=20), duration=0.1)
+    def setup(robot):
+        robot.drop_frames(kind="rpdo1", node_id=3, at_cycle=20)  # torque
+        robot.drop_frames(kind="rpdo2", node_id=3, at_cycle=20)  # controlword
+
+    out = run(tmp_path, setup=setup, duration=0.1)
     assert out.report.trip is None
     paths = [x.path for x in out.report.shutdown.nodes]
     assert paths == ["pdo", "pdo", "sdo", "pdo"]
@@ -332,7 +340,7 @@ def test_paced_run_on_the_realtime_robot(tmp_path, spin_s):
     assert report.period_max_s >= report.period_p99_s >= PERIOD * 0.9
     assert 0 < report.compute_p99_s < 0.05 and report.shutdown.all_power_off
     assert set(states) <= POWER_OFF
-    assert "bus time model 0.807 ms nominal, 0.975 ms worst case" in report.summary()
+    assert "bus time model 0.743 ms nominal, 0.895 ms worst case" in report.summary()
 
 
 def test_controller_in_the_kernels_layout(tmp_path):

@@ -263,7 +263,7 @@ def test_a_failing_plant_faults_every_drive(plant, reason):
 def test_rpdo_shorter_than_its_mapping_is_refused_with_emcy():
     with Rig() as rig:
         group = up(rig, enable=True)
-        group.network.send_message(0x201, bytes([0x10, 0x00]))
+        group.network.send_message(0x201, bytes([0x10]))  # RPDO1 maps the INT16 target torque
         time.sleep(0.01)
         assert rig.robot.target_torque_permille()[0] == 0
         assert (0x81, bytes([0x10, 0x82, 0x10, 0, 0, 0, 0, 0])) in frames(rig.sniffed())
