@@ -22,8 +22,10 @@ more than 2 ms: on a virtual machine no loop can do better than that.
 The safety limits are loosened (watchdog 50 ms, 50 missed TPDO cycles) so that one stall is
 counted instead of ending the run. The host and the drives are pinned to CPUs 0 and 1
 (``--no-pin`` not), the GIL switch interval is 100 us in both processes, and the velocity
-estimate has a 50 Hz low-pass (``--velocity-cutoff-hz``). In real time the motion is no longer
-mirror-symmetric, and with quantised encoders the raw 1 ms difference destabilises phi.
+estimate has a 25 Hz low-pass (``--velocity-cutoff-hz``). In real time the motion is no longer
+mirror-symmetric, and with quantised encoders the 1 ms difference of one arm's count makes a
+large phi velocity: unfiltered it destabilises phi, and with 50 Hz half of the 30 s runs here
+still lost the estimate (the phi mode chatters, then grows).
 """
 
 from __future__ import annotations
@@ -172,8 +174,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rpdo", choices=("torque", "combined"), default="torque",
                     help="RPDO layout: torque only (2 B, controlword in RPDO2 on change; default) or torque + "
                          "controlword (4 B)")
-    ap.add_argument("--velocity-cutoff-hz", type=float, default=50.0,
-                    help="low-pass on the velocity estimate (default 50; 0 is off: with quantised encoders the raw "
+    ap.add_argument("--velocity-cutoff-hz", type=float, default=25.0,
+                    help="low-pass on the velocity estimate (default 25; 0 is off: with quantised encoders the raw "
                          "1 ms difference destabilises phi once the motion is not mirror-symmetric)")
     ap.add_argument("--same-process", action="store_true", help="virtual drives in this process")
     ap.add_argument("--switch-interval-us", type=float, default=100.0,

@@ -556,6 +556,7 @@ class DriveGroup:
         or ``timeout_s`` has passed (then False). ``busy``: poll without blocking (the thread
         never sleeps, so it is not woken late, nor with cold caches)."""
         deadline = time.monotonic() + timeout_s
+        share = busy and threading.active_count() > 1  # other threads need the interpreter lock
         while not self.feedback.all_fresh():
             msg = self._receive(0.0 if busy else deadline - time.monotonic())
             if msg is not None:
@@ -564,10 +565,11 @@ class DriveGroup:
             now = time.monotonic()
             if now >= deadline:
                 return False
-            if busy:  # a few us between polls; other threads of this process get the interpreter
+            if busy:  # a few us between polls, not a system call in a tight loop
                 pause = min(now + BUSY_POLL_S, deadline)
                 while time.monotonic() < pause:
-                    time.sleep(0)
+                    if share:
+                        time.sleep(0)
         return True
 
     # ---- SDO with clear errors ----------------------------------------------------------

@@ -263,13 +263,18 @@ class _StopRequest:
 
 def _sleep_until(t_s: float, spin_s: float = 3e-4) -> None:
     """Sleep until ``spin_s`` before ``t_s`` (monotonic clock), then spin: a sleeping thread is
-    woken late by up to a few hundred microseconds on a busy or virtual machine. The spin hands
-    the interpreter lock on at every turn (``sleep(0)``), so threads of this process still run."""
+    woken late by up to a few hundred microseconds on a busy or virtual machine. While other
+    threads of this process exist, the spin hands them the interpreter lock at every turn
+    (``sleep(0)``); alone, it makes no system call."""
+    share = threading.active_count() > 1
     while True:
         remaining = t_s - time.monotonic()
         if remaining <= 0:
             return
-        time.sleep(remaining - spin_s if remaining > spin_s else 0)
+        if remaining > spin_s:
+            time.sleep(remaining - spin_s)
+        elif share:
+            time.sleep(0)
 
 
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
