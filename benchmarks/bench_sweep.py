@@ -121,16 +121,19 @@ def main() -> None:
         print(f"  {name}: {n * steps / run:12,.0f} config-steps/s  ({run:.2f} s; compile "
               f"{first - run:.1f} s; {int(np.sum(traj.diverged))} diverged)")
 
-    # the same configurations one at a time: a Python loop over the jitted single simulate
-    one = lambda i: jax.tree_util.tree_map(lambda x: np.asarray(x)[i], scn)  # noqa: E731
-    jax.block_until_ready(simulate(params, gains, one(0)))
-    t0 = time.perf_counter()
-    for i in range(args.loop):
-        jax.block_until_ready(simulate(params, gains, one(i)))
-    loop = (time.perf_counter() - t0) / args.loop
-    batched = results["float64"][1] / n
-    print(f"  python loop of jitted simulate (float64, {args.loop} configs): "
-          f"{steps / loop:12,.0f} config-steps/s; batched/loop ratio {loop / batched:.0f}x")
+    # the same configurations one at a time: a Python loop over the jitted single simulate, in
+    # each precision (as sweep casts them: scenario and gains leaves in that dtype)
+    for name, dtype in (("float64", np.float64), ("float32", np.float32)):
+        one = lambda i: jax.tree_util.tree_map(lambda x: np.asarray(x, dtype)[i], scn)  # noqa: E731
+        g = Gains(np.asarray(gains.kp, dtype), np.asarray(gains.zeta, dtype), gains.damping_law)
+        jax.block_until_ready(simulate(params, g, one(0)))
+        t0 = time.perf_counter()
+        for i in range(args.loop):
+            jax.block_until_ready(simulate(params, g, one(i)))
+        loop = (time.perf_counter() - t0) / args.loop
+        batched = results[name][1] / n
+        print(f"  python loop of jitted simulate ({name}, {args.loop} configs): "
+              f"{steps / loop:12,.0f} config-steps/s; batched/loop ratio {loop / batched:.0f}x")
 
     per_step, rk4_flops, ctrl_flops = flops_per_config_step(params, gains)
     peak, mhz, lanes = fp64_peak_gflops()

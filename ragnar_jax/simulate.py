@@ -111,12 +111,15 @@ class Scenario:
             value = getattr(self, name)
             if isinstance(value, jax.core.Tracer):
                 continue
-            arr = np.asarray(value, dtype=np.float64)
+            given = np.asarray(value)
+            arr = given.astype(np.float64)
+            # a float32 scenario holds max_delay itself rounded up (0.004 -> 0.0040000002)
+            rounding = np.finfo(given.dtype).eps if np.issubdtype(given.dtype, np.floating) else 0.0
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"scenario.{name}: expected finite values, got {arr.tolist()}")
             if name != "wrench_time" and np.any(arr < 0):
                 raise ValueError(f"scenario.{name}: expected values >= 0, got {arr.tolist()}")
-            if name.endswith("delay") and np.any(arr > self.max_delay + 1e-12):
+            if name.endswith("delay") and np.any(arr > self.max_delay * (1 + 2 * rounding) + 1e-12):
                 raise ValueError(f"scenario.{name} = {arr.max()} s exceeds max_delay = "
                                  f"{self.max_delay} s; raise max_delay (it sizes the delay line)")
         return self

@@ -202,6 +202,11 @@ def test_bad_inputs_are_value_errors(params):
         step_scenario(HOME, control_period=2.5e-3)
     with pytest.raises(ValueError, match="exceeds max_delay"):
         step_scenario(HOME, measurement_delay=0.01, max_delay=0.005)
+    # a float32 delay equal to max_delay is float32(0.004) = 0.0040000002: not "beyond" it
+    as_f32 = step_scenario(HOME, max_delay=0.004).replace(measurement_delay=np.float32(0.004))
+    assert as_f32.check() is as_f32
+    with pytest.raises(ValueError, match="exceeds max_delay"):
+        as_f32.replace(measurement_delay=np.float32(0.00401)).check()
     with pytest.raises(ValueError, match="start_pose: expected finite"):
         step_scenario([0.0, np.nan, -0.4, 0.0])
     with pytest.raises(ValueError, match="velocity must be one of"):
