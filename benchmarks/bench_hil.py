@@ -6,7 +6,8 @@
 
 The host runs ``hil.loop.Runner`` with the ragnar_jax controller (``hil.model.make_controller``),
 paced at the period, against a ``VirtualRagnar`` in real-time mode around ``RagnarPlant``. By
-default the virtual drives run in a second process, joined to the host by ``PipeBus``, a
+default the virtual drives run in a second process (``hil.pipebus.VirtualRagnarProcess``),
+joined to the host by ``PipeBus``, a
 point-to-point CAN "bus" over a multiprocessing pipe (no extra dependency; python-can's
 udp_multicast needs msgpack, and there is no vcan here), so the emulator does not compete with
 the loop for the interpreter lock; ``--same-process`` puts them on one python-can virtual bus.
@@ -31,14 +32,10 @@ still lost the estimate (the phi mode chatters, then grows).
 from __future__ import annotations
 
 import argparse
-import gc
-import multiprocessing as mp
 import os
 import shutil
-import struct
 import sys
 import tempfile
-import threading
 import time
 import uuid
 from pathlib import Path
@@ -48,48 +45,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hil.pipebus import pin_to_cpu  # noqa: E402  (no JAX import: pinning comes first)
+
 HOME = (0.0, 0.0, -0.45, 0.0)
-_FRAME = struct.Struct("<IB?")  # arbitration id, dlc, extended id; the payload follows
-
-
-class PipeBus(can.BusABC):
-    """One end of a two-node CAN link over a ``multiprocessing`` connection.
-
-    What one end sends the other receives, in order; nothing is echoed back. Timestamps are the
-    receiver's ``time.time()``. Sending is thread-safe; one thread receives (the notifier).
-    """
-
-    def __init__(self, conn, channel: str = "pipe", **kwargs):
-        self._conn = conn
-        self._send_lock = threading.Lock()
-        self.channel_info = f"multiprocessing pipe {channel}"
-        super().__init__(channel=channel, **kwargs)
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        frame = _FRAME.pack(msg.arbitration_id, msg.dlc, msg.is_extended_id) + bytes(msg.data)
-        try:
-            with self._send_lock:
-                self._conn.send_bytes(frame)
-        except (OSError, ValueError) as err:
-            raise can.CanOperationError(f"pipe send failed: {err}") from err
-
-    def _recv_internal(self, timeout: float | None):
-        try:
-            if not self._conn.poll(timeout):
-                return None, False
-            raw = self._conn.recv_bytes()
-        except (EOFError, OSError) as err:
-            raise can.CanOperationError(f"pipe closed: {err!r}") from err
-        arbitration_id, dlc, extended = _FRAME.unpack_from(raw)
-        msg = can.Message(timestamp=time.time(), arbitration_id=arbitration_id, is_extended_id=extended,
-                          dlc=dlc, data=raw[_FRAME.size:], is_rx=True)
-        return msg, False
-
-    def shutdown(self) -> None:
-        super().shutdown()
-        self._conn.close()
-
-
 def _setup_process(switch_interval_s: float) -> None:
     """JAX as the CLI sets it, and a shorter GIL switch interval: a thread woken by a frame gets
     the interpreter sooner from one that is computing."""
@@ -102,41 +60,21 @@ def _setup_process(switch_interval_s: float) -> None:
     jax.config.update("jax_cpu_enable_async_dispatch", False)  # small computations on the calling thread
 
 
-def _pin(cpu: int) -> str:
-    try:
-        os.sched_setaffinity(0, {cpu % os.cpu_count()})
-        return f"pinned to CPU {cpu % os.cpu_count()}"
-    except (AttributeError, OSError) as err:
-        return f"not pinned ({err})"
+def virtual_config(period_s: float):
+    from hil.virtual import VirtualConfig
+
+    return VirtualConfig(mode="realtime", period_s=period_s, realtime_tick_s=period_s)
 
 
 def make_robot(bus: can.BusABC, period_s: float, wrench, k_wrench: int):
     import ragnar_jax as rj
     from hil.model import RagnarPlant
-    from hil.virtual import VirtualConfig, VirtualRagnar
+    from hil.virtual import VirtualRagnar
 
     plant = RagnarPlant(rj.default_params(), HOME, dt_s=min(period_s, 1e-3))
-    robot = VirtualRagnar(bus, plant, VirtualConfig(mode="realtime", period_s=period_s, realtime_tick_s=period_s))
+    robot = VirtualRagnar(bus, plant, virtual_config(period_s))
     robot.set_wrench(np.asarray(wrench), at_cycle=k_wrench)
     return robot
-
-
-def robot_process(conn, ready, stop, result, period_s: float, wrench, k_wrench: int, pin: bool,
-                  switch_interval_s: float) -> None:
-    """The virtual drives in their own process until ``stop`` is set."""
-    pinned = _pin(1) if pin else ""  # before JAX starts its threads: they inherit the CPU set
-    _setup_process(switch_interval_s)
-    bus = PipeBus(conn, "robot")
-    robot = make_robot(bus, period_s, wrench, k_wrench)
-    robot.start()
-    gc.collect()
-    gc.freeze()  # nothing allocated so far is ever collected: shorter pauses while running
-    ready.set()
-    stop.wait()
-    robot.stop()
-    result.put({"errors": robot.errors, "plant_error": robot.plant_error, "cycles": robot.cycle + 1,
-                "pinned": pinned})
-    bus.shutdown()
 
 
 def machine_stalls(duration_s: float) -> np.ndarray:
@@ -189,7 +127,7 @@ def main(argv=None) -> int:
                     help="first measure the machine's own stalls with a spinning thread for this long (default 10)")
     args = ap.parse_args(argv)
     switch_s = args.switch_interval_us * 1e-6
-    host_pinned = _pin(0) if args.pin else ""  # before JAX starts its threads: they inherit the CPU set
+    host_pinned = pin_to_cpu(0) if args.pin else ""  # before JAX starts its threads: they inherit the CPU set
     _setup_process(switch_s)
 
     import ragnar_jax as rj
@@ -220,17 +158,13 @@ def main(argv=None) -> int:
         host_bus = can.Bus(interface="virtual", channel=channel)
         robot = make_robot(robot_bus, period_s, wrench, k_wrench).start()
     else:
-        ctx = mp.get_context("spawn")  # never fork a process that runs JAX threads
-        host_end, robot_end = ctx.Pipe(duplex=True)
-        ready, stop, result = ctx.Event(), ctx.Event(), ctx.Queue()
-        child = ctx.Process(target=robot_process, args=(robot_end, ready, stop, result, period_s, wrench, k_wrench,
-                                                        args.pin, switch_s), daemon=True)
-        child.start()
-        if not ready.wait(120):
-            print("the virtual drives did not start within 120 s")
-            child.kill()
-            return 1
-        host_bus = PipeBus(host_end, "host")
+        import ragnar_jax as rj
+        from hil.pipebus import VirtualRagnarProcess
+
+        robot = VirtualRagnarProcess(rj.default_params(), HOME, virtual_config(period_s), dt_s=min(period_s, 1e-3),
+                                     wrench=wrench, wrench_at_cycle=k_wrench, cpu=1 if args.pin else None,
+                                     switch_interval_s=switch_s)
+        host_bus = robot.host_bus
     error = None
     try:
         report = Runner(host_bus, config, control_step, init_state).run(args.duration)
@@ -240,12 +174,12 @@ def main(argv=None) -> int:
         if args.same_process:
             robot.stop()
             robot_bus.shutdown()
+            host_bus.shutdown()
             robot_info = {"errors": robot.errors, "plant_error": robot.plant_error, "cycles": robot.cycle + 1}
         else:
-            stop.set()
-            robot_info = result.get(timeout=30)
-            child.join(10)
-        host_bus.shutdown()
+            result = robot.stop()  # also closes host_bus
+            robot_info = {"errors": result.errors, "plant_error": result.plant_error, "cycles": result.cycles,
+                          "pinned": result.pinned}
 
     with np.load(tmp / "bench.npz") as npz:
         signals = {key: npz[key] for key in npz.files}

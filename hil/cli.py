@@ -14,8 +14,9 @@ by Ctrl-C / SIGINT / SIGTERM (drives disabled, logs complete).
 Without ``--virtual`` or ``--interface`` the bus comes from python-can's own configuration
 (``~/.canrc``, ``CAN_INTERFACE`` ...). ``--virtual`` runs the virtual Ragnar (``hil.virtual``
 around ``hil.model.RagnarPlant``) on a private python-can virtual bus, in lockstep unless
-``--realtime``, applies the wrench step and prints the overshoot read from the signal log next
-to the offline ``simulate`` of the same scenario.
+``--realtime`` (then the drives run in a second process, ``hil.pipebus``), applies the wrench
+step and prints the overshoot read from the signal log next to the offline ``simulate`` of the
+same scenario.
 """
 
 from __future__ import annotations
@@ -301,28 +302,47 @@ def _run_virtual(args, params, gf, controller, config, start_pose, init_state, c
     if args.dry_run:  # no torque: the virtual robot is held where it is, as a real one would be supported
         plant_params = params._replace(inertia=params.inertia._replace(gravity=np.asarray(0.0)))
         wrench = np.zeros(4)
-    plant = RagnarPlant(plant_params, start_pose, dt_s=dt_s)
-    channel = f"ragnar-hil-{uuid.uuid4().hex}"
-    robot_bus = can.Bus(interface="virtual", channel=channel)
-    host_bus = can.Bus(interface="virtual", channel=channel)
-    robot = VirtualRagnar(robot_bus, plant, VirtualConfig(node_ids=config.node_ids, mode=mode, period_s=period_s,
-                                                          units=config.units))
-    try:
-        robot.start()
-        robot.set_wrench(wrench, at_cycle=k_wrench)
-        print(f"ragnar hil: virtual Ragnar ({mode}) at pose {start_pose.tolist()}; "
-              + ("dry run: no gravity, no wrench" if args.dry_run else
-                 f"wrench {wrench.tolist()} from {k_wrench * period_s:.3f} s"), flush=True)
-        report = Runner(host_bus, config, _announcing(control_step, args.dry_run), init_state).run(args.duration)
-    finally:
-        robot.stop()
-        states = [(n, robot.state(n), int(robot.target_torque_permille()[i])) for i, n in enumerate(config.node_ids)]
-        robot_bus.shutdown()
-        host_bus.shutdown()
+    virtual = VirtualConfig(node_ids=config.node_ids, mode=mode, period_s=period_s, units=config.units)
+    announce = (f"ragnar hil: virtual Ragnar ({mode}) at pose {start_pose.tolist()}; "
+                + ("dry run: no gravity, no wrench" if args.dry_run else
+                   f"wrench {wrench.tolist()} from {k_wrench * period_s:.3f} s"))
+    if mode == "realtime":  # the drives in a second process: one interpreter lock would stall both by ms
+        from hil.pipebus import VirtualRagnarProcess
+
+        try:
+            robot = VirtualRagnarProcess(plant_params, start_pose, virtual, dt_s=dt_s, wrench=wrench,
+                                         wrench_at_cycle=k_wrench)
+        except RuntimeError as err:
+            raise Refused(str(err)) from None
+        try:
+            print(announce + " (drives in a second process)", flush=True)
+            report = Runner(robot.host_bus, config, _announcing(control_step, args.dry_run),
+                            init_state).run(args.duration)
+        finally:
+            result = robot.stop()
+        states, plant_error = result.states, result.plant_error
+    else:
+        plant = RagnarPlant(plant_params, start_pose, dt_s=dt_s)
+        channel = f"ragnar-hil-{uuid.uuid4().hex}"
+        robot_bus = can.Bus(interface="virtual", channel=channel)
+        host_bus = can.Bus(interface="virtual", channel=channel)
+        robot = VirtualRagnar(robot_bus, plant, virtual)
+        try:
+            robot.start()
+            robot.set_wrench(wrench, at_cycle=k_wrench)
+            print(announce, flush=True)
+            report = Runner(host_bus, config, _announcing(control_step, args.dry_run), init_state).run(args.duration)
+        finally:
+            robot.stop()
+            targets = robot.target_torque_permille()
+            states = [(n, robot.state(n), int(targets[i])) for i, n in enumerate(config.node_ids)]
+            robot_bus.shutdown()
+            host_bus.shutdown()
+        plant_error = robot.plant_error
     code = _finish(report)
     print("virtual drives: " + "; ".join(f"node {n} {s}, target torque {t}" for n, s, t in states))
-    if robot.plant_error:
-        print(f"virtual plant: {robot.plant_error}")
+    if plant_error:
+        print(f"virtual plant: {plant_error}")
     if mode == "lockstep" and report.cycles:
         print("timing: lockstep, the loop ran as fast as the emulator answered (not real time)")
     if code == 0 and np.any(wrench) and report.cycles > k_wrench:

@@ -214,3 +214,17 @@ def test_busy_wait_makes_the_loop_spin_the_whole_period(gains_2ms):
         configs.append(_configs(args, params, gf))
     assert configs[0].spin_s < 2e-3 <= configs[1].spin_s
     assert configs[1].paced
+
+
+def test_realtime_virtual_run_has_its_drives_in_a_second_process(tmp_path, gains_2ms, capsys):
+    signals = tmp_path / "rt.npz"
+    code = main(["--gains", str(gains_2ms), "--virtual", "--realtime", "--period-ms", "2", "--duration", "0.6",
+                 "--velocity-cutoff-hz", "25", "--signals", str(signals)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "(drives in a second process)" in out and "cycles 300 " in out and "trip: none" in out
+    for node_id in (1, 2, 3, 4):
+        assert f"node {node_id} READY TO SWITCH ON, target torque 0" in out
+    s = np.load(signals)
+    assert s["tpdo_fresh"].mean() > 0.9  # the drives answered in real time
+    assert np.all(np.abs(s["torque_permille"]) <= 1000)
