@@ -543,10 +543,11 @@ class DriveGroup:
         for listener in self.network.listeners:
             listener.on_message_received(msg)
 
-    def drain(self) -> int:
-        """(Polling) dispatch every frame already received; returns how many."""
+    def drain(self, max_frames: int = 256) -> int:
+        """(Polling) dispatch the frames already received, at most ``max_frames`` (a babbling
+        node cannot hold the loop here); returns how many."""
         n = 0
-        while (msg := self._receive(0.0)) is not None:
+        while n < max_frames and (msg := self._receive(0.0)) is not None:
             self._dispatch(msg)
             n += 1
         return n
@@ -558,14 +559,14 @@ class DriveGroup:
         deadline = time.monotonic() + timeout_s
         share = busy and threading.active_count() > 1  # other threads need the interpreter lock
         while not self.feedback.all_fresh():
-            msg = self._receive(0.0 if busy else deadline - time.monotonic())
+            now = time.monotonic()
+            if now >= deadline:  # checked before every frame: a flood of others cannot hold the loop
+                self.drain(max_frames=2 * len(self.nodes))  # what is already in counts as in time
+                return self.feedback.all_fresh()
+            msg = self._receive(0.0 if busy else deadline - now)
             if msg is not None:
                 self._dispatch(msg)
-                continue
-            now = time.monotonic()
-            if now >= deadline:
-                return False
-            if busy:  # a few us between polls, not a system call in a tight loop
+            elif busy:  # a few us between polls, not a system call in a tight loop
                 pause = min(now + BUSY_POLL_S, deadline)
                 while time.monotonic() < pause:
                     if share:

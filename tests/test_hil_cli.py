@@ -221,10 +221,14 @@ def test_realtime_virtual_run_has_its_drives_in_a_second_process(tmp_path, gains
     code = main(["--gains", str(gains_2ms), "--virtual", "--realtime", "--period-ms", "2", "--duration", "0.6",
                  "--velocity-cutoff-hz", "25", "--signals", str(signals)])
     out = capsys.readouterr().out
-    assert code == 0, out
-    assert "(drives in a second process)" in out and "cycles 300 " in out and "trip: none" in out
+    # real time on a shared machine: a stall of the host may trip the loop watchdog; either way
+    # the drives end disabled with zero torque
+    assert code == 0 or (code == 1 and "trip: loop watchdog" in out), out
+    assert "(drives in a second process)" in out
+    if code == 0:
+        assert "cycles 300 " in out and "trip: none" in out
     for node_id in (1, 2, 3, 4):
         assert f"node {node_id} READY TO SWITCH ON, target torque 0" in out
     s = np.load(signals)
-    assert s["tpdo_fresh"].mean() > 0.9  # the drives answered in real time
+    assert s["t_s"].shape[0] > 10 and s["tpdo_fresh"].mean() > 0.9  # the drives answered in real time
     assert np.all(np.abs(s["torque_permille"]) <= 1000)

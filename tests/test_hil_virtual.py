@@ -283,3 +283,25 @@ def test_realtime_mode_advances_with_the_wall_clock():
         group.close()
     simulated = sum(d for _, d in plant.steps)
     assert 0.1 < simulated < 0.5 and len(plant.steps) > 20
+
+
+def test_a_flood_of_frames_cannot_hold_the_polling_loop():
+    """drain() takes a bounded number of frames; wait_tpdos() ends at its deadline however many
+    other frames keep coming."""
+    import can
+
+    with Rig() as rig:
+        group = up(rig, enable=False)
+        group.begin_polling()
+        babbler = can.Bus(interface="virtual", channel=rig.channel)
+        for _ in range(600):
+            babbler.send(can.Message(arbitration_id=0x7E0, data=b"\x00", is_extended_id=False))
+        assert group.drain(max_frames=256) == 256
+        group.feedback.begin_cycle()  # no SYNC sent: no TPDO can come
+        t0 = time.monotonic()
+        assert not group.wait_tpdos(0.01, busy=True)
+        assert time.monotonic() - t0 < 0.1
+        babbler.shutdown()
+        group.end_polling()
+        assert group.shutdown().all_power_off
+        group.close()
