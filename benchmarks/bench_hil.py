@@ -7,10 +7,9 @@
 The host runs ``hil.loop.Runner`` with the ragnar_jax controller (``hil.model.make_controller``),
 paced at the period, against a ``VirtualRagnar`` in real-time mode around ``RagnarPlant``. By
 default the virtual drives run in a second process (``hil.pipebus.VirtualRagnarProcess``),
-joined to the host by ``PipeBus``, a
-point-to-point CAN "bus" over a multiprocessing pipe (no extra dependency; python-can's
-udp_multicast needs msgpack, and there is no vcan here), so the emulator does not compete with
-the loop for the interpreter lock; ``--same-process`` puts them on one python-can virtual bus.
+joined to the host by ``PipeBus``, a point-to-point CAN "bus" over a multiprocessing pipe, so
+the emulator does not compete with the loop for the interpreter lock; ``--same-process`` puts
+them on one python-can virtual bus.
 
 Printed: cycle period mean, p99 and max, the p99 period error; deadline misses and cycles with a
 late TPDO; controller compute p99 inside the loop and alone; the bus-time model per cycle at
@@ -48,6 +47,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from hil.pipebus import pin_to_cpu  # noqa: E402  (no JAX import: pinning comes first)
 
 HOME = (0.0, 0.0, -0.45, 0.0)
+
+
 def _setup_process(switch_interval_s: float) -> None:
     """JAX as the CLI sets it, and a shorter GIL switch interval: a thread woken by a frame gets
     the interpreter sooner from one that is computing."""

@@ -3,7 +3,8 @@
 Layers, each using only those before it: ``units`` (raw drive values <-> SI) -> ``drive``
 (object dictionary, bring-up, state machine, PDO I/O through ``canopen``) -> ``safety``
 (per-cycle checks) -> ``loop`` (``Runner``). ``virtual`` emulates the four drives around an
-injected plant on a python-can bus; ``bustime`` is the bus-time model. The bus is always handed
+injected plant on a python-can bus, and ``pipebus`` runs it in a second process joined by a pipe
+(real time); ``bustime`` is the bus-time model. The bus is always handed
 in as a ``can.BusABC``; nothing here imports ``design``.
 """
 
