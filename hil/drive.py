@@ -291,6 +291,12 @@ class _HostNetwork(canopen.Network):
             self.listeners.append(_FrameTap(on_frame))
 
     def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        self.send_pdo(can_id, data, remote)
+        self.check()  # canopen's rule: a failed receive thread fails the protocols (SDO, NMT)
+
+    def send_pdo(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        """Send without checking the receive thread: SYNC and RPDOs (zero torque, quick stop,
+        disable) must reach the drives even when receiving has failed."""
         msg = can.Message(
             arbitration_id=can_id,
             data=bytes(data),
@@ -303,7 +309,6 @@ class _HostNetwork(canopen.Network):
             self.bus.send(msg)
         if self._on_frame is not None:
             self._on_frame(msg)
-        self.check()
 
 
 # --------------------------------------------------------------------------------------------
@@ -744,7 +749,7 @@ class DriveGroup:
     # ---- cyclic I/O ---------------------------------------------------------------------
 
     def send_sync(self) -> None:
-        self.network.send_message(0x80, b"")
+        self.network.send_pdo(0x80, b"")
 
     def send_controlwords(self, controlword: int, indices: Iterable[int]) -> None:
         """Set the controlword of the given drives (torque stays at its last value)."""
@@ -771,11 +776,11 @@ class DriveGroup:
     def _send_rpdo(self, i: int, torque_permille: int) -> None:
         node_id, controlword = self.node_ids[i], self._controlword[i]
         if self.settings.controlword_in_rpdo1:
-            self.network.send_message(RPDO_BASE[0] + node_id, RPDO_COMBINED_STRUCT.pack(torque_permille, controlword))
+            self.network.send_pdo(RPDO_BASE[0] + node_id, RPDO_COMBINED_STRUCT.pack(torque_permille, controlword))
             return
-        self.network.send_message(RPDO_BASE[0] + node_id, RPDO_TORQUE_STRUCT.pack(torque_permille))
+        self.network.send_pdo(RPDO_BASE[0] + node_id, RPDO_TORQUE_STRUCT.pack(torque_permille))
         if self._sent_rpdo2[i] != controlword:
-            self.network.send_message(RPDO_BASE[1] + node_id, RPDO_CONTROLWORD_STRUCT.pack(controlword))
+            self.network.send_pdo(RPDO_BASE[1] + node_id, RPDO_CONTROLWORD_STRUCT.pack(controlword))
             self._sent_rpdo2[i] = controlword
 
     # ---- shutdown -----------------------------------------------------------------------

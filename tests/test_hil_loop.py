@@ -301,6 +301,33 @@ def test_bus_error_propagates_after_shutdown(tmp_path):
     assert_safe_end(out)
 
 
+class DeafBus(VirtualBus):
+    """Receiving fails for good after the 50th SYNC sent (a controller gone bus-off, say)."""
+
+    def send(self, msg, timeout=None):
+        if msg.arbitration_id == 0x080:
+            self.syncs = getattr(self, "syncs", 0) + 1
+        super().send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        if getattr(self, "syncs", 0) >= 50:
+            raise can.CanOperationError("receive: bus off")
+        return super()._recv_internal(timeout)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the receive thread dies too
+def test_receive_error_in_the_loop_propagates_and_the_drives_still_end_disabled(tmp_path):
+    from hil.drive import DriveError
+
+    out = run(tmp_path, rig_kw=dict(host_bus_class=DeafBus), expect=DriveError)
+    assert "CAN bus receive failed" in str(out.error) and "bus off" in str(out.error)
+    assert out.signals["counts"].shape[0] == 49  # cycle 50 failed while waiting for its TPDOs
+    # the host still sends: zero torque, quick stop and disable reach the drives (unconfirmed)
+    assert set(out.states) <= POWER_OFF and not out.targets.any()
+    for node_id in (1, 2, 3, 4):
+        assert last_rpdo(out.log, node_id) == (0, 0x06)
+
+
 def test_drive_that_never_confirms_stops_the_run_before_any_torque(tmp_path):
     out = run(tmp_path, setup=lambda r: r.ignore_controlword(3), expect=DriveStateError)
     assert str(out.error).startswith("node 3: ready to switch on (controlword 0x06)")
