@@ -294,13 +294,14 @@ def test_a_flood_of_frames_cannot_hold_the_polling_loop():
         group = up(rig, enable=False)
         group.begin_polling()
         babbler = can.Bus(interface="virtual", channel=rig.channel)
-        for _ in range(600):
+        for _ in range(5000):  # more than the loop can take in the 10 ms below
             babbler.send(can.Message(arbitration_id=0x7E0, data=b"\x00", is_extended_id=False))
         assert group.drain(max_frames=256) == 256
         group.feedback.begin_cycle()  # no SYNC sent: no TPDO can come
         t0 = time.monotonic()
         assert not group.wait_tpdos(0.01, busy=True)
-        assert time.monotonic() - t0 < 0.1
+        assert time.monotonic() - t0 < 1.0  # (sanity; the check below is the point)
+        assert group.drain(max_frames=10_000) > 0  # the wait ended with frames still queued
         babbler.shutdown()
         group.end_polling()
         assert group.shutdown().all_power_off
