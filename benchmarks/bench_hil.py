@@ -50,15 +50,13 @@ HOME = (0.0, 0.0, -0.45, 0.0)
 
 
 def _setup_process(switch_interval_s: float) -> None:
-    """JAX as the CLI sets it, and a shorter GIL switch interval: a thread woken by a frame gets
-    the interpreter sooner from one that is computing."""
-    import jax
+    """JAX as `ragnar hil` sets it, and a shorter GIL switch interval: a thread woken by a frame
+    gets the interpreter sooner from one that is computing."""
+    from ragnar_jax.runtime import setup
 
     if switch_interval_s > 0:
         sys.setswitchinterval(switch_interval_s)
-
-    jax.config.update("jax_enable_x64", True)
-    jax.config.update("jax_cpu_enable_async_dispatch", False)  # small computations on the calling thread
+    setup(sync_dispatch=True)
 
 
 def virtual_config(period_s: float):

@@ -41,14 +41,11 @@ class Refused(Exception):
 
 
 def setup_jax() -> None:
-    """ragnar_jax.runtime.setup (float64, compilation cache) plus synchronous CPU dispatch,
+    """ragnar_jax.runtime.setup (float64, compilation cache) with synchronous CPU dispatch,
     which cuts the per-cycle latency of the controller call. Must run before JAX starts."""
-    import jax
-
     from ragnar_jax.runtime import setup
 
-    setup()
-    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    setup(sync_dispatch=True)
 
 
 def build_parser() -> argparse.ArgumentParser:

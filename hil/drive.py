@@ -456,6 +456,15 @@ class ShutdownReport:
 BUSY_POLL_S = 2e-5  # wait_tpdos(busy=True): time between two receive polls
 
 
+def spin_until(t_s: float) -> None:
+    """Spin until monotonic time ``t_s`` without sleeping. While other threads of this process
+    exist, hand them the interpreter lock at every turn (``sleep(0)``); alone, no system call."""
+    share = threading.active_count() > 1
+    while time.monotonic() < t_s:
+        if share:
+            time.sleep(0)
+
+
 class DriveGroup:
     """The robot's drives on one bus: bring-up, cyclic SYNC/PDO I/O and shutdown.
 
@@ -562,7 +571,6 @@ class DriveGroup:
         or ``timeout_s`` has passed (then False). ``busy``: poll without blocking (the thread
         never sleeps, so it is not woken late, nor with cold caches)."""
         deadline = time.monotonic() + timeout_s
-        share = busy and threading.active_count() > 1  # other threads need the interpreter lock
         while not self.feedback.all_fresh():
             now = time.monotonic()
             if now >= deadline:  # checked before every frame: a flood of others cannot hold the loop
@@ -572,10 +580,7 @@ class DriveGroup:
             if msg is not None:
                 self._dispatch(msg)
             elif busy:  # a few us between polls, not a system call in a tight loop
-                pause = min(now + BUSY_POLL_S, deadline)
-                while time.monotonic() < pause:
-                    if share:
-                        time.sleep(0)
+                spin_until(min(now + BUSY_POLL_S, deadline))
         return True
 
     # ---- SDO with clear errors ----------------------------------------------------------

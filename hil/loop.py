@@ -29,6 +29,7 @@ in a ``finally``.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
 import queue
@@ -51,6 +52,7 @@ from hil.drive import (
     DriveSettings,
     ShutdownReport,
     cyclic_payload_bytes,
+    spin_until,
 )
 from hil.safety import Safety, SafetyConfig, clamp_torque
 from hil.units import DriveUnits, counts_to_arm_rad
@@ -262,37 +264,36 @@ class _StopRequest:
 
 
 def _sleep_until(t_s: float, spin_s: float = 3e-4) -> None:
-    """Sleep until ``spin_s`` before ``t_s`` (monotonic clock), then spin: a sleeping thread is
-    woken late by up to a few hundred microseconds on a busy or virtual machine. While other
-    threads of this process exist, the spin hands them the interpreter lock at every turn
-    (``sleep(0)``); alone, it makes no system call."""
-    share = threading.active_count() > 1
-    while True:
-        remaining = t_s - time.monotonic()
-        if remaining <= 0:
-            return
-        if remaining > spin_s:
-            time.sleep(remaining - spin_s)
-        elif share:
-            time.sleep(0)
+    """Sleep until ``spin_s`` before ``t_s`` (monotonic clock), then spin (``spin_until``): a
+    sleeping thread is woken late by up to a few hundred microseconds on a busy or virtual
+    machine."""
+    remaining = t_s - time.monotonic()
+    if remaining > spin_s:
+        time.sleep(remaining - spin_s)
+    spin_until(t_s)
 
 
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
 
 
-def _set_timer_slack_ns(slack_ns: int) -> int | None:
-    """Linux: set the calling thread's timer slack (how late the kernel may end its sleeps,
-    50 us by default); returns the previous value, or None where it cannot be set."""
-    if not sys.platform.startswith("linux"):
-        return None
+@contextlib.contextmanager
+def _timer_slack(slack_ns: int):
+    """Linux: the calling thread's timer slack (how late the kernel may end its sleeps, 50 us by
+    default) set to ``slack_ns`` inside the block, restored after; elsewhere nothing."""
+    libc, previous = None, -1
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            previous = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+            if previous < 0 or libc.prctl(_PR_SET_TIMERSLACK, max(int(slack_ns), 1), 0, 0, 0) != 0:
+                previous = -1
+        except (OSError, AttributeError):
+            previous = -1
     try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        previous = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
-        if previous < 0 or libc.prctl(_PR_SET_TIMERSLACK, max(int(slack_ns), 1), 0, 0, 0) != 0:
-            return None
-        return int(previous)
-    except (OSError, AttributeError):
-        return None
+        yield
+    finally:
+        if previous >= 0:
+            libc.prctl(_PR_SET_TIMERSLACK, previous, 0, 0, 0)
 
 
 class Runner:
@@ -344,7 +345,8 @@ class Runner:
                 gc.collect()
                 gc.disable()
             drives.begin_polling()  # the loop's thread receives; shutdown restarts the receive thread
-            self._loop(drives, safety, ctrl_state, n_cycles, signals, frame_log, report, stop)
+            with _timer_slack(1_000) if cfg.paced else contextlib.nullcontext():
+                self._loop(drives, safety, ctrl_state, n_cycles, signals, frame_log, report, stop)
         except KeyboardInterrupt:
             report.trip = "interrupted (KeyboardInterrupt)"
         except BaseException as exc:
@@ -388,16 +390,6 @@ class Runner:
 
     def _loop(self, drives: DriveGroup, safety: Safety, ctrl_state: Any, n_cycles: int, signals: SignalLog,
               frame_log: FrameLog | None, report: RunReport, stop: "_StopRequest") -> None:
-        cfg = self.config
-        previous_slack = _set_timer_slack_ns(1_000) if cfg.paced else None
-        try:
-            self._cycles(drives, safety, ctrl_state, n_cycles, signals, frame_log, report, stop)
-        finally:
-            if previous_slack is not None:
-                _set_timer_slack_ns(previous_slack)
-
-    def _cycles(self, drives: DriveGroup, safety: Safety, ctrl_state: Any, n_cycles: int, signals: SignalLog,
-                frame_log: FrameLog | None, report: RunReport, stop: "_StopRequest") -> None:
         cfg = self.config
         period = cfg.period_s
         limit = cfg.safety.torque_limit_permille

@@ -96,10 +96,9 @@ def _drives_process(conn, ready, failed, stop, result, params, start_pose, confi
         sys.setswitchinterval(switch_interval_s)
     import gc
 
-    import jax
+    from ragnar_jax.runtime import setup
 
-    jax.config.update("jax_enable_x64", True)
-    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    setup(sync_dispatch=True)  # JAX as `ragnar hil` sets it (hil.cli.setup_jax)
     from hil.model import RagnarPlant
     from hil.virtual import VirtualRagnar
 

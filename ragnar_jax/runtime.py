@@ -23,15 +23,19 @@ def cpu_flags(devices: int | None = None) -> str:
     return f"{flags} --xla_force_host_platform_device_count={devices or os.cpu_count() or 1}".strip()
 
 
-def setup(cache_dir: str | os.PathLike | None = None, cpu_devices: int | None = None) -> None:
+def setup(cache_dir: str | os.PathLike | None = None, cpu_devices: int | None = None,
+          sync_dispatch: bool = False) -> None:
     """float64 for the model, the CPU flags of `cpu_flags` (cpu_devices host devices, default
     one per core), and JAX's persistent compilation cache so a second run starts fast
-    (default `~/.cache/ragnar-jax/jax`, or $RAGNAR_CACHE_DIR). Call before JAX starts its
-    backend (the first array made)."""
+    (default `~/.cache/ragnar-jax/jax`, or $RAGNAR_CACHE_DIR). sync_dispatch: small CPU
+    computations run on the calling thread (a control loop's latency). Call before JAX starts
+    its backend (the first array made)."""
     os.environ["XLA_FLAGS"] = cpu_flags(cpu_devices)
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    if sync_dispatch:
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
     default = Path.home() / ".cache" / "ragnar-jax" / "jax"
     cache = Path(cache_dir or os.environ.get("RAGNAR_CACHE_DIR", default))
     try:

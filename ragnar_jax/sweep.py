@@ -24,10 +24,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .controller import ControllerConfig, Gains
 from .integrate import has_friction
-from .simulate import Scenario, Trajectory, _check_inputs, _run
+from .simulate import Scenario, Trajectory, _check_inputs, _run_jit
 from .types import RobotParams
-
-_run_sharded = jax.jit(_run, static_argnames=("config", "friction"))
 
 
 def batch_sharding(devices=None) -> NamedSharding:
@@ -94,7 +92,7 @@ def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
         g = gains_all
         if per_row:
             g = shard(_pad(_take(gains_all, sl), size))
-        traj = _run_sharded(params, cparams, g, part, config, friction)
+        traj = _run_jit(params, cparams, g, part, config, friction)  # sharded by its inputs
         outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x), traj))
     keep = lambda xs: np.concatenate(xs, axis=0)[:n]  # noqa: E731
     fields = {k: keep([o._asdict()[k] for o in outs]) for k in Trajectory._fields if k != "t"}
