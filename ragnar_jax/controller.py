@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kernels
+from . import kernels, linalg4
 from .linalg4 import solve4_entries
 from .params import HOME_POSE
 from .types import Array, RobotParams
@@ -134,18 +134,52 @@ def damping_gains(law: str, kp, zeta, mass_home, mass_diag):
     raise ValueError(f"no diagonal K_v for damping law {law!r}")
 
 
-def modal_damping(mass, kp, zeta):
-    """Double diagonalisation: K_v = Q diag(2 zeta w) Q^T with M = Q Q^T, K_p = Q diag(w^2) Q^T.
+def modal_damping_entries(mass: dict, kp, zeta):
+    """Double diagonalisation, unrolled: K_v = Q diag(2 zeta w) Q^T, M = Q Q^T,
+    K_p = Q diag(w^2) Q^T.
 
-    mass (B, 4, 4), kp (B, 4), zeta (B,) -> K_v (B, 4, 4).
+    With M = L L^T (Cholesky) and A = L^-1 K_p L^-T, K_v = 2 zeta L A^(1/2) L^T: the
+    eigenvectors are never formed, only the square root of A (`sqrtm_spd_entries`; its first
+    step uses A^-1 = L^T K_p^-1 L and det A = prod(kp) / det M, both exact). Entries
+    throughout, so the law fuses over the batch (and runs no LAPACK call).
+
+    mass {(i, j): (B,)} upper entries of M_z; kp 4 entries (B,) or scalars; zeta (B,) or a
+    scalar. Returns K_v as entries kv[i][j], NaN where M_z is not positive definite.
     """
-    low = jnp.linalg.cholesky(mass)
-    eye = jnp.broadcast_to(jnp.eye(4, dtype=mass.dtype), mass.shape)
-    low_inv = jax.scipy.linalg.solve_triangular(low, eye, lower=True)
-    a = low_inv * kp[:, None, :] @ jnp.swapaxes(low_inv, -1, -2)
-    w2, u = jnp.linalg.eigh(0.5 * (a + jnp.swapaxes(a, -1, -2)))
-    q = low @ u
-    return (q * (2.0 * zeta[:, None] * jnp.sqrt(jnp.maximum(w2, 0.0)))[:, None, :]) @ jnp.swapaxes(q, -1, -2)
+    low, inv_d, pivots = linalg4.cholesky_entries(mass)
+    lo = lambda i, j: (1.0 / inv_d[i] if i == j else low[(i, j)]) if i >= j else 0.0  # noqa
+    # L^-1, lower triangular, by forward substitution
+    linv = {}
+    for j in range(4):
+        linv[(j, j)] = inv_d[j]
+        for i in range(j + 1, 4):
+            acc = low[(i, j)] * linv[(j, j)]
+            for k in range(j + 1, i):
+                acc = acc + low[(i, k)] * linv[(k, j)]
+            linv[(i, j)] = -acc * inv_d[i]
+    a = [[None] * 4 for _ in range(4)]
+    a_inv = [[None] * 4 for _ in range(4)]
+    for i in range(4):
+        for j in range(i, 4):
+            a[i][j] = a[j][i] = sum(linv[(i, k)] * kp[k] * linv[(j, k)] for k in range(i + 1))
+            a_inv[i][j] = a_inv[j][i] = sum(lo(k, i) * lo(k, j) / kp[k] for k in range(j, 4))
+    det_a = (kp[0] * kp[1]) * (kp[2] * kp[3]) / ((pivots[0] * pivots[1]) * (pivots[2] * pivots[3]))
+    s = linalg4.sqrtm_spd_entries(a, a_inv, det_a)
+    ls = linalg4.matmul4_entries([[lo(i, j) for j in range(4)] for i in range(4)], s)
+    pd = (jnp.minimum(pivots[0], pivots[1]) > 0) & (jnp.minimum(pivots[2], pivots[3]) > 0)
+    kv = [[None] * 4 for _ in range(4)]
+    for i in range(4):
+        for j in range(i, 4):
+            v = 2.0 * zeta * sum(ls[i][k] * lo(j, k) for k in range(j + 1))
+            kv[i][j] = kv[j][i] = jnp.where(pd, v, jnp.nan)
+    return kv
+
+
+def modal_damping(mass, kp, zeta):
+    """`modal_damping_entries` on arrays: mass (B, 4, 4), kp (B, 4), zeta (B,) -> K_v (B, 4, 4)."""
+    upper = {(i, j): mass[..., i, j] for i in range(4) for j in range(i, 4)}
+    kv = modal_damping_entries(upper, [kp[..., k] for k in range(4)], zeta)
+    return jnp.stack([jnp.stack(row, axis=-1) for row in kv], axis=-2)
 
 
 def wrap(angle):
@@ -191,11 +225,9 @@ def control_update(params: RobotParams, ar: kernels.Arms, law: str, kp, zeta, ma
     err = reference - pose
     err = err.at[3].set(wrap(err[3]))
     if law == "modal":
-        mass = kernels.mass_matrix(tm.mass)
-        bsz = mass.shape[0]
-        kv = modal_damping(mass, jnp.broadcast_to(kp.T, (bsz, 4)),
-                           jnp.broadcast_to(zeta[0], (bsz,)))
-        damp = -jnp.einsum("bij,jb->ib", kv, vel)
+        kv = modal_damping_entries(tm.mass, [kp[k] for k in range(4)], zeta[0])
+        damp = [-(kv[i][0] * vel[0] + kv[i][1] * vel[1] + kv[i][2] * vel[2] + kv[i][3] * vel[3])
+                for i in range(4)]
     else:
         diag = kernels.stack_rows([tm.mass[(k, k)] for k in range(4)])
         damp = -damping_gains(law, kp, zeta, mass_home, diag) * vel

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 def inv4_entries(e):
     """Inverse (nested lists) and determinant of a 4x4 matrix given as entries e[i][j]."""
-    e = jax.lax.optimization_barrier(e)  # see `cholesky_solve_entries`
+    e = jax.lax.optimization_barrier(e)  # see `cholesky_entries`
     s0 = e[0][0] * e[1][1] - e[1][0] * e[0][1]
     s1 = e[0][0] * e[1][2] - e[1][0] * e[0][2]
     s2 = e[0][0] * e[1][3] - e[1][0] * e[0][3]
@@ -49,16 +49,16 @@ def solve4_entries(e, b):
             for i in range(4)], det
 
 
-def cholesky_solve_entries(m, b):
-    """Solve m x = b for symmetric positive definite m, unrolled Cholesky.
+def cholesky_entries(m):
+    """Lower Cholesky factor of a symmetric positive definite 4x4, unrolled.
 
-    m: any mapping with m[(i, j)] for i <= j (the upper triangle); b: 4 entries.
-    Returns (x (list of 4), min pivot): the smallest squared pivot, <= 0 where m is not
-    positive definite.
+    m: any mapping with m[(i, j)] for i <= j (the upper triangle). Returns (low, inv_diag,
+    pivots): low[(i, j)] for i > j, the reciprocal diagonal inv_diag[j] = 1 / L_jj, and the
+    squared pivots L_jj^2 (<= 0 where m is not positive definite; the diagonal then uses 1).
     """
     # Each input is used by several outputs; without the barrier XLA fuses (and so repeats)
     # the whole expression of every entry into each of its consumers.
-    m, b = jax.lax.optimization_barrier((dict(m), list(b)))
+    m = jax.lax.optimization_barrier(dict(m))
     n = 4
     low = {}
     inv_d = [None] * n
@@ -74,6 +74,19 @@ def cholesky_solve_entries(m, b):
             for k in range(j):
                 v = v - low[(i, k)] * low[(j, k)]
             low[(i, j)] = v * inv_d[j]
+    return low, inv_d, pivots
+
+
+def cholesky_solve_entries(m, b):
+    """Solve m x = b for symmetric positive definite m, unrolled Cholesky.
+
+    m: any mapping with m[(i, j)] for i <= j (the upper triangle); b: 4 entries.
+    Returns (x (list of 4), min pivot): the smallest squared pivot, <= 0 where m is not
+    positive definite.
+    """
+    b = jax.lax.optimization_barrier(list(b))
+    low, inv_d, pivots = cholesky_entries(m)
+    n = 4
     y = []
     for i in range(n):
         v = b[i]
@@ -88,6 +101,49 @@ def cholesky_solve_entries(m, b):
         x[i] = v * inv_d[i]
     pivot = jnp.minimum(jnp.minimum(pivots[0], pivots[1]), jnp.minimum(pivots[2], pivots[3]))
     return x, pivot
+
+
+def matmul4_entries(a, b):
+    """a @ b for 4x4 matrices given as entries."""
+    return [[a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] + a[i][3] * b[3][j]
+             for j in range(4)] for i in range(4)]
+
+
+def _eye(i, j):
+    return 1.0 if i == j else 0.0
+
+
+def sqrtm_spd_entries(a, a_inv, det, iterations: int = 8):
+    """Principal square root of a symmetric positive definite 4x4 `a` (entries), unrolled.
+
+    Denman-Beavers iteration in product form with determinant scaling (Higham, Functions of
+    Matrices, 2008, chapter 6): only 4x4 inverses and products, so it fuses over the
+    batch like the rest of `kernels`, and its derivatives are smooth where eigenvalues
+    coincide (those of an eigendecomposition are not). The caller passes `a`'s inverse and
+    determinant, which makes the first step exact: the cofactor inverses then only see
+    matrices of condition about sqrt(cond(a)) / 4. Relative error (measured on random
+    matrices): about 1e-13 in float64 and 1e-4 in float32 up to cond(a) = 1e5.
+    """
+    mu = jnp.abs(det) ** -0.125
+    mu2 = mu * mu
+    y = [[0.5 * (mu * a[i][j] + _eye(i, j) / mu) for j in range(4)] for i in range(4)]
+    m = [[0.5 * (_eye(i, j) + 0.5 * (mu2 * a[i][j] + a_inv[i][j] / mu2)) for j in range(4)]
+         for i in range(4)]
+
+    def step(ym, _):
+        y, m = ym
+        m_inv, det = inv4_entries(m)
+        mu = jnp.abs(det) ** -0.125
+        mu2 = mu * mu
+        t = [[_eye(i, j) + m_inv[i][j] / mu2 for j in range(4)] for i in range(4)]
+        y = [[0.5 * mu * v for v in row] for row in matmul4_entries(y, t)]
+        m = [[0.5 * (_eye(i, j) + 0.5 * (mu2 * m[i][j] + m_inv[i][j] / mu2)) for j in range(4)]
+             for i in range(4)]
+        return (y, m), None
+
+    # a loop, not unrolled: seven copies of the step made a sweep compile 1.6-2x longer
+    (y, _), _ = jax.lax.scan(step, (y, m), None, length=iterations - 1)
+    return [[0.5 * (y[i][j] + y[j][i]) for j in range(4)] for i in range(4)]
 
 
 def _entries(a):

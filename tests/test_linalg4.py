@@ -1,8 +1,9 @@
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 
-from ragnar_jax.linalg4 import cholesky_solve4, inv4, solve4
+from ragnar_jax.linalg4 import cholesky_entries, cholesky_solve4, inv4, solve4, sqrtm_spd_entries
 
 finite = st.floats(-10, 10, allow_nan=False)
 
@@ -28,3 +29,42 @@ def test_cholesky_solve4_batched():
     assert np.all(pivot > 0)
     _, pivot = cholesky_solve4(-np.eye(4), np.ones(4))
     assert pivot < 0
+
+
+def _entries(a):
+    return [[a[..., i, j] for j in range(4)] for i in range(4)]
+
+
+def _matrix(e):
+    return np.stack([np.stack([np.asarray(v) for v in row], axis=-1) for row in e], axis=-2)
+
+
+def test_cholesky_entries_factor_the_matrix():
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(50, 4, 4))
+    m = q @ np.swapaxes(q, 1, 2) + 1e-2 * np.eye(4)
+    low, inv_d, pivots = cholesky_entries({(i, j): m[:, i, j] for i in range(4) for j in range(i, 4)})
+    ell = np.zeros_like(m)
+    for j in range(4):
+        ell[:, j, j] = 1.0 / np.asarray(inv_d[j])
+        for i in range(j + 1, 4):
+            ell[:, i, j] = low[(i, j)]
+    np.testing.assert_allclose(ell @ np.swapaxes(ell, 1, 2), m, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(np.prod(np.stack(pivots), axis=0), np.linalg.det(m), rtol=1e-10)
+
+
+@pytest.mark.parametrize("log_cond", [0.5, 2, 4, 5])
+def test_sqrtm_spd_matches_the_eigendecomposition(log_cond):
+    rng = np.random.default_rng(int(10 * log_cond))
+    n = 200
+    q, _ = np.linalg.qr(rng.normal(size=(n, 4, 4)))
+    lam = 10 ** rng.uniform(-log_cond / 2, log_cond / 2, size=(n, 4))
+    lam[:, 0], lam[:, 1] = 10 ** (-log_cond / 2), 10 ** (log_cond / 2)  # the full condition
+    lam *= 10 ** rng.uniform(-3, 3, size=(n, 1))  # and any scale
+    a = q @ (lam[:, :, None] * np.swapaxes(q, 1, 2))
+    a_inv = q @ ((1 / lam)[:, :, None] * np.swapaxes(q, 1, 2))
+    want = q @ (np.sqrt(lam)[:, :, None] * np.swapaxes(q, 1, 2))
+    got = _matrix(sqrtm_spd_entries(_entries(a), _entries(a_inv), np.prod(lam, axis=1)))
+    err = np.linalg.norm(got - want, axis=(1, 2)) / np.linalg.norm(want, axis=(1, 2))
+    assert err.max() < 1e-11
+    np.testing.assert_array_equal(got, np.swapaxes(got, 1, 2))  # symmetric by construction

@@ -167,13 +167,15 @@ def test_two_device_sharded_sweep_equals_unsharded():
     assert "sharded ok" in out.stdout
 
 
-def test_gradients_of_overshoot_match_finite_differences(params):
+@pytest.mark.parametrize("law", ["mass", "modal"])
+def test_gradients_of_overshoot_match_finite_differences(params, law):
     w = np.array([0.2, 0.0, 0.0, 0.0])
     s = step_scenario(HOME, w, duration=2.0, record_every=10)
 
     def os_x(kp_x, zeta_x):
-        g = Gains(jnp.array([1.0, 0, 0, 0]) * kp_x + jnp.array([0.0, 8, 4, 0.25]),
-                  jnp.array([1.0, 0, 0, 0]) * zeta_x + jnp.array([0.0, 0.69, 0.69, 0.69]), "mass")
+        zeta = (jnp.full(4, 1.0) * zeta_x if law == "modal"  # the modal law takes one zeta
+                else jnp.array([1.0, 0, 0, 0]) * zeta_x + jnp.array([0.0, 0.69, 0.69, 0.69]))
+        g = Gains(jnp.array([1.0, 0, 0, 0]) * kp_x + jnp.array([0.0, 8, 4, 0.25]), zeta, law)
         tr = simulate(params, g, s)
         return metrics.overshoot(tr.pose[:, 0] - HOME[0], 0.2 / kp_x)
 

@@ -1,0 +1,55 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+from ragnar_jax.controller import ControllerConfig, Gains, modal_damping
+from ragnar_jax.dynamics import dynamics_terms
+from ragnar_jax.simulate import Scenario, _run
+
+from conftest import random_poses
+
+
+@pytest.fixture(scope="module")
+def masses(params):
+    poses = random_poses(params, 64, seed=3)
+    return np.asarray(dynamics_terms(params, poses, np.zeros_like(poses))[0])
+
+
+@pytest.mark.parametrize("kp", [(27.5, 20.8, 8.65, 0.384), (0.5, 0.5, 0.5, 1.0), (12, 8, 4, 4)])
+def test_modal_damping_gives_every_mode_the_damping_ratio(masses, kp):
+    """Phi^T K_v Phi = diag(2 zeta w) for the generalised eigenvectors (Phi^T M Phi = I,
+    Phi^T K_p Phi = diag(w^2)), at model masses across the workspace."""
+    n = len(masses)
+    zeta = np.linspace(0.3, 1.2, n)
+    kv = np.asarray(modal_damping(masses, np.tile(kp, (n, 1)), zeta))
+    for m, k, z in zip(masses, kv, zeta):
+        w2, phi = scipy.linalg.eigh(np.diag(kp), m)
+        np.testing.assert_allclose(phi.T @ k @ phi, np.diag(2 * z * np.sqrt(w2)),
+                                   rtol=1e-10, atol=1e-10 * np.sqrt(w2.max()))
+    np.testing.assert_allclose(kv, np.swapaxes(kv, 1, 2), atol=1e-12)
+
+
+def test_modal_damping_float32_and_not_positive_definite(masses):
+    kp = np.tile([27.5, 20.8, 8.65, 0.384], (len(masses), 1))
+    ref = np.asarray(modal_damping(masses, kp, np.full(len(masses), 0.7)))
+    f32 = np.asarray(modal_damping(masses.astype(np.float32), kp.astype(np.float32),
+                                   np.full(len(masses), 0.7, np.float32)))
+    assert f32.dtype == np.float32
+    np.testing.assert_allclose(f32, ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max())
+    bad = np.asarray(modal_damping(-np.eye(4)[None], kp[:1], np.array([0.7])))
+    assert np.all(np.isnan(bad))  # not a mass matrix: NaN (a divergence), never a number
+
+
+def test_modal_sweep_runs_no_lapack_call(params):
+    """The modal law is unrolled algebra: a LAPACK call per control cycle (jnp.linalg.eigh)
+    hung 2-device CPU sweeps of 1344 scenarios and more (XLA CPU, jax 0.10.2)."""
+    home = np.tile([0.0, 0.0, -0.45, 0.0], (8, 1))
+    z = np.zeros(8)
+    scn = Scenario(home, home, np.zeros((8, 4)), z, z, z, z, duration=0.01).check()
+    gains = Gains(jnp.full((8, 4), 1.0), jnp.full((8, 4), 0.7), "modal")
+    text = jax.jit(_run, static_argnames=("config", "friction")).lower(
+        params, params, gains, scn, ControllerConfig(), False).as_text()
+    assert "custom_call" not in text.replace("custom_call @Sharding", "")
+    assert "lapack" not in text
