@@ -12,9 +12,14 @@ import jax
 import jax.numpy as jnp
 
 
-def inv4_entries(e):
-    """Inverse (nested lists) and determinant of a 4x4 matrix given as entries e[i][j]."""
-    e = jax.lax.optimization_barrier(e)  # see `cholesky_entries`
+def inv4_entries(e, barrier: bool = True):
+    """Inverse (nested lists) and determinant of a 4x4 matrix given as entries e[i][j].
+
+    barrier=False lets XLA fuse the inverse with the expressions of its entries (see
+    `cholesky_entries` for why it does not by default).
+    """
+    if barrier:
+        e = jax.lax.optimization_barrier(e)
     s0 = e[0][0] * e[1][1] - e[1][0] * e[0][1]
     s1 = e[0][0] * e[1][2] - e[1][0] * e[0][2]
     s2 = e[0][0] * e[1][3] - e[1][0] * e[0][3]
@@ -132,7 +137,7 @@ def sqrtm_spd_entries(a, a_inv, det, iterations: int = 8):
 
     def step(ym, _):
         y, m = ym
-        m_inv, det = inv4_entries(m)
+        m_inv, det = inv4_entries(m, barrier=False)
         mu = jnp.abs(det) ** -0.125
         mu2 = mu * mu
         t = [[_eye(i, j) + m_inv[i][j] / mu2 for j in range(4)] for i in range(4)]
