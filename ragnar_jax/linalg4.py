@@ -119,11 +119,12 @@ def _eye(i, j):
 
 
 def sqrtm_spd_entries(a, a_inv, det, iterations: int = 8):
-    """Principal square root of a symmetric positive definite 4x4 `a` (entries), unrolled.
+    """Principal square root of a symmetric positive definite 4x4 `a`, given as entries.
 
     Denman-Beavers iteration in product form with determinant scaling (Higham, Functions of
-    Matrices, 2008, chapter 6): only 4x4 inverses and products, so it fuses over the
-    batch like the rest of `kernels`, and its derivatives are smooth where eigenvalues
+    Matrices, 2008, chapter 6), a fixed number of steps in a `lax.scan`: only 4x4 inverses and
+    products written out element by element, so it fuses over the batch like the rest of
+    `kernels` (no LAPACK call), and its derivatives are smooth where eigenvalues
     coincide (those of an eigendecomposition are not). The caller passes `a`'s inverse and
     determinant, which makes the first step exact: the cofactor inverses then only see
     matrices of condition about sqrt(cond(a)) / 4. Relative error (measured on random
@@ -146,7 +147,8 @@ def sqrtm_spd_entries(a, a_inv, det, iterations: int = 8):
              for i in range(4)]
         return (y, m), None
 
-    # a loop, not unrolled: seven copies of the step made a sweep compile 1.6-2x longer
+    # a loop, not unrolled: seven copies of the step made a sweep compile 1.6-2x longer and
+    # the B = 1 cycle of `hil` slower
     (y, _), _ = jax.lax.scan(step, (y, m), None, length=iterations - 1)
     return [[0.5 * (y[i][j] + y[j][i]) for j in range(4)] for i in range(4)]
 
