@@ -44,19 +44,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.pipebus import pin_to_cpu  # noqa: E402  (no JAX import: pinning comes first)
+from hil.pipebus import pin_to_cpu, setup_process  # noqa: E402  (no JAX import: pinning comes first)
 
 HOME = (0.0, 0.0, -0.45, 0.0)
-
-
-def _setup_process(switch_interval_s: float) -> None:
-    """JAX as `ragnar hil` sets it, and a shorter GIL switch interval: a thread woken by a frame
-    gets the interpreter sooner from one that is computing."""
-    from ragnar_jax.runtime import setup
-
-    if switch_interval_s > 0:
-        sys.setswitchinterval(switch_interval_s)
-    setup(sync_dispatch=True)
 
 
 def virtual_config(period_s: float):
@@ -127,7 +117,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     switch_s = args.switch_interval_us * 1e-6
     host_pinned = pin_to_cpu(0) if args.pin else ""  # before JAX starts its threads: they inherit the CPU set
-    _setup_process(switch_s)
+    setup_process(switch_s)
 
     import ragnar_jax as rj
     from ragnar_jax.controller import ControllerConfig, Gains
@@ -157,7 +147,6 @@ def main(argv=None) -> int:
         host_bus = can.Bus(interface="virtual", channel=channel)
         robot = make_robot(robot_bus, period_s, wrench, k_wrench).start()
     else:
-        import ragnar_jax as rj
         from hil.pipebus import VirtualRagnarProcess
 
         robot = VirtualRagnarProcess(rj.default_params(), HOME, virtual_config(period_s), dt_s=min(period_s, 1e-3),

@@ -77,6 +77,17 @@ def pin_to_cpu(cpu: int) -> str:
         return f"not pinned ({err})"
 
 
+def setup_process(switch_interval_s: float = 0.0) -> None:
+    """JAX as ``ragnar hil`` sets it (``hil.cli.setup_jax``), and, if given, a shorter GIL switch
+    interval: a thread woken by a frame gets the interpreter sooner from one that is computing.
+    Call after ``pin_to_cpu`` and before JAX starts."""
+    from ragnar_jax.runtime import setup
+
+    if switch_interval_s > 0:
+        sys.setswitchinterval(switch_interval_s)
+    setup(sync_dispatch=True)
+
+
 @dataclass
 class VirtualResult:
     """What the drives' process reports when it stops."""
@@ -92,13 +103,9 @@ def _drives_process(conn, ready, failed, stop, result, params, start_pose, confi
                     cpu, switch_interval_s) -> None:
     """The virtual drives, in their own process, until ``stop`` is set."""
     pinned = pin_to_cpu(cpu) if cpu is not None else ""
-    if switch_interval_s:
-        sys.setswitchinterval(switch_interval_s)
+    setup_process(switch_interval_s)
     import gc
 
-    from ragnar_jax.runtime import setup
-
-    setup(sync_dispatch=True)  # JAX as `ragnar hil` sets it (hil.cli.setup_jax)
     from hil.model import RagnarPlant
     from hil.virtual import VirtualRagnar
 

@@ -147,7 +147,7 @@ def modal_damping_entries(mass: dict, kp, zeta):
     scalar. Returns K_v as entries kv[i][j], NaN where M_z is not positive definite.
     """
     low, inv_d, pivots = linalg4.cholesky_entries(mass)
-    lo = lambda i, j: (1.0 / inv_d[i] if i == j else low[(i, j)]) if i >= j else 0.0  # noqa
+    low.update({(i, i): 1.0 / inv_d[i] for i in range(4)})  # L[i][j] = low[(i, j)], i >= j
     # L^-1, lower triangular, by forward substitution
     linv = {}
     for j in range(4):
@@ -162,15 +162,15 @@ def modal_damping_entries(mass: dict, kp, zeta):
     for i in range(4):
         for j in range(i, 4):
             a[i][j] = a[j][i] = sum(linv[(i, k)] * kp[k] * linv[(j, k)] for k in range(i + 1))
-            a_inv[i][j] = a_inv[j][i] = sum(lo(k, i) * lo(k, j) / kp[k] for k in range(j, 4))
+            a_inv[i][j] = a_inv[j][i] = sum(low[(k, i)] * low[(k, j)] / kp[k] for k in range(j, 4))
     det_a = (kp[0] * kp[1]) * (kp[2] * kp[3]) / ((pivots[0] * pivots[1]) * (pivots[2] * pivots[3]))
     s = linalg4.sqrtm_spd_entries(a, a_inv, det_a)
-    ls = linalg4.matmul4_entries([[lo(i, j) for j in range(4)] for i in range(4)], s)
+    ls = [[sum(low[(i, k)] * s[k][j] for k in range(i + 1)) for j in range(4)] for i in range(4)]  # L S
     pd = (jnp.minimum(pivots[0], pivots[1]) > 0) & (jnp.minimum(pivots[2], pivots[3]) > 0)
     kv = [[None] * 4 for _ in range(4)]
     for i in range(4):
         for j in range(i, 4):
-            v = 2.0 * zeta * sum(ls[i][k] * lo(j, k) for k in range(j + 1))
+            v = 2.0 * zeta * sum(ls[i][k] * low[(j, k)] for k in range(j + 1))
             kv[i][j] = kv[j][i] = jnp.where(pd, v, jnp.nan)
     return kv
 
