@@ -203,8 +203,9 @@ def control_update(params: RobotParams, ar: kernels.Arms, law: str, kp, zeta, ma
     reference (4, B) pose; period in s.
     Returns (new ControllerState, ControlOutput).
     """
-    pose, residual = kernels.fk_newton(params, ar, jnp.cos(theta), jnp.sin(theta),
-                                       tuple(state.pose), config.fk_iterations)
+    cos_t, sin_t = kernels.cos_sin(theta, params.geometry.distal_length)
+    pose, residual = kernels.fk_newton(params, ar, cos_t, sin_t, tuple(state.pose),
+                                       config.fk_iterations)
     pose = kernels.stack_rows(pose)
     if config.velocity == "difference":
         vel = (pose - state.pose) / period

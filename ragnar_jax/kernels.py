@@ -37,8 +37,8 @@ def arms(params: RobotParams) -> Arms:
     g = params.geometry
     dtype = jnp.asarray(g.proximal_length).dtype  # float64, or float32 for fast sweeps
     f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
-    ca, sa = jnp.cos(f(g.alpha)), jnp.sin(f(g.alpha))
-    cb, sb = jnp.cos(f(g.beta)), jnp.sin(f(g.beta))
+    ca, sa = cos_sin(f(g.alpha), g.distal_length)
+    cb, sb = cos_sin(f(g.beta), g.distal_length)
     base, crank, attach = f(g.base), f(g.crank), f(g.attach)
     vec = lambda m, i: (m[i, 0], m[i, 1], m[i, 2])  # noqa: E731
     return Arms(
@@ -49,6 +49,22 @@ def arms(params: RobotParams) -> Arms:
         offset=[vec(attach - base, i) for i in ARMS],
         branch=[f(g.branch)[i] for i in ARMS],
     )
+
+
+def cos_sin(angle, key):
+    """(cos, sin) of an angle array, each computed once.
+
+    XLA on the CPU drops `optimization_barrier` before fusing, and fuses the two into every
+    consumer: the ~20 fused loops of one dynamics evaluation each recomputed both (a sine
+    costs about 35 multiply-adds there), a third of its time. Computed inside a `lax.cond`
+    they are materialised once. Both branches are the same function, so the predicate never
+    changes the result; it is `key == key` for a scalar `key` the caller passes (a robot
+    parameter): traced under `jit`, it cannot be folded away, and unlike a test on `angle`
+    it needs no reduction over a batch that may be sharded over devices. A constant `key`
+    folds the cond away (same numbers, no saving).
+    """
+    both = lambda a: (jnp.cos(a), jnp.sin(a))  # noqa: E731
+    return jax.lax.cond(jnp.asarray(key) == key, both, both, angle)
 
 
 def dot3(a, b):
@@ -93,7 +109,7 @@ def kinematics(params: RobotParams, ar: Arms, z) -> Kinematics:
     g = params.geometry
     lp, ld = g.proximal_length, g.distal_length
     x, y, zz, phi = z[0], z[1], z[2], z[3]
-    cphi, sphi = jnp.cos(phi), jnp.sin(phi)
+    cphi, sphi = cos_sin(phi, ld)
     tiny = jnp.finfo(jnp.result_type(x)).tiny
     out = {k: [] for k in ("t", "c", "s", "disc", "rod", "db", "rad", "hr", "hd", "japhi", "jb")}
     for i in ARMS:
@@ -287,7 +303,7 @@ def fk_newton(params: RobotParams, ar: Arms, cos_t, sin_t, guess, iterations: in
                    for k in range(3)) for i in ARMS]
 
     def rods(z):
-        c, s = jnp.cos(z[3]), jnp.sin(z[3])
+        c, s = cos_sin(z[3], ld)
         out = []
         for i in ARMS:
             h = ar.crank[i]
