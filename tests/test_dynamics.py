@@ -108,3 +108,28 @@ def test_friction_opposes_motion(params):
     assert np.all(np.asarray(friction(params, w[:, None])) == 0)  # off by default
     assert np.all(f * w >= 0) and f[2] == 0.0
     np.testing.assert_allclose(f[0], 0.6841 * (1 - np.exp(-3.0)) + 0.0098, rtol=1e-12)
+
+
+def test_each_sine_and_cosine_is_computed_once_per_evaluation(params):
+    """XLA on the CPU fused cos(phi), sin(phi) and the arms' fixed cos / sin into every loop
+    that reads them (a third of the dynamics' time); `kernels.cos_sin` keeps one of each."""
+    import re
+
+    import jax.numpy as jnp
+
+    from ragnar_jax import kernels
+
+    n = 64
+
+    def accel(params, z, zd):
+        ar = kernels.arms(params)
+        return kernels.acceleration(params, ar, tuple(z), tuple(zd), jnp.zeros((4, n)),
+                                    (0.0,) * 4, with_friction=False)[0]
+
+    z = np.tile(HOME[:, None], (1, n))
+    text = jax.jit(accel).lower(params, z, 0.1 * z).compile().as_text()
+    for op in ("sine", "cosine"):
+        shapes = re.findall(rf"= f64\[([0-9,]*)\]\S* {op}\(", text)
+        batched = [s for s in shapes if str(n) in s.split(",")]
+        # phi's, once in each of the cond's two (equal) branches; it was in 22 fused loops
+        assert len(batched) == 2, (op, shapes)
