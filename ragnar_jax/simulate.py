@@ -52,6 +52,9 @@ class Scenario:
     torque steps), max_delay (s, sizes the delay lines), record_every (control periods per
     recorded sample), margin_m / margin_rad (how far outside the workspace box counts as
     divergence).
+    A delay that is not a whole number of plant steps interpolates linearly between the two
+    nearest samples (so it has a gradient); with quantise on, the controller then sees a
+    fraction of a count. Whole-step delays give whole counts, as the drives would.
     """
 
     start_pose: Array
