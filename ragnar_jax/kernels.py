@@ -61,10 +61,13 @@ def cos_sin(angle, key):
     changes the result; it is `key == key` for a scalar `key` the caller passes (a robot
     parameter): traced under `jit`, it cannot be folded away, and unlike a test on `angle`
     it needs no reduction over a batch that may be sharded over devices. A constant `key`
-    folds the cond away (same numbers, no saving).
+    folds the cond away (same numbers, no saving). Other platforms compute them plainly.
     """
     both = lambda a: (jnp.cos(a), jnp.sin(a))  # noqa: E731
-    return jax.lax.cond(jnp.asarray(key) == key, both, both, angle)
+    once = lambda a: jax.lax.cond(jnp.asarray(key) == key, both, both, a)  # noqa: E731
+    # only on the CPU: a GPU computes a sine cheaply, and its conditionals read the
+    # predicate back to the host
+    return jax.lax.platform_dependent(angle, cpu=once, default=both)
 
 
 def dot3(a, b):
