@@ -54,10 +54,10 @@ def arms(params: RobotParams) -> Arms:
 def cos_sin(angle, key):
     """(cos, sin) of an angle array, each computed once.
 
-    XLA on the CPU drops `optimization_barrier` before fusing, and fuses the two into every
-    consumer: the ~20 fused loops of one dynamics evaluation each recomputed both (a sine
-    costs about 35 multiply-adds there), a third of its time. Computed inside a `lax.cond`
-    they are materialised once. Both branches are the same function, so the predicate never
+    XLA on the CPU fused the two into every consumer, `optimization_barrier` or not (the
+    compiled program keeps none): the ~20 fused loops of one dynamics evaluation each
+    recomputed both (a sine costs about 35 multiply-adds there), a third of its time.
+    Computed inside a `lax.cond` they are materialised once. Both branches are the same function, so the predicate never
     changes the result; it is `key == key` for a scalar `key` the caller passes (a robot
     parameter): traced under `jit`, it cannot be folded away, and unlike a test on `angle`
     it needs no reduction over a batch that may be sharded over devices. A constant `key`
@@ -161,8 +161,9 @@ def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
     geo, inr = params.geometry, params.inertia
     lp, grav = geo.proximal_length, inr.gravity
     md, mp = inr.distal_mass, inr.proximal_mass
-    # one barrier per layer: without it XLA fuses the shared kinematics (and below, each
-    # arm's accelerations) into every consumer, so each entry of M and h recomputes them
+    # one barrier per layer, meant to keep XLA from fusing the shared kinematics (and below,
+    # each arm's accelerations) into every consumer; on the CPU (jax 0.10) the compiled
+    # dynamics are the same without them (same time, 2 flops less), see `cos_sin`
     kin = jax.lax.optimization_barrier(kinematics(params, ar, z))
     phid = zd[3]
     phid2 = phid * phid

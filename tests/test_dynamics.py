@@ -1,8 +1,12 @@
+import re
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import ragnar_jax as rj
+from ragnar_jax import kernels
 from ragnar_jax.dynamics import dynamics_terms, dynamics_terms_autodiff, energy, forward_dynamics
 from ragnar_jax.integrate import PlantState, rk4_step
 
@@ -113,12 +117,6 @@ def test_friction_opposes_motion(params):
 def test_each_sine_and_cosine_is_computed_once_per_evaluation(params):
     """XLA on the CPU fused cos(phi), sin(phi) and the arms' fixed cos / sin into every loop
     that reads them (a third of the dynamics' time); `kernels.cos_sin` keeps one of each."""
-    import re
-
-    import jax.numpy as jnp
-
-    from ragnar_jax import kernels
-
     n = 64
 
     def accel(params, z, zd):
