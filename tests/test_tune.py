@@ -15,7 +15,7 @@ SMALL = dict(poses=2, heldout_poses=2, delays_s=(0.0, 0.004), axes=(0, 3), horiz
 
 
 def test_tiny_spec_finds_the_closed_form_zeta(params):
-    """One pose (home), no delay, the x axis (coupled to z by M_xz / sqrt(M_xx M_zz) = 0.005
+    """One pose (home), no delay, the x axis (coupled to z by M_xz / sqrt(M_xx M_zz) = 0.006
     only): the tuned zeta must be the second-order answer for the target overshoot, using
     the apparent mass of the model (the `scheduled` law, kv = 2 zeta sqrt(kp M_xx(z_hat)),
     makes zeta the true damping ratio there; `modal` gives the same zeta to 3e-5 but takes
@@ -23,8 +23,9 @@ def test_tiny_spec_finds_the_closed_form_zeta(params):
     mass, _, _ = dynamics_terms(params, HOME, np.zeros(4))
     m_x = float(np.asarray(mass)[0, 0])
     target = 0.08
-    spec = TuneSpec(damping_law="scheduled", poses=1, heldout_poses=1, box_lower=tuple(HOME - 1e-9),
-                    box_upper=tuple(HOME + 1e-9), serial_margin=0.0, parallel_margin=0.0,
+    spec = TuneSpec(damping_law="scheduled", poses=1, heldout_poses=1,
+                    box_lower=tuple(HOME - 1e-9), box_upper=tuple(HOME + 1e-9),
+                    serial_margin=0.0, parallel_margin=0.0,
                     delays_s=(0.0,), axes=(0,), wrench=(0.02, 0.2, 0.2, 0.01),
                     target_overshoot=(target,) * 4,
                     kp_init=(48.0, 8.0, 4.0, 0.25), kp_max=(60.0, 60.0, 60.0, 1.0),
