@@ -203,7 +203,7 @@ def control_update(params: RobotParams, ar: kernels.Arms, law: str, kp, zeta, ma
     reference (4, B) pose; period in s.
     Returns (new ControllerState, ControlOutput).
     """
-    cos_t, sin_t = kernels.cos_sin(theta, params.geometry.distal_length)
+    cos_t, sin_t = kernels.cos_sin(params, theta)
     pose, residual = kernels.fk_newton(params, ar, cos_t, sin_t, tuple(state.pose),
                                        config.fk_iterations)
     pose = kernels.stack_rows(pose)

@@ -37,8 +37,8 @@ def arms(params: RobotParams) -> Arms:
     g = params.geometry
     dtype = jnp.asarray(g.proximal_length).dtype  # float64, or float32 for fast sweeps
     f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
-    ca, sa = cos_sin(f(g.alpha), g.distal_length)
-    cb, sb = cos_sin(f(g.beta), g.distal_length)
+    ca, sa = cos_sin(params, f(g.alpha))
+    cb, sb = cos_sin(params, f(g.beta))
     base, crank, attach = f(g.base), f(g.crank), f(g.attach)
     vec = lambda m, i: (m[i, 0], m[i, 1], m[i, 2])  # noqa: E731
     return Arms(
@@ -51,20 +51,22 @@ def arms(params: RobotParams) -> Arms:
     )
 
 
-def cos_sin(angle, key):
+def cos_sin(params: RobotParams, angle):
     """(cos, sin) of an angle array, each computed once.
 
     XLA on the CPU fused the two into every consumer, `optimization_barrier` or not (the
     compiled program keeps none): the ~20 fused loops of one dynamics evaluation each
     recomputed both (a sine costs about 35 multiply-adds there), a third of its time.
-    Computed inside a `lax.cond` they are materialised once. Both branches are the same function, so the predicate never
-    changes the result; it is `key == key` for a scalar `key` the caller passes (a robot
-    parameter): traced under `jit`, it cannot be folded away, and unlike a test on `angle`
-    it needs no reduction over a batch that may be sharded over devices. A constant `key`
-    folds the cond away (same numbers, no saving). Other platforms compute them plainly.
+    Computed inside a `lax.cond` they are materialised once. Both branches are the same
+    function, so the predicate never changes the result; it is `l_d == l_d` on the robot's
+    distal length: traced under `jit`, it cannot be folded away, and unlike a test on
+    `angle` it needs no reduction over a batch that may be sharded over devices. Constant
+    parameters fold the cond away (same numbers, no saving). Other platforms compute them
+    plainly.
     """
+    key = jnp.asarray(params.geometry.distal_length)
     both = lambda a: (jnp.cos(a), jnp.sin(a))  # noqa: E731
-    once = lambda a: jax.lax.cond(jnp.asarray(key) == key, both, both, a)  # noqa: E731
+    once = lambda a: jax.lax.cond(key == key, both, both, a)  # noqa: E731
     # only on the CPU: a GPU computes a sine cheaply, and its conditionals read the
     # predicate back to the host
     return jax.lax.platform_dependent(angle, cpu=once, default=both)
@@ -112,7 +114,7 @@ def kinematics(params: RobotParams, ar: Arms, z) -> Kinematics:
     g = params.geometry
     lp, ld = g.proximal_length, g.distal_length
     x, y, zz, phi = z[0], z[1], z[2], z[3]
-    cphi, sphi = cos_sin(phi, ld)
+    cphi, sphi = cos_sin(params, phi)
     tiny = jnp.finfo(jnp.result_type(x)).tiny
     out = {k: [] for k in ("t", "c", "s", "disc", "rod", "db", "rad", "hr", "hd", "japhi", "jb")}
     for i in ARMS:
@@ -307,7 +309,7 @@ def fk_newton(params: RobotParams, ar: Arms, cos_t, sin_t, guess, iterations: in
                    for k in range(3)) for i in ARMS]
 
     def rods(z):
-        c, s = cos_sin(z[3], ld)
+        c, s = cos_sin(params, z[3])
         out = []
         for i in ARMS:
             h = ar.crank[i]
