@@ -3,7 +3,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 
-from ragnar_jax.linalg4 import cholesky_entries, cholesky_solve4, inv4, solve4, sqrtm_spd_entries
+from ragnar_jax.linalg4 import (_entries, _matrix, cholesky_entries, cholesky_solve4, inv4, solve4,
+                                sqrtm_spd_entries)
 
 finite = st.floats(-10, 10, allow_nan=False)
 
@@ -31,14 +32,6 @@ def test_cholesky_solve4_batched():
     assert pivot < 0
 
 
-def _entries(a):
-    return [[a[..., i, j] for j in range(4)] for i in range(4)]
-
-
-def _matrix(e):
-    return np.stack([np.stack([np.asarray(v) for v in row], axis=-1) for row in e], axis=-2)
-
-
 def test_cholesky_entries_factor_the_matrix():
     rng = np.random.default_rng(1)
     q = rng.normal(size=(50, 4, 4))
@@ -64,7 +57,7 @@ def test_sqrtm_spd_matches_the_eigendecomposition(log_cond):
     a = q @ (lam[:, :, None] * np.swapaxes(q, 1, 2))
     a_inv = q @ ((1 / lam)[:, :, None] * np.swapaxes(q, 1, 2))
     want = q @ (np.sqrt(lam)[:, :, None] * np.swapaxes(q, 1, 2))
-    got = _matrix(sqrtm_spd_entries(_entries(a), _entries(a_inv), np.prod(lam, axis=1)))
+    got = np.asarray(_matrix(sqrtm_spd_entries(_entries(a), _entries(a_inv), np.prod(lam, axis=1))))
     err = np.linalg.norm(got - want, axis=(1, 2)) / np.linalg.norm(want, axis=(1, 2))
     assert err.max() < 1e-11
     np.testing.assert_array_equal(got, np.swapaxes(got, 1, 2))  # symmetric by construction
