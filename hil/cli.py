@@ -87,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--torque-limit-permille", type=int,
                    help="software torque limit, per mille of rated torque (default and maximum: the "
                         "parameters' max_torque_permille, also written to 0x6072)")
+    p.add_argument("--start-pose", type=float, nargs=4, metavar=("X", "Y", "Z", "PHI"),
+                   help="the pose at power on, m/rad: the pose estimate starts from it instead of the cold start "
+                        "(needed where the arm angles fit two poses, near the singular band); with --virtual the "
+                        "virtual robot starts there (default: cold start; the virtual robot at home 0 0 -0.45 0)")
     virtual = p.add_argument_group("virtual Ragnar (with --virtual)")
     virtual.add_argument("--realtime", action="store_true", help="real-time plant and paced loop (default: "
                                                                   "lockstep, deterministic)")
@@ -94,15 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
                          help="external wrench step, N and N·m (default 0.2 0 0 0)")
     virtual.add_argument("--wrench-at", type=float, default=0.1, metavar="S",
                          help="time of the wrench step, s (default 0.1)")
-    virtual.add_argument("--start-pose", type=float, nargs=4, metavar=("X", "Y", "Z", "PHI"),
-                         help="pose of the virtual robot at power on (default the home pose 0 0 -0.45 0)")
     return p
 
 
 def _check_args(args: argparse.Namespace) -> None:
     if not args.virtual:
-        for flag, value in (("--realtime", args.realtime), ("--wrench", args.wrench is not None),
-                            ("--start-pose", args.start_pose is not None)):
+        for flag, value in (("--realtime", args.realtime), ("--wrench", args.wrench is not None)):
             if value:
                 raise Refused(f"{flag} applies to the virtual Ragnar only (add --virtual)")
     elif args.channel is not None or args.bitrate is not None:
@@ -251,14 +252,15 @@ def _run(args: argparse.Namespace) -> int:
     config = _configs(args, params, gf)
     period_s = config.period_s
     start_pose = np.asarray(args.start_pose if args.start_pose is not None else rj.HOME_POSE, dtype=np.float64)
-    if args.virtual:
+    if args.start_pose is not None or args.virtual:
         reason = rj.explain_unreachable(params, start_pose)
         if reason is not None:
             raise Refused(f"--start-pose: {reason}")
 
     # compile the controller (and the plant) before any frame is sent
     controller = ControllerConfig(cutoff_hz=args.velocity_cutoff_hz)
-    init_state, control_step = make_controller(params, gf.gains, period_s, config=controller)
+    init_state, control_step = make_controller(params, gf.gains, period_s, config=controller,
+                                               start_guess=args.start_pose)
     theta_warm = np.asarray(rj.inverse_kinematics(params, start_pose).theta, dtype=np.float64)
     control_step(init_state(theta_warm), theta_warm, 0.0)
 

@@ -15,10 +15,18 @@ Bring-up, per node, every SDO write confirmed by the SDO response and the values
    RPDO1: 0x6071 target torque INT16 (2 B) and RPDO2: 0x6040 controlword UINT16, sent when
    it changes (MODEL.md's frame set); or with ``controlword_in_rpdo1=True`` both in RPDO1 (4 B);
    every other PDO disabled.
-4. 0x1017 heartbeat producer written and read back; NMT operational; a heartbeat seen from each.
+   TPDO2's inhibit time (sub 3) and event timer (sub 5) are written and read back, so the
+   statusword's latency is set here and not by the drive's defaults.
+4. 0x1017 heartbeat producer written and read back; the host-loss reaction: 0x1016:01 consumer
+   heartbeat (the host's node id and timeout) and 0x6007 abort connection option code (3: quick
+   stop), written and read back; NMT operational; a heartbeat seen from each.
 5. CiA 402: fault reset (0x00 then 0x80) if faulted, 0x06 -> 0x21, 0x07 -> 0x23, and
    ``enable_operation`` 0x0F -> 0x27 (statusword mask 0x6F). The controlword goes in the RPDO; each
    step is confirmed by reading 0x6041 by SDO within ``state_timeout_s``.
+
+From ``enable_operation`` on the host produces its own heartbeat (``beat``, COB-ID 0x700 + host node
+id, NMT state operational); the loop calls it every cycle. A drive that misses it for the consumer
+time quick-stops by itself: a host that dies (crash, kill -9, cable) cannot leave torque on.
 
 Shutdown never raises: torque 0, quick stop 0x02, disable 0x06 over the RPDO; any drive not
 confirmed powered off is then commanded by SDO (0x6071 := 0, 0x6040 := 0x02, 0x00), and as a last
@@ -47,6 +55,7 @@ CW_ENABLE_OPERATION = 0x0F
 CW_FAULT_RESET = 0x80
 
 MODE_PROFILE_TORQUE = 4
+NMT_STATE_OPERATIONAL = 0x05  # heartbeat state byte (CiA 301)
 
 # Statusword decoding: (state, mask, value).
 NOT_READY = "NOT READY TO SWITCH ON"
@@ -108,6 +117,7 @@ _VARIABLES = (
     (0x1000, "Device type", od.UNSIGNED32, "ro", 0x0002_0192),
     (0x1001, "Error register", od.UNSIGNED8, "ro", 0),
     (0x1017, "Producer heartbeat time", od.UNSIGNED16, "rw", 0),
+    (0x6007, "Abort connection option code", od.INTEGER16, "rw", 1),
     (0x603F, "Error code", od.UNSIGNED16, "ro", 0),
     (0x6040, "Controlword", od.UNSIGNED16, "rw", 0),
     (0x6041, "Statusword", od.UNSIGNED16, "ro", 0),
@@ -146,6 +156,10 @@ def build_object_dictionary(node_id: int) -> canopen.ObjectDictionary:
         TPDO_MAP: [0x6041_0010],
         RPDO_MAP: [0x6040_0010],
     }
+    consumer = od.ODArray("Consumer heartbeat time", 0x1016)
+    consumer.add_member(_variable("Highest sub-index", 0x1016, 0, od.UNSIGNED8, "const", 1))
+    consumer.add_member(_variable("Consumer heartbeat time 1", 0x1016, 1, od.UNSIGNED32, "rw", 0))
+    dictionary.add_object(consumer)
     for com, mapping, bases, kind in (
         (TPDO_COM, TPDO_MAP, TPDO_BASE, "TPDO"),
         (RPDO_COM, RPDO_MAP, RPDO_BASE, "RPDO"),
@@ -184,6 +198,15 @@ class DriveSettings:
     # n-th SYNC (1 every cycle: it then no longer fits 1 ms at 1 Mbit/s, see bustime).
     statusword_transmission_type: int = 255
     statusword_event_timer_ms: int = 50
+    # TPDO2 inhibit time in CiA 301's 100 us unit: 0 sends a statusword change at once, so a fault
+    # reaches the host by the next cycle (a drive's own default, e.g. 10 ms, would delay it).
+    statusword_inhibit_100us: int = 0
+    # The host's heartbeat, which each drive consumes (0x1016): after consumer_heartbeat_ms without
+    # one it takes the 0x6007 reaction (3 = quick stop). consumer_heartbeat_ms = 0 turns it off.
+    host_node_id: int = 127
+    host_heartbeat_ms: int = 20
+    consumer_heartbeat_ms: int = 100
+    abort_connection_option: int = 3
     # False: RPDO1 = torque (2 B), RPDO2 = controlword, sent only when it changes; this is the
     # 0.74-0.90 ms frame set of MODEL.md section 9. True: RPDO1 = torque + controlword (4 B).
     controlword_in_rpdo1: bool = False
@@ -204,6 +227,19 @@ class DriveSettings:
             raise ValueError(f"statusword_transmission_type must be 1..240, 254 or 255, got {tt}")
         if not 0 <= self.statusword_event_timer_ms <= 0xFFFF:
             raise ValueError("statusword_event_timer_ms must be in 0..65535")
+        if not 0 <= self.statusword_inhibit_100us <= 0xFFFF:
+            raise ValueError("statusword_inhibit_100us must be in 0..65535")
+        if not 1 <= self.host_node_id <= 127:
+            raise ValueError(f"host_node_id must be in 1..127, got {self.host_node_id}")
+        if not 0 <= self.consumer_heartbeat_ms <= 0xFFFF:
+            raise ValueError(f"consumer_heartbeat_ms must be in 0..65535, got {self.consumer_heartbeat_ms}")
+        if self.consumer_heartbeat_ms and not 0 < 2 * self.host_heartbeat_ms <= self.consumer_heartbeat_ms:
+            raise ValueError(f"host_heartbeat_ms ({self.host_heartbeat_ms}) must be positive and at most half of "
+                             f"consumer_heartbeat_ms ({self.consumer_heartbeat_ms}), so one lost beat does not stop "
+                             "the drives")
+        if not -0x8000 <= self.abort_connection_option <= 3:
+            raise ValueError("abort_connection_option must be 0..3 (CiA 402: 0 none, 1 fault, 2 disable voltage, "
+                             f"3 quick stop) or a negative manufacturer code, got {self.abort_connection_option}")
         for name in ("sdo_timeout_s", "state_timeout_s", "shutdown_timeout_s", "poll_interval_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
@@ -323,6 +359,7 @@ class Snapshot:
     velocity_raw: np.ndarray
     fresh: np.ndarray  # TPDO1 received since begin_cycle()
     statusword: np.ndarray
+    statusword_age_s: np.ndarray  # since the last statusword (TPDO2 or SDO), inf before the first
     heartbeat_age_s: np.ndarray  # inf before the first heartbeat
     heartbeat_state: np.ndarray  # NMT state byte of the last heartbeat, -1 before the first
     emcy: list[tuple[int, int, int]]  # (node id, error code, error register) since the last snapshot
@@ -331,9 +368,10 @@ class Snapshot:
 
 
 class Feedback:
-    def __init__(self, node_ids: Sequence[int]):
+    def __init__(self, node_ids: Sequence[int], clock: Callable[[], float] = time.monotonic):
         n = len(node_ids)
         self.node_ids = tuple(node_ids)
+        self._clock = clock
         self._lock = threading.Lock()
         self._all_fresh = threading.Event()
         self._counts = np.zeros(n, np.int64)
@@ -342,6 +380,7 @@ class Feedback:
         self._n_fresh = 0
         self._statusword = np.zeros(n, np.int64)
         self._sw_seq = np.zeros(n, np.int64)
+        self._sw_time = np.full(n, -np.inf)
         self._hb_time = np.full(n, -np.inf)
         self._hb_state = np.full(n, -1, np.int64)
         self._emcy: list[tuple[int, int, int]] = []
@@ -370,6 +409,7 @@ class Feedback:
         with self._lock:
             self._statusword[i] = statusword
             self._sw_seq[i] += 1
+            self._sw_time[i] = self._clock()
 
     def on_tpdo2(self, i: int, data: bytes) -> None:
         if len(data) != TPDO2_STRUCT.size:
@@ -380,7 +420,7 @@ class Feedback:
 
     def on_heartbeat(self, i: int, state: int) -> None:
         with self._lock:
-            self._hb_time[i] = time.monotonic()
+            self._hb_time[i] = self._clock()
             self._hb_state[i] = state
             if state == 0:
                 self._bootups.append(self.node_ids[i])
@@ -407,13 +447,14 @@ class Feedback:
         return self._all_fresh.is_set()
 
     def snapshot(self) -> Snapshot:
-        now = time.monotonic()
+        now = self._clock()
         with self._lock:
             snap = Snapshot(
                 counts=self._counts.copy(),
                 velocity_raw=self._velocity.copy(),
                 fresh=self._fresh.copy(),
                 statusword=self._statusword.copy(),
+                statusword_age_s=now - self._sw_time,
                 heartbeat_age_s=now - self._hb_time,
                 heartbeat_state=self._hb_state.copy(),
                 emcy=self._emcy,
@@ -456,11 +497,11 @@ class ShutdownReport:
 BUSY_POLL_S = 2e-5  # wait_tpdos(busy=True): time between two receive polls
 
 
-def spin_until(t_s: float) -> None:
-    """Spin until monotonic time ``t_s`` without sleeping. While other threads of this process
+def spin_until(t_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+    """Spin until ``clock()`` reaches ``t_s`` without sleeping. While other threads of this process
     exist, hand them the interpreter lock at every turn (``sleep(0)``); alone, no system call."""
     share = threading.active_count() > 1
-    while time.monotonic() < t_s:
+    while clock() < t_s:
         if share:
             time.sleep(0)
 
@@ -478,14 +519,20 @@ class DriveGroup:
         node_ids: Sequence[int] = (1, 2, 3, 4),
         settings: DriveSettings = DriveSettings(),
         on_frame: Callable[[can.Message], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ):
         if len(set(node_ids)) != len(node_ids):
             raise ValueError(f"node ids must be distinct, got {tuple(node_ids)}")
+        if settings.consumer_heartbeat_ms and settings.host_node_id in node_ids:
+            raise ValueError(f"the host's heartbeat node id {settings.host_node_id} is also a drive's "
+                             f"({tuple(node_ids)}); choose another host_node_id")
         self.node_ids = tuple(node_ids)
         self.settings = settings
+        self.clock = clock  # the cyclic phase's time: TPDO deadlines, feedback ages, host heartbeat
         self.network = _HostNetwork(bus, on_frame)
         self.nodes: list[canopen.RemoteNode] = []
-        self.feedback = Feedback(self.node_ids)
+        self.feedback = Feedback(self.node_ids, clock)
+        self._last_beat: float | None = None
         self._controlword = [CW_DISABLE_VOLTAGE] * len(node_ids)
         self._last_torque = [0] * len(node_ids)
         self._sent_rpdo2 = [None] * len(node_ids)
@@ -569,19 +616,21 @@ class DriveGroup:
     def wait_tpdos(self, timeout_s: float, busy: bool = False) -> bool:
         """(Polling) receive and dispatch frames until every drive's TPDO1 of this cycle is in,
         or ``timeout_s`` has passed (then False). ``busy``: poll without blocking (the thread
-        never sleeps, so it is not woken late, nor with cold caches)."""
-        deadline = time.monotonic() + timeout_s
+        never sleeps, so it is not woken late, nor with cold caches). Deadlines are on ``clock``."""
+        deadline = self.clock() + timeout_s
         while not self.feedback.all_fresh():
-            now = time.monotonic()
+            now = self.clock()
             if now >= deadline:  # checked before every frame: a flood of others cannot hold the loop
-                self.drain(max_frames=2 * len(self.nodes))  # what is already in counts as in time
-                return self.feedback.all_fresh()
+                break
             msg = self._receive(0.0 if busy else deadline - now)
             if msg is not None:
                 self._dispatch(msg)
             elif busy:  # a few us between polls, not a system call in a tight loop
-                spin_until(min(now + BUSY_POLL_S, deadline))
-        return True
+                spin_until(min(now + BUSY_POLL_S, deadline), self.clock)
+            else:
+                break  # the receive waited out the whole remaining time
+        self.drain(max_frames=2 * len(self.nodes))  # what is already in counts as in time
+        return self.feedback.all_fresh()
 
     # ---- SDO with clear errors ----------------------------------------------------------
 
@@ -623,6 +672,14 @@ class DriveGroup:
                 self.node_ids[i], f"read back {what} 0x{rb_index:04X}", f"wrote {value}, drive reports {got}"
             )
 
+    def sdo_write_verified(self, i: int, index: int, subindex: int, value: int, what: str) -> None:
+        """Write a sub-index and read it back."""
+        self.sdo_write(i, index, subindex, value, what)
+        got = self.sdo_read(i, index, subindex, f"{what} read-back")
+        if got != value:
+            raise DriveError(self.node_ids[i], f"read back {what} 0x{index:04X}:{subindex:02X}",
+                             f"wrote {value}, drive reports {got}")
+
     def read_statusword(self, i: int) -> int:
         statusword = self.sdo_read(i, 0x6041, 0, "statusword")
         self.feedback.on_statusword(i, statusword)
@@ -656,7 +713,7 @@ class DriveGroup:
                 )
         for i in range(len(self.nodes)):
             self._configure(i)
-        t_heartbeat_start = time.monotonic()
+        t_heartbeat_start = self.clock()  # the feedback's heartbeat times are on this clock
         for node in self.nodes:
             node.nmt.send_command(0x01)  # start: PDOs are processed from now on
         self._operational = True
@@ -672,8 +729,24 @@ class DriveGroup:
         self._transition(CW_SWITCH_ON, SWITCHED_ON, "switch on (controlword 0x07)")
 
     def enable_operation(self) -> None:
-        """SWITCHED ON -> OPERATION ENABLED on every drive; torque is applied from now on."""
+        """SWITCHED ON -> OPERATION ENABLED on every drive; torque is applied from now on. The host's
+        heartbeat starts first: from here on a host that goes silent is stopped by the drives."""
+        self.beat(force=True)
         self._transition(CW_ENABLE_OPERATION, OPERATION_ENABLED, "enable operation (controlword 0x0F)")
+
+    def beat(self, force: bool = False) -> bool:
+        """Send the host's heartbeat (CiA 301, state operational) if ``host_heartbeat_ms`` has passed
+        since the last one on ``clock``; ``force`` sends it now, and the first forced beat starts
+        the series (``enable_operation`` does that). True if sent."""
+        s = self.settings
+        if not s.consumer_heartbeat_ms or (self._last_beat is None and not force):
+            return False
+        now = self.clock()
+        if not force and now - self._last_beat < s.host_heartbeat_ms / 1000:
+            return False
+        self.network.send_pdo(0x700 + s.host_node_id, bytes([NMT_STATE_OPERATIONAL]))
+        self._last_beat = now
+        return True
 
     def _configure(self, i: int) -> None:
         s = self.settings
@@ -695,13 +768,17 @@ class DriveGroup:
                 entries, transmission_type, event_timer_ms = pdos[n]
                 self.sdo_write(i, com + n, 2, transmission_type, "PDO transmission type")
                 if transmission_type >= 254 and com == TPDO_COM:
-                    self.sdo_write(i, com + n, 5, event_timer_ms, "PDO event timer")
+                    self.sdo_write_verified(i, com + n, 3, s.statusword_inhibit_100us, "PDO inhibit time (100 us)")
+                    self.sdo_write_verified(i, com + n, 5, event_timer_ms, "PDO event timer (ms)")
                 self.sdo_write(i, mapping + n, 0, 0, "PDO number of mapped objects")
                 for sub, entry in enumerate(entries, start=1):
                     self.sdo_write(i, mapping + n, sub, mapping_entry(*entry), "PDO mapping entry")
                 self.sdo_write(i, mapping + n, 0, len(entries), "PDO number of mapped objects")
                 self.sdo_write(i, com + n, 1, cob_id, "PDO COB-ID (enable)")
         self.sdo_write_checked(i, 0x1017, s.heartbeat_ms, "producer heartbeat time")
+        consumer = (s.host_node_id << 16) | s.consumer_heartbeat_ms if s.consumer_heartbeat_ms else 0
+        self.sdo_write_verified(i, 0x1016, 1, consumer, "consumer heartbeat time (host node id, ms)")
+        self.sdo_write_checked(i, 0x6007, s.abort_connection_option, "abort connection option code")
 
     def _wait_heartbeats(self, since: float) -> None:
         timeout = 3 * self.settings.heartbeat_ms / 1000 + self.settings.state_timeout_s
@@ -735,6 +812,7 @@ class DriveGroup:
                 if ok(statusword):
                     out.append(statusword)
                     break
+                self.beat()
                 if time.monotonic() > deadline:
                     if error is DriveStateError:
                         raise DriveStateError(self.node_ids[i], step, expected, statusword, timeout_s)
@@ -852,6 +930,7 @@ class DriveGroup:
                     results[i].errors.append(f"{path}: {exc}")
                     break
                 results[i].statusword = statusword
+                self.beat()
                 if is_power_off(statusword):
                     results[i].power_off, results[i].path = True, path
                     break

@@ -11,9 +11,11 @@ from the state by ``pose_of`` (default ``pose_from_state``: a ``z_hat`` or ``pos
 (4,) or (4, 1) [x, y, z, phi]); it goes to the signal log and the workspace check.
 
 Before any drive is enabled, control_step is called once with theta0 (result discarded) so a
-jitted controller is compiled. Each cycle k:
+jitted controller is compiled. Time is read from the injected ``clock`` (``SystemClock``: the
+monotonic clock; tests step a fake one). Each cycle k:
 1. (paced) wait for t0 + k * period_s; watchdog on the time since the last cycle;
-2. send SYNC (the loop itself: a stalled host sends no SYNC, so it cannot look alive);
+2. send SYNC and, when due, the host's heartbeat (the loop itself: a stalled host sends neither,
+   so it cannot look alive, and the drives stop themselves when the heartbeat stops);
 3. wait for every drive's TPDO1 until ``tpdo_deadline_s`` after SYNC (unpaced:
    ``tpdo_timeout_s``); a missing one keeps its last value and is counted. During the loop its
    own thread takes the frames off the bus (``DriveGroup.begin_polling``): no receive thread
@@ -21,6 +23,10 @@ jitted controller is compiled. Each cycle k:
 4. safety checks on the feedback (EMCY, statusword, missing TPDOs, encoder jump, heartbeat);
 5. control_step, torque clamp (units), pose check;
 6. send the 4 RPDOs (zero torque in a dry run); log the cycle; write the frames logged so far.
+A late cycle, one that started more than ``late_after_s`` behind its schedule (a stall shorter
+than the watchdog) or whose TPDOs were not all in by the deadline, still runs every check and
+the controller (its memory follows every sample), but sends again the last torque that passed
+every check, and is counted in ``RunReport.late_cycles``.
 On a trip, an exception, SIGINT/SIGTERM (a stop request checked at every cycle start while the
 run owns the main thread), a KeyboardInterrupt raised by the controller, or the normal end:
 zero torque, quick stop 0x02, disable 0x06 (``DriveGroup.shutdown``), then both logs are closed,
@@ -68,6 +74,21 @@ def _as_vector4(x: Any) -> np.ndarray:
     return x[:, 0] if x.shape == (4, 1) else x
 
 
+class SystemClock:
+    """The loop's time: the monotonic clock; ``sleep_until`` sleeps, then spins the last
+    ``spin_s`` (a sleeping thread is woken late by up to a few hundred microseconds on a busy or
+    virtual machine)."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep_until(self, t_s: float, spin_s: float) -> None:
+        remaining = t_s - time.monotonic()
+        if remaining > spin_s:
+            time.sleep(remaining - spin_s)
+        spin_until(t_s)
+
+
 def pose_from_state(ctrl_state: Any) -> np.ndarray | None:
     """The controller's pose estimate [x, y, z, phi]: field or key ``z_hat``, else ``pose``
     (ragnar_jax's ControllerState), else None. (4,) or (4, 1) is returned as (4,)."""
@@ -101,6 +122,11 @@ class RunnerConfig:
     # sleeps, and polls the bus for the TPDOs without blocking (the lowest jitter: a thread woken
     # from sleep starts late and runs slow; this takes a CPU, pin the process to one)
     spin_s: float = 3e-4
+    late_after_s: float | None = None  # paced: a cycle this far behind schedule is late (None: half a period)
+
+    @property
+    def late_threshold_s(self) -> float:
+        return 0.5 * self.period_s if self.late_after_s is None else self.late_after_s
 
     def check(self) -> BusTime:
         """Raise ConfigError if this cannot run; return the modelled bus time of one cycle."""
@@ -112,6 +138,12 @@ class RunnerConfig:
             raise ConfigError(f"spin_s must be >= 0 s, got {self.spin_s}")
         if self.paced and not 0 < self.tpdo_deadline_s < self.period_s:
             raise ConfigError(f"tpdo_deadline_s {self.tpdo_deadline_s} must lie inside the period {self.period_s}")
+        if not 0 < self.late_threshold_s < self.safety.watchdog_s:
+            raise ConfigError(f"late_after_s {self.late_threshold_s} must be positive and below the watchdog "
+                              f"{self.safety.watchdog_s} s")
+        if self.drive.consumer_heartbeat_ms and self.drive.host_node_id in self.node_ids:
+            raise ConfigError(f"the host's heartbeat node id {self.drive.host_node_id} is also a drive's "
+                              f"({self.node_ids}); set DriveSettings.host_node_id to a free id")
         if self.safety.torque_limit_permille > self.drive.max_torque_permille:
             raise ConfigError(
                 f"software torque limit {self.safety.torque_limit_permille} per mille exceeds the drive "
@@ -138,6 +170,7 @@ class RunReport:
     period_error_p99_s: float = float("nan")  # |period - period_s|
     missed_deadlines: int = 0  # paced: RPDOs went out after the next SYNC was due
     late_tpdo_cycles: int = 0  # some TPDO1 not in by the deadline
+    late_cycles: int = 0  # started late or a TPDO late: the last safe torque was held
     compute_p99_s: float = float("nan")
     compute_max_s: float = float("nan")
     trip: str | None = None
@@ -159,7 +192,8 @@ class RunReport:
             f"cycles {self.cycles} in {self.wall_s:.3f} s",
             f"period mean {ms * self.period_mean_s:.3f} ms, p99 {ms * self.period_p99_s:.3f} ms, "
             f"max {ms * self.period_max_s:.3f} ms, p99 error {ms * self.period_error_p99_s:.3f} ms",
-            f"missed deadlines {self.missed_deadlines}, cycles with a late TPDO {self.late_tpdo_cycles}",
+            f"missed deadlines {self.missed_deadlines}, cycles with a late TPDO {self.late_tpdo_cycles}, "
+            f"late cycles (last torque held) {self.late_cycles}",
             f"compute p99 {ms * self.compute_p99_s:.3f} ms, max {ms * self.compute_max_s:.3f} ms",
         ]
         if self.bus_time is not None:
@@ -224,6 +258,7 @@ class SignalLog:
             "statusword": z(n_drives, dtype=np.int64, fill=0),
             "tpdo_fresh": z(n_drives, dtype=bool, fill=False),
             "pose": z(4),
+            "late": z(dtype=bool, fill=False),
         }
 
     def record(self, **values: Any) -> None:
@@ -263,16 +298,6 @@ class _StopRequest:
         self._previous.clear()
 
 
-def _sleep_until(t_s: float, spin_s: float = 3e-4) -> None:
-    """Sleep until ``spin_s`` before ``t_s`` (monotonic clock), then spin (``spin_until``): a
-    sleeping thread is woken late by up to a few hundred microseconds on a busy or virtual
-    machine."""
-    remaining = t_s - time.monotonic()
-    if remaining > spin_s:
-        time.sleep(remaining - spin_s)
-    spin_until(t_s)
-
-
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
 
 
@@ -296,15 +321,25 @@ def _timer_slack(slack_ns: int):
             libc.prctl(_PR_SET_TIMERSLACK, previous, 0, 0, 0)
 
 
+def _statusword_max_age_s(cfg: RunnerConfig) -> float | None:
+    """Paced runs: the oldest a statusword may be, two event-timer periods and a cycle (an
+    event-driven TPDO2 is sent at least once per event timer). None where nothing bounds it."""
+    s = cfg.drive
+    if not cfg.paced or s.statusword_transmission_type < 254 or not s.statusword_event_timer_ms:
+        return None
+    return 2 * s.statusword_event_timer_ms / 1000 + cfg.period_s
+
+
 class Runner:
     """Runs ``control_step`` on the drives behind ``bus`` (any python-can bus: socketcan, PCAN,
     virtual). The bus belongs to the caller and stays open."""
 
     def __init__(self, bus: can.BusABC, config: RunnerConfig, control_step: ControlStep, init_state: InitState,
-                 pose_of: PoseOf = pose_from_state):
+                 pose_of: PoseOf = pose_from_state, clock: SystemClock | None = None):
         self.bus_time = config.check()
         self.bus, self.config = bus, config
         self.control_step, self.init_state, self.pose_of = control_step, init_state, pose_of
+        self.clock = SystemClock() if clock is None else clock
 
     def run(self, duration_s: float) -> RunReport:
         """Bring up, run ``duration_s`` (rounded to whole cycles), shut down. A trip, SIGINT or
@@ -318,9 +353,10 @@ class Runner:
         report = RunReport(bus_time=self.bus_time)
         frame_log = FrameLog(cfg.can_log) if cfg.can_log is not None else None
         signals = SignalLog(n_cycles, len(cfg.node_ids))
-        drives = DriveGroup(self.bus, cfg.node_ids, cfg.drive, on_frame=frame_log.record if frame_log else None)
+        drives = DriveGroup(self.bus, cfg.node_ids, cfg.drive, on_frame=frame_log.record if frame_log else None,
+                            clock=self.clock.now)
         gc_was_enabled = gc.isenabled()
-        t_begin = time.monotonic()
+        t_begin = self.clock.now()
         in_flight: BaseException | None = None
         stop = _StopRequest()
         try:
@@ -330,20 +366,21 @@ class Runner:
             theta0 = counts_to_arm_rad(drives.read_positions_counts(), cfg.units)
             ctrl_state = self.init_state(theta0)
             np.asarray(self.control_step(ctrl_state, theta0, 0.0)[1])  # compile before enabling
+            safety = Safety(cfg.safety, cfg.node_ids, cfg.period_s, cfg.units,
+                            SWITCHED_ON if cfg.dry_run else OPERATION_ENABLED, cfg.paced,
+                            heartbeat=cfg.drive.heartbeat_ms > 0,
+                            statusword_max_age_s=_statusword_max_age_s(cfg))
+            report.checks_off = safety.checks_off
+            if cfg.disable_gc:  # before enabling: a collection must not delay the host's heartbeat
+                gc.collect()
+                gc.disable()
             if cfg.dry_run:
-                expected = SWITCHED_ON
+                drives.beat(force=True)  # the drives stay switched on, and watch the host all the same
             else:
                 drives.enable_operation()
-                expected = OPERATION_ENABLED
-            safety = Safety(cfg.safety, cfg.node_ids, cfg.period_s, cfg.units, expected, cfg.paced,
-                            heartbeat=cfg.drive.heartbeat_ms > 0)
-            report.checks_off = safety.checks_off
             drives.feedback.snapshot()  # boot-ups and EMCYs from before the loop were dealt with by bring-up
             if frame_log is not None:
                 frame_log.flush()
-            if cfg.disable_gc:
-                gc.collect()
-                gc.disable()
             drives.begin_polling()  # the loop's thread receives; shutdown restarts the receive thread
             with _timer_slack(1_000) if cfg.paced else contextlib.nullcontext():
                 self._loop(drives, safety, ctrl_state, n_cycles, signals, frame_log, report, stop)
@@ -372,7 +409,7 @@ class Runner:
         finally:
             if gc_was_enabled:
                 gc.enable()
-            report.wall_s = time.monotonic() - t_begin
+            report.wall_s = self.clock.now() - t_begin
             self._statistics(signals, report, cfg.period_s)
             if cfg.signal_log is not None:
                 report.signal_log = Path(cfg.signal_log)
@@ -394,12 +431,14 @@ class Runner:
         period = cfg.period_s
         limit = cfg.safety.torque_limit_permille
         feedback = drives.feedback
-        t_next = t_loop0 = time.monotonic()
+        clock = self.clock
+        t_next = t_loop0 = clock.now()
         t_last_sync = None
+        held = np.zeros(4, np.int64)  # the last torque that passed every check
         for k in range(n_cycles):
             if cfg.paced:
-                _sleep_until(t_next, cfg.spin_s)
-            t_cycle = time.monotonic()
+                clock.sleep_until(t_next, cfg.spin_s)
+            t_cycle = clock.now()
             if stop.signal_name is not None:
                 report.trip = f"interrupted ({stop.signal_name})"
                 break
@@ -407,18 +446,20 @@ class Runner:
             drives.drain()  # heartbeats, EMCYs, late TPDOs: before this cycle's freshness starts
             feedback.begin_cycle()
             drives.send_sync()
-            t_sync = time.monotonic()
-            wait = t_sync + cfg.tpdo_deadline_s - time.monotonic() if cfg.paced else cfg.tpdo_timeout_s
+            drives.beat()
+            t_sync = clock.now()
+            wait = t_sync + cfg.tpdo_deadline_s - clock.now() if cfg.paced else cfg.tpdo_timeout_s
             all_in = drives.wait_tpdos(wait, busy=cfg.paced and cfg.spin_s >= period)
-            t_feedback = time.monotonic()
+            t_feedback = clock.now()
             snap = feedback.snapshot()
             report.late_tpdo_cycles += not all_in
+            late = not all_in or (cfg.paced and t_cycle - t_next > cfg.late_threshold_s)
             theta = counts_to_arm_rad(snap.counts, cfg.units)
             row = dict(
                 t_s=k * period, t_sync_s=t_sync - t_loop0,
                 cycle_period_s=None if t_last_sync is None else t_sync - t_last_sync,
                 tpdo_wait_s=t_feedback - t_sync, counts=snap.counts, velocity_raw=snap.velocity_raw,
-                theta=theta, statusword=snap.statusword, tpdo_fresh=snap.fresh, torque_permille=0,
+                theta=theta, statusword=snap.statusword, tpdo_fresh=snap.fresh, torque_permille=0, late=late,
             )
             t_last_sync = t_sync
             reason = reason or safety.check_feedback(snap)
@@ -426,10 +467,10 @@ class Runner:
                 report.trip = reason
                 signals.record(**row)
                 break
-            t0 = time.perf_counter()
+            t0 = clock.now()
             ctrl_state, tau = self.control_step(ctrl_state, theta, k * period)
             tau = _as_vector4(tau)
-            row["compute_s"] = time.perf_counter() - t0
+            row["compute_s"] = clock.now() - t0
             pose = self.pose_of(ctrl_state)
             row["tau_cmd_nm"], row["pose"] = tau if tau.shape == (4,) else None, pose
             permille, reason = clamp_torque(tau, limit, cfg.units)
@@ -438,18 +479,21 @@ class Runner:
                 report.trip = reason
                 signals.record(**row)
                 break
-            sent = np.zeros(4, np.int64) if cfg.dry_run else permille
-            drives.send_torques(sent)
-            row["torque_permille"] = sent
-            if cfg.paced and time.monotonic() > t_sync + period:
+            if late:
+                report.late_cycles += 1
+            else:
+                held = np.zeros(4, np.int64) if cfg.dry_run else permille
+            drives.send_torques(held)
+            row["torque_permille"] = held
+            if cfg.paced and clock.now() > t_sync + period:
                 report.missed_deadlines += 1
             signals.record(**row)
             report.cycles = k + 1
             if frame_log is not None:
                 frame_log.flush()
             t_next += period
-            if cfg.paced and time.monotonic() > t_next + period:
-                t_next = time.monotonic()  # more than a period behind: restart the schedule, no burst
+            if cfg.paced and clock.now() > t_next + period:
+                t_next = clock.now()  # more than a period behind: restart the schedule, no burst
 
     @staticmethod
     def _statistics(signals: SignalLog, report: RunReport, period_s: float) -> None:

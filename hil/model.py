@@ -42,6 +42,16 @@ class EstimateLost(RuntimeError):
     """The controller's forward kinematics found no pose for the measured arm angles."""
 
 
+class AmbiguousStartPose(EstimateLost):
+    """At power on the measured arm angles fit two distinct poses inside the workspace box."""
+
+
+START_GUESS_RADIUS = (0.05, 0.05, 0.05, 0.3)  # m, m, m, rad: how far a warm start may end from its guess
+# Below this parallel-singularity measure two FK solutions lie so close that quantised arm angles
+# cannot tell them apart (the second may not even converge): the cold start refuses there.
+START_MIN_PARALLEL = 0.01
+
+
 # ---- plant ---------------------------------------------------------------------------------
 
 
@@ -211,17 +221,69 @@ def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, con
     return fn
 
 
+def start_pose(params: RobotParams, theta0: np.ndarray, guess=None, fk_iterations: int = 15,
+               fk_tolerance: float = 1e-9) -> tuple[np.ndarray, float]:
+    """The pose at power on from the measured arm angles theta0 (4,) rad -> (pose (4,), residual m).
+
+    guess (4,): FK warm-started from it, and the result must lie within START_GUESS_RADIUS of it.
+    None: the cold start, which takes a solution inside the workspace box and refuses
+    (AmbiguousStartPose) when a second, distinct one lies inside the box too, or when the pose is
+    on the parallel-singular band (measure below START_MIN_PARALLEL). Raises EstimateLost when no
+    pose fits.
+    """
+    theta0 = np.asarray(theta0, dtype=np.float64).reshape(4)
+    where = f"the measured arm angles {np.round(theta0, 5).tolist()} rad"
+    if guess is not None:
+        guess = np.asarray(guess, dtype=np.float64).reshape(4)
+        fk = rj.forward_kinematics(params, theta0, guess, iterations=fk_iterations, tol=fk_tolerance)
+        pose, residual = np.asarray(fk.pose), float(fk.residual)
+        if not bool(fk.converged):
+            raise EstimateLost(f"no pose found for {where} from the start pose {guess.tolist()} (FK residual "
+                               f"{residual:.3g} m); check the encoder zero offsets and the start pose")
+        if np.any(np.abs(pose - guess) > START_GUESS_RADIUS):
+            raise EstimateLost(f"{where} put the robot at {np.round(pose, 4).tolist()}, not near the given start pose "
+                               f"{guess.tolist()} (allowed {list(START_GUESS_RADIUS)} m/rad); check the start pose "
+                               "and the encoder zero offsets")
+        return pose, residual
+    found = rj.cold_start(params, theta0)
+    pose, residual = np.asarray(found.pose), float(found.residual)
+    if not bool(found.converged):
+        raise EstimateLost(f"no pose found for {where} (FK residual {residual:.3g} m); check the encoder "
+                           "zero offsets")
+    if not bool(found.in_box):
+        raise EstimateLost(f"{where} fit no pose inside the workspace box (the only solution is "
+                           f"{np.round(pose, 4).tolist()}); check the encoder zero offsets, or give the pose "
+                           "with --start-pose")
+    if bool(found.ambiguous):
+        other = np.asarray(found.alternative)
+        raise AmbiguousStartPose(
+            f"{where} fit two distinct poses inside the workspace box, {np.round(pose, 4).tolist()} and "
+            f"{np.round(other, 4).tolist()} (the robot is at or near the parallel-singular band, where the "
+            "forward kinematics has two solutions); not enabling. Give the pose with --start-pose X Y Z PHI, "
+            "or move the robot away from the singular band and start again")
+    parallel = float(rj.singularity_measures(params, pose)[1])
+    if parallel < START_MIN_PARALLEL:
+        raise AmbiguousStartPose(
+            f"{where} put the robot at {np.round(pose, 4).tolist()}, on the parallel-singular band (parallel "
+            f"measure {parallel:.4f} < {START_MIN_PARALLEL}), where the forward kinematics has two close "
+            "solutions that the encoders cannot tell apart; not enabling. Give the pose with --start-pose X Y Z "
+            "PHI, or move the robot away from the singular band and start again")
+    return pose, residual
+
+
 def make_controller(params: RobotParams, gains: Gains, period_s: float, reference=None,
-                    config: ControllerConfig = ControllerConfig()) -> tuple[InitState, ControlStep]:
+                    config: ControllerConfig = ControllerConfig(), start_guess=None) -> tuple[InitState, ControlStep]:
     """ragnar_jax's impedance controller as ``(init_state, control_step)`` for ``hil.loop.Runner``.
 
     init_state(theta0 (4,) rad): the pose estimate by forward kinematics, warm-started from
-    ``reference`` (4,) if given (as ``simulate`` starts), else cold (power on); the controller
-    then holds ``reference``, by default that start estimate.
+    ``reference`` (4,) if given (as ``simulate`` starts), else ``start_pose`` (from
+    ``start_guess``, or the cold start of a power on); the controller then holds ``reference``,
+    by default that start estimate.
     control_step(state, theta (4,) rad, t_s) -> (state, tau (4,) N·m requested arm torque); t_s is
     unused (the reference is held). The cycle is jitted with every model constant and gain folded
     in, once per robot, gains, period and config (later controllers reuse it); the first call
-    compiles it. Raises EstimateLost if FK does not converge.
+    compiles it. Raises EstimateLost if FK does not converge, AmbiguousStartPose if the cold
+    start finds two plausible poses.
     """
     if not period_s > 0:
         raise ValueError(f"period_s must be positive, got {period_s}")
@@ -242,13 +304,11 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
             pose, residual = kernels.fk_newton(pj, ar, jnp.asarray(c), jnp.asarray(s),
                                                tuple(_col(fixed_reference)), config.fk_iterations + 5)
             pose, residual = np.asarray(jnp.stack(pose))[:, 0], float(residual[0])
-            ok = residual < config.fk_tolerance
+            if not residual < config.fk_tolerance:
+                raise EstimateLost(f"no pose found for the measured arm angles {np.round(theta0, 5).tolist()} rad "
+                                   f"(FK residual {residual:.3g} m); check the encoder zero offsets")
         else:
-            fk = rj.forward_kinematics_cold(params, theta0)
-            pose, residual, ok = np.asarray(fk.pose), float(fk.residual), bool(fk.converged)
-        if not ok:
-            raise EstimateLost(f"no pose found for the measured arm angles {np.round(theta0, 5).tolist()} rad "
-                               f"(FK residual {residual:.3g} m); check the encoder zero offsets")
+            pose, residual = start_pose(params, theta0, start_guess, config.fk_iterations + 5, config.fk_tolerance)
         reference = _col(pose if fixed_reference is None else fixed_reference)
         ctrl = controller_init_state(pj, _col(pose), _col(theta0))
         return HilControllerState(ctrl, pose, residual, reference)

@@ -12,10 +12,8 @@ from typing import Sequence
 
 import numpy as np
 
-from hil.drive import OPERATION_ENABLED, SW_FAULT_BIT, describe_statusword, state_of
+from hil.drive import NMT_STATE_OPERATIONAL, OPERATION_ENABLED, SW_FAULT_BIT, describe_statusword, state_of
 from hil.units import DriveUnits, arm_torque_to_permille, int32_diff
-
-NMT_OPERATIONAL = 0x05
 
 
 @dataclass(frozen=True)
@@ -37,6 +35,10 @@ class SafetyConfig:
     max_missed_tpdo_cycles: int = 3  # consecutive cycles without a drive's TPDO1
     heartbeat_timeout_s: float = 0.35
     max_arm_speed_rad_s: float = 30.0  # an encoder step beyond this speed is a jump
+    # A stuck encoder: a drive's position unchanged for stuck_cycles fresh samples in a row while
+    # each of the other three arms moved, together at least stuck_others_counts.
+    stuck_cycles: int = 3
+    stuck_others_counts: int = 12
     workspace: WorkspaceBox | None = None
 
     def __post_init__(self) -> None:
@@ -46,6 +48,9 @@ class SafetyConfig:
             raise ValueError("watchdog_s, heartbeat_timeout_s and max_arm_speed_rad_s must be positive")
         if self.max_missed_tpdo_cycles < 0:
             raise ValueError("max_missed_tpdo_cycles must be >= 0")
+        if self.stuck_cycles < 2 or self.stuck_others_counts < 1:
+            raise ValueError(f"stuck_cycles must be >= 2 and stuck_others_counts >= 1, got {self.stuck_cycles} and "
+                             f"{self.stuck_others_counts}")
 
 
 # ---- pure checks ----------------------------------------------------------------------------
@@ -70,6 +75,14 @@ def check_statusword(node_ids: Sequence[int], statusword: np.ndarray, expected_s
     return None
 
 
+def check_statusword_age(node_ids: Sequence[int], age_s: np.ndarray, max_age_s: float) -> str | None:
+    """No statusword (TPDO2 or SDO) for longer than ``max_age_s``: the drive's state is unknown."""
+    for node_id, age in zip(node_ids, age_s):
+        if not age <= max_age_s:
+            return f"node {node_id}: no statusword for {1e3 * age:.1f} ms (limit {1e3 * max_age_s:.1f} ms)"
+    return None
+
+
 def check_emcy(emcy: Sequence[tuple[int, int, int]]) -> str | None:
     """Any EMCY other than 'error reset' (code 0x00xx) trips."""
     for node_id, code, register in emcy:
@@ -86,7 +99,7 @@ def check_heartbeat(node_ids: Sequence[int], age_s: np.ndarray, nmt_state: np.nd
     for node_id, age, state in zip(node_ids, age_s, nmt_state):
         if not age <= timeout_s:
             return f"node {node_id}: no heartbeat for {age:.3f} s (limit {timeout_s:g} s)"
-        if state != NMT_OPERATIONAL:
+        if state != NMT_STATE_OPERATIONAL:
             return f"node {node_id}: heartbeat reports NMT state 0x{int(state):02X}, not operational (0x05)"
     return None
 
@@ -169,12 +182,50 @@ class EncoderJumpMonitor:
         return None
 
 
+@dataclass
+class StuckEncoderMonitor:
+    """A position that stays put while the others say the robot moves.
+
+    With four encoders for four degrees of freedom the kinematics alone cannot tell a frozen
+    encoder from a motion along that arm's level set, but the robot cannot move fast along it
+    for long: over ``window`` fresh samples in a row, arm i unchanged to the count while each
+    of the other three arms moved, by ``others_counts`` counts or more together, trips, naming
+    the node.
+    """
+
+    node_ids: tuple[int, ...]
+    window: int
+    others_counts: int
+    history: list[np.ndarray] = field(default_factory=list)  # the last window + 1 fresh samples
+
+    def check(self, counts: np.ndarray, fresh: np.ndarray) -> str | None:
+        if not np.all(fresh):  # a missing TPDO is the TPDO monitor's; restart the window
+            self.history.clear()
+            return None
+        self.history.append(np.asarray(counts, np.int64).copy())
+        if len(self.history) > self.window + 1:
+            self.history.pop(0)
+        if len(self.history) < self.window + 1:
+            return None
+        steps = np.abs(np.stack([int32_diff(b, a) for a, b in zip(self.history[:-1], self.history[1:])]))
+        moved = steps.sum(axis=0)
+        if np.count_nonzero(moved == 0) != 1:  # at rest, or not one encoder alone
+            return None
+        for i in np.flatnonzero(moved == 0):
+            others = int(moved.sum())
+            if others >= self.others_counts:
+                return (f"node {self.node_ids[i]}: encoder stuck: position unchanged for {self.window} cycles "
+                        f"while the other arms moved {others} counts (limit {self.others_counts})")
+        return None
+
+
 class Safety:
     """All per-cycle checks for one run. ``check_feedback`` before the controller, ``check_pose``
     after it. Each returns the first trip reason or None."""
 
     def __init__(self, config: SafetyConfig, node_ids: Sequence[int], period_s: float, units: DriveUnits,
-                 expected_state: str = OPERATION_ENABLED, paced: bool = True, heartbeat: bool = True):
+                 expected_state: str = OPERATION_ENABLED, paced: bool = True, heartbeat: bool = True,
+                 statusword_max_age_s: float | None = None):
         self.config = config
         self.node_ids = tuple(node_ids)
         self.expected_state = expected_state
@@ -182,9 +233,12 @@ class Safety:
         self.tpdo = TpdoMonitor(self.node_ids, config.max_missed_tpdo_cycles)
         self.encoder = EncoderJumpMonitor(
             self.node_ids, EncoderJumpMonitor.step_limit_counts(config.max_arm_speed_rad_s, period_s, units))
+        self.stuck = StuckEncoderMonitor(self.node_ids, config.stuck_cycles, config.stuck_others_counts)
         self.heartbeat = heartbeat
+        self.statusword_max_age_s = statusword_max_age_s
         self.checks_off = tuple(
-            name for name, on in (("watchdog", paced), ("heartbeat", heartbeat), ("workspace", config.workspace is not None))
+            name for name, on in (("watchdog", paced), ("heartbeat", heartbeat), ("workspace", config.workspace is not None),
+                                  ("statusword age", statusword_max_age_s is not None))
             if not on
         )
 
@@ -200,6 +254,9 @@ class Safety:
             check_statusword(self.node_ids, snap.statusword, self.expected_state),
             self.tpdo.check(snap.fresh),
             self.encoder.check(snap.counts, snap.fresh),
+            self.stuck.check(snap.counts, snap.fresh),
+            check_statusword_age(self.node_ids, snap.statusword_age_s, self.statusword_max_age_s)
+            if self.statusword_max_age_s is not None else None,
             check_heartbeat(self.node_ids, snap.heartbeat_age_s, snap.heartbeat_state,
                             self.config.heartbeat_timeout_s, snap.bootups) if self.heartbeat else None,
         ):

@@ -26,8 +26,15 @@ moment, in whole ticks (the remainder carries over); an RPDO takes effect at the
 the encoders are read at every tick, so SYNC reports the plant as of its last tick (and is
 answered without touching the plant).
 
-Heartbeats are sent by wall clock in both modes. A quick stop completes at once (option code 2
-with an instantaneous ramp): QUICK STOP ACTIVE passes straight to SWITCH ON DISABLED.
+Heartbeats are sent, and the host's heartbeat is consumed, on ``clock`` (the wall clock unless one
+is injected) in both modes. A quick stop completes at once (option code 2 with an instantaneous
+ramp): QUICK STOP ACTIVE passes straight to SWITCH ON DISABLED.
+
+Host loss (CiA 301 consumer heartbeat 0x1016, CiA 402 0x6007): once 0x1016:01 names a producer
+and a time, monitoring starts with that producer's first heartbeat; when the next one is later
+than the time, the drive sends EMCY 0x8130 and takes the 0x6007 reaction (1 fault, 2 disable
+voltage, 3 quick stop, 0 none). ``host_loss(node_id)`` says when it expired and when the drive
+acted. TPDOs that are event-driven respect their inhibit time (sub-index 3, 100 us units).
 """
 
 from __future__ import annotations
@@ -217,6 +224,7 @@ class _PdoConfig(NamedTuple):
     valid: bool
     cob_id: int
     transmission_type: int
+    inhibit_100us: int
     event_timer_ms: int
     entries: tuple[tuple[int, int, int], ...]  # (index, subindex, bits)
     fmt: struct.Struct
@@ -231,6 +239,17 @@ class _TpdoState:
     last_data: bytes | None = None
     last_time: float = -np.inf
     sync_count: int = 0
+
+
+class HostLoss(NamedTuple):
+    """A consumer-heartbeat expiry: the producer's last heartbeat, when the consumer time ran
+    out after it, and when the drive took its 0x6007 reaction (clock seconds)."""
+
+    last_seen_s: float
+    expired_s: float
+    acted_s: float
+    state_before: str
+    state_after: str
 
 
 @dataclass
@@ -254,6 +273,11 @@ class _Drive:
     max_torque_permille: int = 0  # 0x6072
     torque_slope_permille_per_s: int = 0  # 0x6087
     mode: int = 0  # 0x6060
+    consumer_producer: int = 0  # 0x1016:01 bits 23..16: the node whose heartbeat is consumed (0: none)
+    consumer_timeout_s: float = 0.0  # 0x1016:01 bits 15..0
+    abort_option: int = 1  # 0x6007
+    producer_seen_s: float | None = None  # last heartbeat of the consumed producer; None: not monitoring
+    host_losses: list[HostLoss] = field(default_factory=list)
 
     @property
     def node_id(self) -> int:
@@ -269,7 +293,7 @@ class _PeriodicTask:
 
     def __init__(self, robot: "VirtualRagnar", can_id: int, data: bytes, period_s: float):
         self.robot, self.can_id, self.data, self.period_s = robot, can_id, bytes(data), period_s
-        self.next_due = time.monotonic()
+        self.next_due = robot._clock()
 
     def stop(self) -> None:
         with self.robot._lock:
@@ -312,8 +336,10 @@ class VirtualRagnar:
     the timing in the module docstring), which is what makes lockstep tests deterministic.
     """
 
-    def __init__(self, bus: can.BusABC, plant: ArmPlant, config: VirtualConfig = VirtualConfig()):
+    def __init__(self, bus: can.BusABC, plant: ArmPlant, config: VirtualConfig = VirtualConfig(),
+                 clock: Callable[[], float] = time.monotonic):
         self.bus, self.plant, self.config = bus, plant, config
+        self._clock = clock
         self._lock = threading.RLock()
         self._wake = threading.Condition(self._lock)
         self._tasks: list[_PeriodicTask] = []
@@ -324,7 +350,7 @@ class VirtualRagnar:
         self._virtual_time = 0.0
         self._last_tick: float | None = None
         self._running = False
-        self._clock: threading.Thread | None = None
+        self._clock_thread: threading.Thread | None = None
         self.plant_error: str | None = None
         self.errors: list[str] = []  # exceptions raised while handling a frame (an emulator bug)
         self.network = _VirtualNetwork(bus, self)
@@ -348,8 +374,8 @@ class VirtualRagnar:
             self._running = True
             self._sample()
         self.network.connect()
-        self._clock = threading.Thread(target=self._clock_loop, name="virtual-ragnar-clock", daemon=True)
-        self._clock.start()
+        self._clock_thread = threading.Thread(target=self._clock_loop, name="virtual-ragnar-clock", daemon=True)
+        self._clock_thread.start()
         with self._lock:
             for drv in self.drives:
                 self._boot(drv)
@@ -359,8 +385,8 @@ class VirtualRagnar:
         with self._lock:
             self._running = False
             self._wake.notify_all()
-        if self._clock is not None:
-            self._clock.join(1.0)
+        if self._clock_thread is not None:
+            self._clock_thread.join(1.0)
         if self.network.notifier is not None:
             self.network.notifier.stop(1.0)
             self.network.notifier = None
@@ -394,6 +420,16 @@ class VirtualRagnar:
     def target_torque_permille(self) -> np.ndarray:
         with self._lock:
             return np.array([drv.target_permille for drv in self.drives])
+
+    def consumer_seen(self, node_id: int) -> float | None:
+        """When the drive last saw the heartbeat it consumes (None: not monitoring)."""
+        with self._lock:
+            return self._drive(node_id).producer_seen_s
+
+    def host_loss(self, node_id: int) -> list[HostLoss]:
+        """Every consumer-heartbeat expiry of a drive so far."""
+        with self._lock:
+            return list(self._drive(node_id).host_losses)
 
     def applied_torque_permille(self) -> np.ndarray:
         with self._lock:
@@ -467,7 +503,7 @@ class VirtualRagnar:
     # ---- clock --------------------------------------------------------------------------
 
     def _now(self) -> float:
-        return self._virtual_time if self.config.mode == "lockstep" else time.monotonic()
+        return self._virtual_time if self.config.mode == "lockstep" else self._clock()
 
     def _add_task(self, can_id: int, data: bytes, period_s: float) -> _PeriodicTask:
         task = _PeriodicTask(self, can_id, data, period_s)
@@ -480,8 +516,9 @@ class VirtualRagnar:
         tick = self.config.realtime_tick_s
         with self._lock:
             while self._running:
-                now = time.monotonic()
+                now = self._clock()
                 try:
+                    self._check_consumers(now)
                     for task in list(self._tasks):
                         if now >= task.next_due:
                             task.next_due = max(task.next_due + task.period_s, now)
@@ -502,7 +539,9 @@ class VirtualRagnar:
                 due = [task.next_due for task in self._tasks]
                 if self.config.mode == "realtime" and self._last_tick is not None:
                     due.append(self._last_tick + tick)
-                wait = min(due) - time.monotonic() if due else 0.05
+                due.extend(drv.producer_seen_s + drv.consumer_timeout_s for drv in self.drives
+                           if drv.producer_seen_s is not None)
+                wait = min(due) - self._clock() if due else 0.05
                 self._wake.wait(min(max(wait, 0.0), 0.05))
 
     # ---- frames in and out --------------------------------------------------------------
@@ -539,6 +578,8 @@ class VirtualRagnar:
 
     def _dispatch(self, can_id: int, data: bytes, timestamp: float) -> None:
         kind, node_id = frame_kind(can_id)
+        if kind == "heartbeat":
+            self._on_heartbeat(node_id)
         if kind == "sdo_request":
             drv = next((x for x in self.drives if x.node_id == node_id), None)
             if drv is not None and drv.node.nmt.state == "STOPPED":
@@ -558,10 +599,36 @@ class VirtualRagnar:
             else:
                 self._dispatch(can_id, data, timestamp)
 
+    # ---- consumer heartbeat (host loss) -------------------------------------------------
+
+    def _on_heartbeat(self, producer: int) -> None:
+        now = self._clock()
+        self._check_consumers(now)  # a heartbeat that comes too late does not undo the expiry
+        for drv in self.drives:
+            if drv.consumer_producer == producer and drv.consumer_timeout_s > 0:
+                drv.producer_seen_s = now
+
+    def _check_consumers(self, now: float) -> None:
+        for drv in self.drives:
+            seen = drv.producer_seen_s
+            if seen is None or now - seen <= drv.consumer_timeout_s:
+                continue
+            drv.producer_seen_s = None  # monitoring starts again with the next heartbeat
+            before = drv.state
+            drv.node.emcy.send(0x8130, 0x11)  # heartbeat error; error register: generic + communication
+            if drv.abort_option == 1:
+                self._enter_fault(drv, 0x8130, persistent=False)
+            elif drv.abort_option == 2:
+                self._set_state(drv, cia402_next(drv.state, d402.CW_DISABLE_VOLTAGE, drv.controlword, False))
+            elif drv.abort_option == 3:
+                self._set_state(drv, cia402_next(drv.state, d402.CW_QUICK_STOP, drv.controlword, False))
+            drv.host_losses.append(HostLoss(seen, seen + drv.consumer_timeout_s, now, before, drv.state))
+
     # ---- SYNC, NMT, RPDO ----------------------------------------------------------------
 
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
         with self._lock:
+            self._check_consumers(self._clock())
             self._cycle += 1
             k = self._cycle
             if self.config.mode == "lockstep":
@@ -570,7 +637,7 @@ class VirtualRagnar:
                 self._virtual_time = k * self.config.period_s
                 self._release_delayed(self._virtual_time)
             elif self._last_tick is None:
-                self._last_tick = time.monotonic()  # the real-time plant clock starts at SYNC 0
+                self._last_tick = self._clock()  # the real-time plant clock starts at SYNC 0
                 self._wake.notify_all()
             actions = self._scheduled.pop(k, [])
             for action in actions:
@@ -617,7 +684,9 @@ class VirtualRagnar:
 
     def _reset(self, drv: _Drive, application: bool) -> None:
         drv.node.nmt.stop_heartbeat()
+        drv.consumer_producer, drv.consumer_timeout_s, drv.producer_seen_s = 0, 0.0, None  # 0x1016 is reset
         if application:
+            drv.abort_option = 1
             drv.node.data_store.clear()
             drv.state, drv.controlword, drv.target_permille, drv.applied_permille = d402.SWITCH_ON_DISABLED, 0, 0, 0.0
             drv.max_torque_permille = drv.torque_slope_permille_per_s = drv.mode = 0
@@ -689,6 +758,11 @@ class VirtualRagnar:
                 drv.max_torque_permille = int(value)
             elif index == 0x6087:
                 drv.torque_slope_permille_per_s = int(value)
+            elif index == 0x1016 and subindex == 1:
+                drv.consumer_producer, drv.consumer_timeout_s = (value >> 16) & 0x7F, (value & 0xFFFF) / 1000
+                drv.producer_seen_s = None
+            elif index == 0x6007:
+                drv.abort_option = int(value)
             elif index == 0x1017 and drv.heartbeat_stopped:
                 drv.node.nmt.stop_heartbeat()
             elif index in _PDO_COM or index in _PDO_MAP:
@@ -748,7 +822,8 @@ class VirtualRagnar:
             codes = "".join(_STRUCT_CODE[drv.node.object_dictionary[index].data_type] for index, _, _ in entries)
             config = _PdoConfig(
                 valid=not cob & d402.PDO_DISABLED, cob_id=cob & 0x7FF,
-                transmission_type=int(self._stored(drv, com, 2)), event_timer_ms=int(self._stored(drv, com, 5)),
+                transmission_type=int(self._stored(drv, com, 2)), inhibit_100us=int(self._stored(drv, com, 3)),
+                event_timer_ms=int(self._stored(drv, com, 5)),
                 entries=entries, fmt=struct.Struct("<" + codes),
             )
             drv.pdo_cache[key] = config
@@ -802,9 +877,11 @@ class VirtualRagnar:
         for n in self._tpdo_plan(drv)[1]:
             data = self._pack(drv, n)
             st = drv.tpdo[n]
-            timer_ms = self._pdo(drv, "tpdo", n).event_timer_ms
-            expired = timer_ms > 0 and self._now() - st.last_time >= timer_ms / 1000.0
-            if data != st.last_data or expired:
+            config = self._pdo(drv, "tpdo", n)
+            since = self._now() - st.last_time
+            expired = config.event_timer_ms > 0 and since >= config.event_timer_ms / 1000.0
+            inhibited = since < config.inhibit_100us * 1e-4
+            if (data != st.last_data or expired) and not inhibited:
                 self._send_tpdo(drv, n, data)
 
     # ---- drive physics ------------------------------------------------------------------

@@ -351,16 +351,37 @@ def cold_start_seeds(params: RobotParams, per_axis: int = 3):
     return grid
 
 
+class ColdStart(NamedTuple):
+    """What the cold start found for one theta: the chosen pose and whether it is unique."""
+
+    pose: Array  # (..., 4) the chosen solution: inside the workspace box when one is
+    residual: Array  # (...,) m
+    converged: Array  # (...,) bool, an exact solution whose IK gives theta back
+    in_box: Array  # (...,) bool, the chosen pose lies inside params.workspace
+    ambiguous: Array  # (...,) bool, another distinct exact solution lies inside the box too
+    alternative: Array  # (..., 4) that other in-box solution (the chosen pose where there is none)
+
+
+COLD_START_DISTINCT = 1e-6  # m or rad: two exact FK solutions further apart are different poses
+
+
 def _fk_cold_core(params, theta, seeds, iterations, tol):
-    geom = params.geometry
+    geom, ws = params.geometry, params.workspace
     z, residual = jax.vmap(lambda s: fk_core(params, theta, s, iterations))(seeds)
     back = jax.vmap(lambda zz: _ik_full(geom, zz))(z)
     dtheta = jnp.arctan2(jnp.sin(back.theta - theta), jnp.cos(back.theta - theta))
     mismatch = jnp.max(jnp.abs(dtheta), axis=-1)
     valid = (residual < tol) & back.reachable & (mismatch < 1e-6) & (z[:, 2] < 0)
-    score = jnp.where(valid, residual + mismatch, jnp.inf)
+    in_box = jnp.all((z >= ws.lower) & (z <= ws.upper), axis=-1)
+    # An exact solution inside the box beats one outside it; among equals the smaller error wins.
+    score = jnp.where(valid, residual + mismatch + jnp.where(in_box, 0.0, 1.0), jnp.inf)
     best = jnp.argmin(score)
-    return FKResult(z[best], residual[best], valid[best])
+    apart = jnp.max(jnp.abs(z - z[best]), axis=-1) > COLD_START_DISTINCT
+    rival = valid & in_box & apart
+    other = jnp.argmin(jnp.where(rival, score, jnp.inf))
+    ambiguous = jnp.any(rival) & in_box[best] & valid[best]
+    return ColdStart(z[best], residual[best], valid[best], in_box[best] & valid[best], ambiguous,
+                     jnp.where(ambiguous, z[other], z[best]))
 
 
 @jax.jit
@@ -368,9 +389,17 @@ def _fk_cold(params, theta, seeds):
     return batched(lambda p, q: _fk_cold_core(p, q, seeds, 40, 1e-9))(params, theta)
 
 
-def forward_kinematics_cold(params: RobotParams, theta, seeds=None) -> FKResult:
-    """FK without a guess (power on): Newton from many seeds in the workspace box, keeping
-    the converged pose below the base whose IK gives theta back. theta (..., 4) -> FKResult."""
+def cold_start(params: RobotParams, theta, seeds=None) -> ColdStart:
+    """FK without a guess (power on): Newton from many seeds in the workspace box; of the exact
+    solutions (converged, below the base, IK gives theta back) one inside the box is preferred,
+    and ``ambiguous`` says that a second, distinct one lies inside the box as well.
+    theta (..., 4) -> ColdStart."""
     theta = as_batch("theta", theta, 4)
     seeds = cold_start_seeds(params) if seeds is None else as_batch("seeds", seeds, 4)
     return _fk_cold(params, theta, jnp.asarray(seeds))
+
+
+def forward_kinematics_cold(params: RobotParams, theta, seeds=None) -> FKResult:
+    """The pose ``cold_start`` chooses, as an FKResult: theta (..., 4) -> FKResult."""
+    found = cold_start(params, theta, seeds)
+    return FKResult(found.pose, found.residual, found.converged)

@@ -1,5 +1,6 @@
 """hil.drive: byte-exact CiA 402 bring-up and shutdown, and clear errors, on the virtual bus."""
 
+import dataclasses
 import os
 import struct
 import sys
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_hil_support import Rig, frames  # noqa: E402
+from test_hil_support import Rig, drive_settings, frames  # noqa: E402
 
 from hil.drive import (  # noqa: E402
     DriveError,
@@ -21,7 +22,7 @@ from hil.drive import (  # noqa: E402
     state_of,
 )
 
-FAST = DriveSettings(sdo_timeout_s=0.05, state_timeout_s=0.1, shutdown_timeout_s=0.05)
+FAST = drive_settings()
 POWER_OFF = {"SWITCH ON DISABLED", "READY TO SWITCH ON", "FAULT", "NOT READY TO SWITCH ON"}
 
 
@@ -38,7 +39,7 @@ def r(index, sub, size, value):
     return bytes([0x40]) + head + bytes(4), bytes([0x43 | (4 - size) << 2]) + head + value.to_bytes(4, "little")
 
 
-def expected_sdo(node_id, combined=False):
+def expected_sdo(node_id, combined=False, consumer_ms=5000):
     """Every SDO request/response pair of node ``node_id`` from bring-up to OPERATION ENABLED.
     RPDO1 maps the target torque, and with ``combined`` the controlword too; else RPDO2 maps it."""
     n = node_id
@@ -59,10 +60,12 @@ def expected_sdo(node_id, combined=False):
         pairs += [w(0x1400 + k, 1, 4, 0x8000_0000 + base + n) for k, base in ((2, 0x400), (3, 0x500))]
     pairs += [w(0x1800, 1, 4, 0x8000_0180 + n), w(0x1800, 2, 1, 1), w(0x1A00, 0, 1, 0),
               w(0x1A00, 1, 4, 0x6064_0020), w(0x1A00, 2, 4, 0x606C_0020), w(0x1A00, 0, 1, 2), w(0x1800, 1, 4, 0x180 + n)]
-    pairs += [w(0x1801, 1, 4, 0x8000_0280 + n), w(0x1801, 2, 1, 255), w(0x1801, 5, 2, 50), w(0x1A01, 0, 1, 0),
+    pairs += [w(0x1801, 1, 4, 0x8000_0280 + n), w(0x1801, 2, 1, 255), w(0x1801, 3, 2, 0), r(0x1801, 3, 2, 0),
+              w(0x1801, 5, 2, 50), r(0x1801, 5, 2, 50), w(0x1A01, 0, 1, 0),
               w(0x1A01, 1, 4, 0x6041_0010), w(0x1A01, 0, 1, 1), w(0x1801, 1, 4, 0x280 + n)]
     pairs += [w(0x1802, 1, 4, 0x8000_0380 + n), w(0x1803, 1, 4, 0x8000_0480 + n)]
     pairs += [w(0x1017, 0, 2, 100), r(0x1017, 0, 2, 100)]
+    pairs += [w(0x1016, 1, 4, 127 << 16 | consumer_ms), r(0x1016, 1, 4, 127 << 16 | consumer_ms), w(0x6007, 0, 2, 3), r(0x6007, 0, 2, 3)]
     pairs += [r(0x6041, 0, 2, sw) for sw in (0x0240, 0x0231, 0x0233, 0x0237)]
     return pairs
 
@@ -88,7 +91,7 @@ def rpdo(n, torque, controlword, combined, controlword_changed=True):
 @pytest.mark.parametrize("combined", [False, True], ids=["torque-rpdo1", "combined-rpdo1"])
 def test_bring_up_and_shutdown_frames_are_byte_exact(combined):
     with Rig() as rig:
-        group = DriveGroup(rig.host_bus, settings=DriveSettings(controlword_in_rpdo1=combined))
+        group = DriveGroup(rig.host_bus, settings=drive_settings(controlword_in_rpdo1=combined))
         group.open()
         group.bring_up()
         group.enable_operation()
@@ -126,7 +129,7 @@ def test_drive_that_never_confirms_names_node_step_and_statusword():
         states = [rig.robot.state(n) for n in (1, 2, 3, 4)]
     message = str(err.value)
     assert message.startswith("node 3: ready to switch on (controlword 0x06): expected statusword & 0x6F == 0x21")
-    assert "within 0.1 s, last statusword 0x0240 (SWITCH ON DISABLED)" in message
+    assert "within 1 s, last statusword 0x0240 (SWITCH ON DISABLED)" in message
     assert err.value.node_id == 3 and err.value.last_statusword == 0x0240
     assert set(states) <= POWER_OFF and report.all_power_off
 
@@ -154,7 +157,7 @@ def test_sdo_abort_and_missing_response_name_node_and_object():
         with pytest.raises(DriveSdoError, match=r"node 2: write modes of operation 0x6060:00 = 7 \(0x7\): SDO abort 0x06090030"):
             group.sdo_write(1, 0x6060, 0, 7, "modes of operation")
         rig.robot.drop_frames(kind="sdo_response", node_id=3)
-        with pytest.raises(DriveSdoError, match=r"node 3: read statusword 0x6041:00: no valid SDO response within 0.05 s.*is node 3 powered"):
+        with pytest.raises(DriveSdoError, match=r"node 3: read statusword 0x6041:00: no valid SDO response within 0.5 s.*is node 3 powered"):
             group.bring_up()
         report = group.shutdown()  # never raises; says what it could not confirm
         group.close()
@@ -165,7 +168,8 @@ def test_sdo_abort_and_missing_response_name_node_and_object():
 
 def test_drive_found_enabled_is_switched_off_before_configuration():
     with Rig() as rig:
-        first = DriveGroup(rig.host_bus, settings=FAST)
+        # without the host-loss reaction (0x1016 off): the drive keeps OPERATION ENABLED
+        first = DriveGroup(rig.host_bus, settings=dataclasses.replace(FAST, consumer_heartbeat_ms=0))
         first.open()
         first.bring_up()
         first.enable_operation()
@@ -202,7 +206,7 @@ def test_fault_is_reset_at_bring_up_unless_it_persists():
 def test_missing_heartbeat_at_bring_up():
     with Rig() as rig:
         rig.robot.drop_frames(kind="heartbeat", node_id=4)
-        group = DriveGroup(rig.host_bus, settings=DriveSettings(heartbeat_ms=20, state_timeout_s=0.05, sdo_timeout_s=0.05))
+        group = DriveGroup(rig.host_bus, settings=drive_settings(heartbeat_ms=20))
         group.open()
         with pytest.raises(DriveError, match=r"node 4: heartbeat after 0x1017 and NMT start: no heartbeat within"):
             group.bring_up()
@@ -212,7 +216,7 @@ def test_missing_heartbeat_at_bring_up():
 
 def test_split_layout_sends_the_controlword_only_on_change():
     with Rig() as rig:
-        group = DriveGroup(rig.host_bus, settings=DriveSettings(controlword_in_rpdo1=False))
+        group = DriveGroup(rig.host_bus, settings=drive_settings(controlword_in_rpdo1=False))
         group.open()
         group.bring_up()
         group.enable_operation()
@@ -230,7 +234,7 @@ def test_split_layout_sends_the_controlword_only_on_change():
 
 def test_torque_beyond_the_limit_is_never_sent():
     with Rig() as rig:
-        group = DriveGroup(rig.host_bus, settings=DriveSettings(max_torque_permille=500))
+        group = DriveGroup(rig.host_bus, settings=drive_settings(max_torque_permille=500))
         group.open()
         group.bring_up()
         before = len(rig.sniffed())

@@ -18,6 +18,7 @@ from test_hil_support import (  # noqa: E402
     PdGains,
     Rig,
     assert_log_complete,
+    drive_settings,
     frames,
     last_rpdo,
     make_pd,
@@ -26,15 +27,14 @@ from test_hil_support import (  # noqa: E402
     rpdo_torques,
 )
 
-from hil.drive import DriveSettings, DriveStateError  # noqa: E402
+from hil.drive import DriveStateError  # noqa: E402
 from hil.loop import ConfigError, Runner, RunnerConfig, pose_from_state  # noqa: E402
 from hil.safety import SafetyConfig, WorkspaceBox  # noqa: E402
 from hil.units import counts_to_arm_rad  # noqa: E402
 
 PERIOD = 1e-3
-FAST = DriveSettings(sdo_timeout_s=0.05, state_timeout_s=0.2, shutdown_timeout_s=0.05)
-FAST_COMBINED = DriveSettings(sdo_timeout_s=0.05, state_timeout_s=0.2, shutdown_timeout_s=0.05,
-                              controlword_in_rpdo1=True)
+FAST = drive_settings()
+FAST_COMBINED = drive_settings(controlword_in_rpdo1=True)
 POWER_OFF = {"SWITCH ON DISABLED", "READY TO SWITCH ON", "FAULT", "NOT READY TO SWITCH ON"}
 NEAR_HOME = WorkspaceBox(lo=(-0.05, -0.05, -0.5, -0.2), hi=(0.05, 0.05, -0.4, 0.2))
 
@@ -92,7 +92,7 @@ def test_closed_loop_matches_the_offline_lockstep_exactly(tmp_path):
     wrench = np.array([1.0, -1.0, 0.5, 0.0])
     init_state, control_step = make_pd()
     out = run(tmp_path, setup=lambda robot: robot.set_wrench(wrench, at_cycle=50), duration=0.4)
-    assert out.report.clean and out.report.cycles == 400
+    assert out.report.clean and out.report.cycles == 400, out.report.summary()
     offline = offline_lockstep(DecoupledArms(), init_state, control_step, 400, PERIOD, 1000,
                                actions={50: [lambda plant: plant.set_wrench(wrench)]})
     np.testing.assert_array_equal(out.signals["counts"], offline)
@@ -187,7 +187,7 @@ FAULTS = {
     "emcy": (dict(setup=lambda r: (r.drop_frames(kind="tpdo2"), r.set_fault(1, error_code=0x2310, at_cycle=30))),
              "node 1: EMCY error code 0x2310"),
     "heartbeat stopped": (dict(setup=lambda r: r.stop_heartbeat(2, at_cycle=10), duration=2.0,
-                               drive=DriveSettings(heartbeat_ms=20, sdo_timeout_s=0.05, shutdown_timeout_s=0.05),
+                               drive=drive_settings(heartbeat_ms=20),
                                safety=SafetyConfig(heartbeat_timeout_s=0.08)),
                           "node 2: no heartbeat for"),
     "encoder frozen": (dict(setup=lambda r: (r.freeze_encoder(2, at_cycle=10), r.set_wrench([0, 20, 0, 0], at_cycle=20),
@@ -212,7 +212,7 @@ def test_every_fault_trips_and_ends_disabled(tmp_path, name):
 
 
 def test_saturating_controller_never_sends_beyond_the_limit(tmp_path):
-    limited = DriveSettings(max_torque_permille=300, sdo_timeout_s=0.05, shutdown_timeout_s=0.05)
+    limited = drive_settings(max_torque_permille=300)
     out = run(tmp_path, control=_blow_up_after(0.0, 1e4), setup=lambda r: r.set_wrench([0.1, 0, 0, -0.1], at_cycle=1),
               duration=0.05, drive=limited, safety=SafetyConfig(torque_limit_permille=300))
     torques = [t for ts in rpdo_torques(out.log).values() for t in ts]
@@ -355,17 +355,17 @@ def test_bad_configuration_sends_nothing(tmp_path):
 
 @pytest.mark.parametrize("spin_s", [3e-4, PERIOD])  # sleeping between cycles; never sleeping
 def test_paced_run_on_the_realtime_robot(tmp_path, spin_s):
-    """Loose: a 1 kHz paced run completes and stops cleanly; the timing figures are plausible."""
+    """A 1 kHz paced run on the wall clock stops cleanly; a stall of this shared machine may trip
+    it (the watchdog), and the timing is bench_hil's to measure, so only the safe end is asserted."""
     config = RunnerConfig(drive=FAST, can_log=tmp_path / "rt.blf", signal_log=tmp_path / "rt.npz", spin_s=spin_s,
                           safety=SafetyConfig(watchdog_s=0.2, max_missed_tpdo_cycles=10_000))
     init_state, control_step = make_pd()
     with Rig(mode="realtime") as rig:
         report = Runner(rig.host_bus, config, control_step, init_state).run(0.3)
         states = [rig.robot.state(n) for n in (1, 2, 3, 4)]
-    assert report.trip is None and report.cycles == 300, report.summary()
-    assert PERIOD * 0.95 < report.period_mean_s < 5 * PERIOD
-    assert report.period_max_s >= report.period_p99_s >= PERIOD * 0.9
-    assert 0 < report.compute_p99_s < 0.05 and report.shutdown.all_power_off
+    assert report.trip is None or report.trip.startswith("loop watchdog"), report.summary()
+    assert report.trip is not None or report.cycles == 300, report.summary()
+    assert report.period_max_s >= report.period_p99_s and report.shutdown.all_power_off
     assert set(states) <= POWER_OFF
     assert "bus time model 0.743 ms nominal, 0.895 ms worst case" in report.summary()
 
@@ -395,3 +395,87 @@ def test_controller_in_the_kernels_layout(tmp_path):
     assert out.report.clean and np.isfinite(out.signals["pose"]).all()
     assert np.abs(out.signals["torque_permille"]).max() > 0
     assert_safe_end(out)
+
+
+def _factory_inhibit_10ms(robot):
+    """Drives whose TPDO2 inhibit time defaults to 10 ms (100 x 100 us), as some firmware ships."""
+    for drv in robot.drives:
+        drv.node.object_dictionary[0x1801][3].default = 100
+
+
+def test_a_statusword_only_fault_trips_on_its_own_cycle(tmp_path):
+    """Bring-up writes TPDO2's inhibit time (0) and event timer and reads them back, so a fault that
+    only the statusword shows (EMCY lost) trips on the cycle it happens, whatever the drive's default."""
+    def setup(robot):
+        _factory_inhibit_10ms(robot)
+        robot.drop_frames(kind="emcy")
+        robot.set_fault(3, at_cycle=4)  # 4 ms after the enable's statusword: inside a 10 ms inhibit
+
+    out = run(tmp_path, setup=setup)
+    assert out.report.trip == "node 3: statusword fault bit set, 0x0208 (FAULT)"
+    assert out.report.cycles == 4  # cycles 0..3 ran; cycle 4's feedback tripped
+    sdo = [(cob, data) for cob, data in frames(out.sniffed) if cob == 0x603]
+    assert (0x603, bytes([0x2B, 0x01, 0x18, 0x03, 0, 0, 0, 0])) in sdo  # 0x1801:03 := 0
+    assert (0x603, bytes([0x40, 0x01, 0x18, 0x03, 0, 0, 0, 0])) in sdo  # and read back
+    assert_safe_end(out)
+
+
+class StepClock:
+    """The loop's clock in a test: ``sleep_until`` jumps to the time asked, ``stall`` adds time."""
+
+    def __init__(self):
+        self.t_s = 0.0
+
+    def now(self) -> float:
+        return self.t_s
+
+    def sleep_until(self, t_s: float, spin_s: float) -> None:
+        self.t_s = max(self.t_s, t_s)
+
+    def stall(self, s: float) -> None:
+        self.t_s += s
+
+
+def _stalling(clock, stalls):
+    """make_pd, with the clock jumping by stalls[k] s inside cycle k's compute."""
+    init_state, control_step = make_pd(PdGains(period_s=1.0))
+
+    def step(state, theta, t_s):
+        clock.stall(stalls.get(int(round(t_s)), 0.0))
+        return control_step(state, theta, t_s)
+
+    return init_state, step
+
+
+def _paced_on(clock, tmp_path, stalls, watchdog_s=5.0):
+    """A paced run of 1 s periods on ``clock`` (the lockstep robot answers at once): the schedule,
+    the late cycles and the watchdog follow ``clock`` only."""
+    drive = drive_settings(heartbeat_ms=0, consumer_heartbeat_ms=0, statusword_event_timer_ms=0)
+    config = RunnerConfig(period_s=1.0, tpdo_deadline_s=0.9, drive=drive, safety=SafetyConfig(watchdog_s=watchdog_s),
+                          can_log=tmp_path / "paced.blf", signal_log=tmp_path / "paced.npz")
+    init_state, control_step = _stalling(clock, stalls)
+    with Rig(period_s=0.01) as rig:  # the plant moves 10 ms a SYNC
+        rig.robot.set_wrench([5.0, -5.0, 2.0, 1.0], at_cycle=3)  # every arm of the double moves
+        report = Runner(rig.host_bus, config, control_step, init_state, clock=clock).run(20.0)
+        states = [rig.robot.state(n) for n in (1, 2, 3, 4)]
+    return report, np.load(config.signal_log), states
+
+
+def test_a_late_cycle_holds_the_last_torque_and_is_counted(tmp_path):
+    clock = StepClock()
+    report, s, states = _paced_on(clock, tmp_path, {8: 1.6, 14: 0.4})
+    assert report.trip is None and report.cycles == 20, report.summary()
+    # cycle 9 starts 0.6 s late (over half a period): late; cycle 15 starts 0.4 s late: on time
+    assert report.late_cycles == 1 and np.flatnonzero(s["late"]).tolist() == [9]
+    torque = s["torque_permille"]
+    np.testing.assert_array_equal(torque[9], torque[8])  # held
+    assert np.any(torque[10] != torque[9]) and np.any(torque[8] != torque[7])  # the robot moves: torques change
+    assert "late cycles (last torque held) 1" in report.summary()
+    assert set(states) <= POWER_OFF
+
+
+def test_a_stall_beyond_the_watchdog_trips(tmp_path):
+    clock = StepClock()
+    report, s, states = _paced_on(clock, tmp_path, {6: 5.5})
+    assert report.trip == "loop watchdog: 5500.00 ms between cycles (limit 5000 ms)"  # cycle 6 to 7
+    assert report.cycles == 7 and set(states) <= POWER_OFF

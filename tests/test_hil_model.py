@@ -17,18 +17,19 @@ from ragnar_jax.metrics import overshoot
 from ragnar_jax.simulate import simulate, step_scenario
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_hil_support import assert_log_complete, last_rpdo, read_log, rpdo_torques  # noqa: E402
+from test_hil_support import assert_log_complete, drive_settings, last_rpdo, read_log, rpdo_torques  # noqa: E402
 
-from hil.drive import DriveSettings  # noqa: E402
 from hil.loop import Runner, RunnerConfig  # noqa: E402
-from hil.model import EstimateLost, PlantLeftReachableSet, RagnarPlant, make_controller  # noqa: E402
+from hil.model import (AmbiguousStartPose, EstimateLost, PlantLeftReachableSet, RagnarPlant,  # noqa: E402
+                       make_controller, start_pose)
+from hil.safety import SafetyConfig, WorkspaceBox  # noqa: E402
 from hil.virtual import VirtualConfig, VirtualRagnar  # noqa: E402
 
 HOME = np.array([0.0, 0.0, -0.45, 0.0])
 OFF_HOME = np.array([0.1, -0.1, -0.4, 0.1])
 TUNED = Gains(np.array([12.0, 8.0, 4.0, 0.05]), np.full(4, 0.69), "scheduled")
 PERIOD = 2e-3
-FAST = DriveSettings(sdo_timeout_s=0.05, state_timeout_s=0.2, shutdown_timeout_s=0.05)
+FAST = drive_settings()
 
 
 def test_plant_step_is_the_library_rk4(params):
@@ -171,3 +172,75 @@ def test_lockstep_step_response_is_the_offline_simulate(params, tmp_path):
     for node_id, torques in rpdo_torques(log).items():
         assert max(abs(t) for t in torques) <= 1000
         assert last_rpdo(log, node_id) == (0, 0x06)
+
+
+def _lockstep_run(params, tmp_path, pose, setup, n_cycles, init_state, control_step, **safety):
+    """The Runner over the virtual bus on RagnarPlant at ``pose`` in lockstep; ``setup(robot)``
+    schedules the faults. Returns (report or the exception raised, drive states, frames seen)."""
+    channel = f"hil-model-{uuid.uuid4().hex}"
+    buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
+    robot = VirtualRagnar(buses[0], RagnarPlant(params, pose, dt_s=1e-3), VirtualConfig(mode="lockstep", period_s=PERIOD))
+    box = WorkspaceBox(tuple(np.asarray(params.workspace.lower)), tuple(np.asarray(params.workspace.upper)))
+    config = RunnerConfig(period_s=PERIOD, paced=False, drive=FAST, signal_log=tmp_path / "run.npz",
+                          safety=SafetyConfig(workspace=box, **safety))
+    try:
+        robot.start()
+        setup(robot)
+        try:
+            outcome = Runner(buses[1], config, control_step, init_state).run(n_cycles * PERIOD)
+        except Exception as exc:  # the Runner shut the drives down first
+            outcome = exc
+        states = [robot.state(n) for n in (1, 2, 3, 4)]
+    finally:
+        robot.stop()
+        sniffed = []
+        while (msg := buses[2].recv(0)) is not None:
+            sniffed.append(msg)
+        for bus in buses:
+            bus.shutdown()
+    return outcome, states, sniffed
+
+
+def test_a_frozen_encoder_trips_within_a_few_cycles_naming_the_node(params, tmp_path):
+    """A 1 N x step, node 2's position frozen at cycle 100 while the robot moves: the stuck-encoder
+    check trips by cycle 103 (before, the estimate ran off until it left the workspace box)."""
+    def setup(frozen):
+        def apply(robot):
+            robot.set_wrench(np.array([1.0, 0.0, 0.0, 0.0]), at_cycle=50)
+            if frozen:
+                robot.freeze_encoder(2, at_cycle=100)
+        return apply
+
+    controller = make_controller(params, TUNED, PERIOD, reference=HOME)
+    report, states, _ = _lockstep_run(params, tmp_path, HOME, setup(True), 400, *controller)
+    assert report.trip.startswith("node 2: encoder stuck: position unchanged for 3 cycles"), report.trip
+    assert 100 <= report.cycles <= 103 and set(states) == {"READY TO SWITCH ON"}
+    healthy, states, _ = _lockstep_run(params, tmp_path, HOME, setup(False), 400, *controller)
+    assert healthy.clean and healthy.cycles == 400, healthy.summary()  # the same motion, no false trip
+
+
+AMBIGUOUS = np.array([0.0154322718717817, 0.03552934139849215, -0.3471903425305878, 0.048951457391391284])
+
+
+def test_the_cold_start_refuses_a_pose_with_two_in_box_solutions(params):
+    theta = np.asarray(rj.inverse_kinematics(params, AMBIGUOUS).theta)
+    found = rj.cold_start(params, theta)
+    assert bool(found.ambiguous) and bool(found.in_box)
+    with pytest.raises(AmbiguousStartPose, match=r"fit two distinct poses inside the workspace box.*"
+                                                 r"Give the pose with --start-pose X Y Z PHI, or move the robot away"):
+        start_pose(params, theta)
+    pose, residual = start_pose(params, theta, guess=AMBIGUOUS + [0.002, 0.0, 0.0, 0.01])  # the user's hint
+    np.testing.assert_allclose(pose, AMBIGUOUS, atol=1e-9)
+    with pytest.raises(EstimateLost, match="not near the given start pose"):
+        start_pose(params, theta, guess=HOME)
+
+
+def test_an_ambiguous_power_on_pose_is_never_enabled(params, tmp_path):
+    """On the virtual robot at that pose the runner stops before enabling, with the reason."""
+    init_state, control_step = make_controller(params, TUNED, PERIOD)  # no reference: the cold start
+    error, states, sniffed = _lockstep_run(params, tmp_path, AMBIGUOUS, lambda robot: None, 50, init_state, control_step)
+    assert isinstance(error, AmbiguousStartPose), error  # the encoders' counts: on the singular band
+    assert "not enabling" in str(error) and "--start-pose" in str(error)
+    assert set(states) <= {"READY TO SWITCH ON", "SWITCH ON DISABLED"}
+    controlwords = [bytes(m.data) for m in sniffed if 0x301 <= m.arbitration_id <= 0x304]
+    assert controlwords and bytes([0x0F, 0x00]) not in controlwords  # enable operation was never sent

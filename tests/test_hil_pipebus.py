@@ -11,6 +11,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 
 import ragnar_jax as rj  # noqa: E402
+from test_hil_support import drive_settings  # noqa: E402
 from hil.pipebus import PipeBus, VirtualRagnarProcess  # noqa: E402
 from hil.virtual import VirtualConfig  # noqa: E402
 
@@ -36,7 +37,7 @@ def test_drives_process_answers_sync_and_reports_its_states():
 
     config = VirtualConfig(mode="realtime", period_s=2e-3)
     with VirtualRagnarProcess(rj.default_params(), rj.HOME_POSE, config, dt_s=1e-3) as robot:
-        group = DriveGroup(robot.host_bus, settings=DriveSettings(sdo_timeout_s=0.5))
+        group = DriveGroup(robot.host_bus, settings=drive_settings())
         group.open()
         group.bring_up()
         group.feedback.begin_cycle()

@@ -9,6 +9,7 @@ from hil.drive import Snapshot
 from hil.safety import (
     EncoderJumpMonitor,
     Safety,
+    StuckEncoderMonitor,
     SafetyConfig,
     TpdoMonitor,
     Watchdog,
@@ -107,6 +108,31 @@ def test_encoder_jump_allows_for_missed_samples():
     assert mon.check(np.array([0, 351, 0, 0]), np.ones(4, bool)) is not None
 
 
+def test_stuck_encoder_trips_only_while_the_others_move():
+    mon = StuckEncoderMonitor(NODES, window=3, others_counts=12)
+    fresh = np.ones(4, bool)
+    still = np.array([100, 200, 300, 400])
+    for _ in range(10):  # a robot at rest: every encoder still, nothing trips
+        assert mon.check(still, fresh) is None
+    mon = StuckEncoderMonitor(NODES, window=3, others_counts=12)
+    assert mon.check(still, fresh) is None
+    for k in (1, 2):  # node 2 frozen while the others move 2 counts per cycle each (6 per cycle)
+        assert mon.check(still + np.array([2, 0, -2, 2]) * k, fresh) is None
+    assert mon.check(still + np.array([2, 0, -2, 2]) * 3, fresh) == (
+        "node 2: encoder stuck: position unchanged for 3 cycles while the other arms moved 18 counts (limit 12)")
+    slow = StuckEncoderMonitor(NODES, window=3, others_counts=12)
+    for k in range(8):  # the others creep (3 counts per cycle together): a legitimate slow motion
+        assert slow.check(still + np.array([1, 0, -1, 1]) * k, fresh) is None
+    one = StuckEncoderMonitor(NODES, window=3, others_counts=12)
+    for k in range(8):  # one arm moving alone (three still): not one encoder stuck
+        assert one.check(still + np.array([9, 0, 0, 0]) * k, fresh) is None
+    gap = StuckEncoderMonitor(NODES, window=3, others_counts=12)
+    for k in range(3):
+        assert gap.check(still + np.array([2, 0, -2, 2]) * k, fresh) is None
+    assert gap.check(still, np.array([True, True, False, True])) is None  # a missing TPDO restarts the window
+    assert gap.check(still + np.array([2, 0, -2, 2]) * 4, fresh) is None
+
+
 def test_jump_limit_from_arm_speed():
     limit = EncoderJumpMonitor.step_limit_counts(30.0, 1e-3, DriveUnits())
     assert limit == pytest.approx(30.0 * 1e-3 * 4000 * 60 / 14 / (2 * np.pi))
@@ -114,7 +140,7 @@ def test_jump_limit_from_arm_speed():
 
 def _snapshot(**overrides):
     base = dict(counts=np.zeros(4, np.int64), velocity_raw=np.zeros(4, np.int64), fresh=np.ones(4, bool),
-                statusword=np.full(4, 0x0237), heartbeat_age_s=np.zeros(4), heartbeat_state=np.full(4, 5),
+                statusword=np.full(4, 0x0237), statusword_age_s=np.zeros(4), heartbeat_age_s=np.zeros(4), heartbeat_state=np.full(4, 5),
                 emcy=[], bootups=[], malformed=[])
     base.update(overrides)
     return Snapshot(**base)
@@ -122,14 +148,16 @@ def _snapshot(**overrides):
 
 def test_safety_bundle_reports_first_reason_and_checks_off():
     safety = Safety(SafetyConfig(workspace=BOX), NODES, 1e-3, DriveUnits(), paced=False)
-    assert safety.checks_off == ("watchdog",)
+    assert safety.checks_off == ("watchdog", "statusword age")
     assert safety.check_feedback(_snapshot()) is None
     assert "EMCY" in safety.check_feedback(_snapshot(emcy=[(1, 0x1000, 1)], statusword=np.full(4, 0x0208)))
     assert "malformed" in safety.check_feedback(_snapshot(malformed=["node 1: TPDO1 has 6 bytes"]))
     assert safety.check_pose(None) == "a workspace box is set but the controller state exposes no pose estimate"
     assert safety.check_pose(np.array([0.0, 0.0, -0.45, 0.0])) is None
-    no_box = Safety(SafetyConfig(), NODES, 1e-3, DriveUnits(), paced=True, heartbeat=False)
+    no_box = Safety(SafetyConfig(), NODES, 1e-3, DriveUnits(), paced=True, heartbeat=False, statusword_max_age_s=0.1)
     assert no_box.checks_off == ("heartbeat", "workspace") and no_box.check_pose(None) is None
+    assert no_box.check_feedback(_snapshot(statusword_age_s=np.array([0.0, 0.0, 0.12, 0.0]))) == (
+        "node 3: no statusword for 120.0 ms (limit 100.0 ms)")
 
 
 def test_config_validation():

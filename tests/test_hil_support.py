@@ -8,6 +8,7 @@ The ragnar_jax plant plugs into ``VirtualRagnar`` the same way.
 from __future__ import annotations
 
 import struct
+import time
 import uuid
 from collections import Counter
 from dataclasses import dataclass
@@ -16,8 +17,19 @@ from pathlib import Path
 import can
 import numpy as np
 
+from hil.drive import DriveSettings
 from hil.units import DriveUnits, arm_rad_to_counts, arm_torque_to_permille, counts_to_arm_rad, permille_to_arm_torque
 from hil.virtual import VirtualConfig, VirtualRagnar
+
+# Timeouts that only detect a failure are generous, so a loaded machine cannot fail a healthy run;
+# the host-loss time is long for the same reason (the tests of host loss set their own).
+ROBUST = dict(sdo_timeout_s=0.5, state_timeout_s=1.0, shutdown_timeout_s=0.5, consumer_heartbeat_ms=5000)
+
+
+def drive_settings(**kw) -> DriveSettings:
+    """DriveSettings for the tests: ROBUST, then ``kw``."""
+    return DriveSettings(**{**ROBUST, **kw})
+
 
 THETA0 = np.array([1.5298, 1.6513, -1.6513, -1.5298])  # about the home pose angles, rad
 HOME_POSE = np.array([0.0, 0.0, -0.45, 0.0])
@@ -104,7 +116,7 @@ def offline_lockstep(plant, init_state, control_step, n_cycles, period_s, limit_
 class Rig:
     """A virtual channel with the emulated robot, a host bus and a sniffer that sees every frame."""
 
-    def __init__(self, plant=None, mode="lockstep", period_s=1e-3, host_bus_class=None):
+    def __init__(self, plant=None, mode="lockstep", period_s=1e-3, host_bus_class=None, clock=time.monotonic):
         self.channel = f"hil-test-{uuid.uuid4().hex}"
         self.plant = plant if plant is not None else DecoupledArms()
         self.sniffer = can.Bus(interface="virtual", channel=self.channel)
@@ -113,7 +125,7 @@ class Rig:
             self.host_bus = can.Bus(interface="virtual", channel=self.channel)
         else:
             self.host_bus = host_bus_class(channel=self.channel)
-        self.robot = VirtualRagnar(self.robot_bus, self.plant, VirtualConfig(mode=mode, period_s=period_s))
+        self.robot = VirtualRagnar(self.robot_bus, self.plant, VirtualConfig(mode=mode, period_s=period_s), clock=clock)
         self._sniffed: list[can.Message] = []
 
     def __enter__(self):
@@ -133,9 +145,12 @@ class Rig:
 
 # ---- frame helpers --------------------------------------------------------------------------
 
+HOST_HEARTBEAT = 0x700 + DriveSettings().host_node_id
+
+
 def HOST_SENT(cob: int) -> bool:
-    """COB-IDs only the host sends: NMT, SYNC, RPDOs, SDO requests."""
-    return cob in (0x000, 0x080) or (cob & 0x780) in (0x200, 0x300, 0x400, 0x500, 0x600)
+    """COB-IDs only the host sends: NMT, SYNC, RPDOs, SDO requests, its heartbeat."""
+    return cob in (0x000, 0x080, HOST_HEARTBEAT) or (cob & 0x780) in (0x200, 0x300, 0x400, 0x500, 0x600)
 
 
 def frames(messages) -> list[tuple[int, bytes]]:

@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_hil_support import DecoupledArms, Rig, frames  # noqa: E402
+from test_hil_support import DecoupledArms, Rig, drive_settings, frames  # noqa: E402
 
-from hil.drive import DriveGroup, DriveSdoError, DriveSettings  # noqa: E402
+from hil.drive import DriveGroup, DriveSdoError  # noqa: E402
 from hil.units import DriveUnits, arm_rad_to_counts, permille_to_arm_torque  # noqa: E402
 from hil.virtual import FrameFault, VirtualConfig, cia402_next, frame_kind, statusword_of  # noqa: E402
 
 SOD, RTSO, SO, OE, QSA, FAULT = (
     "SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED", "QUICK STOP ACTIVE", "FAULT")
-FAST = DriveSettings(sdo_timeout_s=0.05, state_timeout_s=0.1, shutdown_timeout_s=0.05)
+FAST = drive_settings()
 
 
 class RecordingArms(DecoupledArms):
@@ -30,8 +30,8 @@ class RecordingArms(DecoupledArms):
         super().step(tau_arm, duration_s)
 
 
-def up(rig, settings=FAST, enable=True):
-    group = DriveGroup(rig.host_bus, settings=settings)
+def up(rig, settings=FAST, enable=True, clock=time.monotonic):
+    group = DriveGroup(rig.host_bus, settings=settings, clock=clock)
     group.open()
     group.bring_up()
     if enable:
@@ -87,7 +87,7 @@ def test_frame_kinds_and_rules():
 def test_lockstep_plant_time_torque_limit_and_slope():
     plant = RecordingArms()
     with Rig(plant) as rig:
-        group = up(rig, DriveSettings(max_torque_permille=300, torque_slope_permille_per_s=100_000))
+        group = up(rig, drive_settings(max_torque_permille=300, torque_slope_permille_per_s=100_000))
         sync_and_collect(group)  # SYNC 0: samples theta(0), no advance
         assert plant.steps == []
         group.send_torques([100, -300, 250, 0])
@@ -107,7 +107,7 @@ def test_lockstep_plant_time_torque_limit_and_slope():
 def test_max_torque_0x6072_caps_the_applied_torque():
     plant = RecordingArms()
     with Rig(plant) as rig:
-        group = up(rig, DriveSettings(max_torque_permille=1000, torque_slope_permille_per_s=10**6))
+        group = up(rig, drive_settings(max_torque_permille=1000, torque_slope_permille_per_s=10**6))
         group.sdo_write(0, 0x6072, 0, 40, "max torque")  # an SDO write lowers the drive limit
         sync_and_collect(group)
         group.send_torques([900, -900, 30, 0])
@@ -158,7 +158,7 @@ def test_cia301_pdo_mapping_rules_are_enforced():
 
 def test_heartbeat_and_emcy():
     with Rig() as rig:
-        group = up(rig, DriveSettings(heartbeat_ms=20), enable=False)
+        group = up(rig, drive_settings(heartbeat_ms=20), enable=False)
         time.sleep(0.1)
         rig.robot.set_fault(2, error_code=0x2310)
         time.sleep(0.01)
@@ -176,7 +176,7 @@ def test_polled_reception_leaves_frames_queued_until_drained(busy):
     """While polling no receive thread runs: heartbeats wait on the bus until drain(); wait_tpdos
     receives the TPDOs itself; end_polling() starts the thread again."""
     with Rig() as rig:
-        group = up(rig, DriveSettings(heartbeat_ms=10), enable=False)
+        group = up(rig, drive_settings(heartbeat_ms=10), enable=False)
         group.begin_polling()
         assert group.network.notifier is None
         before = group.feedback.heartbeat_times().copy()
@@ -271,18 +271,38 @@ def test_rpdo_shorter_than_its_mapping_is_refused_with_emcy():
         group.close()
 
 
-def test_realtime_mode_advances_with_the_wall_clock():
+class StepClock:
+    """A clock the test moves: ``now()`` is what it was set to."""
+
+    def __init__(self, t_s: float = 0.0):
+        self.t_s = t_s
+
+    def __call__(self) -> float:
+        return self.t_s
+
+
+def wait_for(condition, what: str, guard_s: float = 10.0) -> None:
+    """Poll ``condition`` (another thread makes it true); the guard only turns a hang into a failure."""
+    deadline = time.monotonic() + guard_s
+    while not condition():
+        assert time.monotonic() < deadline, f"{what}: not within {guard_s:g} s"
+        time.sleep(0.001)
+
+
+def test_realtime_mode_advances_with_its_clock():
     plant = RecordingArms()
-    with Rig(plant, mode="realtime") as rig:
-        group = up(rig, enable=False)
-        time.sleep(0.05)
+    clock = StepClock(100.0)
+    with Rig(plant, mode="realtime", clock=clock) as rig:
+        group = up(rig, enable=False, clock=clock)
+        clock.t_s += 0.05
         assert plant.steps == []  # the plant clock starts at the first SYNC
         group.send_sync()
-        time.sleep(0.2)
+        wait_for(lambda: rig.robot.cycle == 0, "the SYNC reaching the robot")
+        clock.t_s += 0.2035  # 203 whole ticks of 1 ms; the rest carries over
+        wait_for(lambda: sum(d for _, d in plant.steps) >= 0.203 - 1e-9, "the clock thread advancing the plant")
         group.shutdown()
         group.close()
-    simulated = sum(d for _, d in plant.steps)
-    assert 0.1 < simulated < 0.5 and len(plant.steps) > 20
+    assert sum(d for _, d in plant.steps) == pytest.approx(0.203, abs=1e-9)
 
 
 def test_a_flood_of_frames_cannot_hold_the_polling_loop():
@@ -290,19 +310,86 @@ def test_a_flood_of_frames_cannot_hold_the_polling_loop():
     other frames keep coming."""
     import can
 
+    class Ticks:
+        """A clock that moves 1 ms each time it is read: a flood cannot be outrun by a fast machine."""
+
+        t_s = 0.0
+
+        def __call__(self) -> float:
+            self.t_s += 1e-3
+            return self.t_s
+
     with Rig() as rig:
         group = up(rig, enable=False)
+        group.clock = Ticks()
         group.begin_polling()
         babbler = can.Bus(interface="virtual", channel=rig.channel)
-        for _ in range(5000):  # more than the loop can take in the 10 ms below
+        for _ in range(5000):
             babbler.send(can.Message(arbitration_id=0x7E0, data=b"\x00", is_extended_id=False))
         assert group.drain(max_frames=256) == 256
         group.feedback.begin_cycle()  # no SYNC sent: no TPDO can come
-        t0 = time.monotonic()
-        assert not group.wait_tpdos(0.01, busy=True)
-        assert time.monotonic() - t0 < 1.0  # (sanity; the check below is the point)
-        assert group.drain(max_frames=10_000) > 0  # the wait ended with frames still queued
+        for busy in (True, False):
+            assert not group.wait_tpdos(0.01, busy=busy)  # 10 ms = 10 reads of the clock, then it ends
+        assert group.drain(max_frames=10_000) > 4000  # the waits ended with the frames still queued
         babbler.shutdown()
         group.end_polling()
         assert group.shutdown().all_power_off
         group.close()
+
+
+def test_a_drive_that_loses_the_host_heartbeat_quick_stops_at_the_consumer_time():
+    """0x1016 / 0x6007 as bring-up writes them; time on a clock the test moves (lockstep drives
+    check the consumer at every SYNC)."""
+    clock = StepClock(8.0)  # times in binary fractions: comparisons exact
+    settings = drive_settings(consumer_heartbeat_ms=100, host_heartbeat_ms=20)
+    with Rig(clock=clock) as rig:
+        group = up(rig, settings, enable=True, clock=clock)  # enable_operation sends the first beat at 8.0
+        assert [rig.robot.state(n) for n in (1, 2, 3, 4)] == ["OPERATION ENABLED"] * 4
+        clock.t_s = 8.0625
+        assert group.beat()  # 62.5 ms after the last: due
+        assert not group.beat()  # not due again yet
+        wait_for(lambda: all(rig.robot.consumer_seen(n) == 8.0625 for n in (1, 2, 3, 4)), "the beat reaching the drives")
+        for t, expected in ((8.15625, "OPERATION ENABLED"), (8.1640625, "SWITCH ON DISABLED")):
+            clock.t_s = t
+            sync_and_collect(group, 1)  # the drives check the consumer on the SYNC
+            assert [rig.robot.state(n) for n in (1, 2, 3, 4)] == [expected] * 4, t
+        losses = [rig.robot.host_loss(n) for n in (1, 2, 3, 4)]
+        f = frames(rig.sniffed())
+        group.shutdown()
+        group.close()
+    for loss in losses:
+        assert len(loss) == 1
+        (last, expired, acted, before, after), = loss
+        assert (last, expired, before, after) == (8.0625, pytest.approx(8.1625), "OPERATION ENABLED", "SWITCH ON DISABLED")
+        assert acted == 8.1640625
+    assert sum(cob == 0x77F and data == b"\x05" for cob, data in f) == 2  # the host's two beats
+    for n in (1, 2, 3, 4):  # heartbeat error, error register generic + communication
+        assert (0x80 + n, bytes([0x30, 0x81, 0x11, 0, 0, 0, 0, 0])) in f
+
+
+def test_host_loss_reaction_follows_0x6007():
+    clock = StepClock(0.0)
+    for option, state in ((1, "FAULT"), (2, "SWITCH ON DISABLED"), (0, "OPERATION ENABLED")):
+        with Rig(clock=clock) as rig:
+            settings = drive_settings(consumer_heartbeat_ms=100, abort_connection_option=option)
+            group = up(rig, settings, enable=True, clock=clock)
+            clock.t_s += 0.2
+            sync_and_collect(group, 1)
+            assert rig.robot.state(3) == state, option
+            assert len(rig.robot.host_loss(3)) == 1
+            group.shutdown()
+            group.close()
+
+
+def test_tpdo_inhibit_time_holds_back_a_statusword_change():
+    """An event-driven TPDO is not sent again within its inhibit time (0x1801:03, 100 us)."""
+    with Rig() as rig:
+        group = up(rig, drive_settings(statusword_inhibit_100us=100), enable=True)  # 10 ms
+        assert group.sdo_read(1, 0x1801, 3, "inhibit") == 100
+        sync_and_collect(group, 2)  # SYNC 0 at t = 0 (the enable's statusword went out at t = 0), SYNC 1 at 1 ms
+        rig.robot.set_fault(2, at_cycle=3)
+        snaps = sync_and_collect(group, 12)  # SYNC 2..13, t = 2..13 ms
+        group.shutdown()
+        group.close()
+    faulted = [k for k, snap in enumerate(snaps, start=2) if snap.statusword[1] & 0x0008]
+    assert faulted[0] == 10  # the fault at 3 ms reached the host with the 10 ms TPDO after the last

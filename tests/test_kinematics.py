@@ -116,6 +116,28 @@ def test_fk_cold_start_recovers_poses(params):
     assert np.all(cold_start_seeds(params)[:, 2] < 0)
 
 
+def test_cold_start_prefers_the_box_and_flags_a_second_in_box_solution(params):
+    """Over 500 reachable poses drawn anywhere in the box (the singular band included), the cold
+    start returns the true pose or says that another in-box pose fits the same arm angles; it
+    never returns a wrong pose silently, nor one outside the box when one inside fits."""
+    rng = np.random.default_rng(0)
+    lo, hi = np.asarray(params.workspace.lower), np.asarray(params.workspace.upper)
+    poses = lo + (hi - lo) * rng.random((3000, 4))
+    poses = poses[np.asarray(rj.inverse_kinematics(params, poses).reachable)][:500]
+    found = rj.cold_start(params, rj.inverse_kinematics(params, poses).theta)
+    right = np.abs(np.asarray(found.pose) - poses).max(axis=1) < 1e-6
+    ambiguous = np.asarray(found.ambiguous)
+    assert len(poses) == 500 and np.all(np.asarray(found.converged)) and np.all(np.asarray(found.in_box))
+    assert np.all(right | ambiguous), poses[~(right | ambiguous)]
+    other_right = np.abs(np.asarray(found.alternative) - poses).max(axis=1) < 1e-6
+    assert np.all(right[ambiguous] | other_right[ambiguous])  # the true pose is one of the two named
+    assert 0 < ambiguous.sum() <= 10  # the band near det(J_a) = 0
+    parallel = np.asarray(rj.singularity_measures(params, poses[ambiguous])[1])
+    assert np.all(parallel < 0.01)
+    fk = rj.forward_kinematics_cold(params, rj.inverse_kinematics(params, poses).theta)
+    np.testing.assert_array_equal(np.asarray(fk.pose), np.asarray(found.pose))
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.floats(-0.12, 0.12), st.floats(-0.12, 0.12), st.floats(-0.52, -0.33), st.floats(-0.25, 0.25))
 def test_property_fk_of_ik_is_identity(params, x, y, z, phi):
