@@ -615,14 +615,14 @@ class VirtualRagnar:
                 continue
             drv.producer_seen_s = None  # monitoring starts again with the next heartbeat
             before = drv.state
+            after = {1: d402.FAULT,
+                     2: cia402_next(before, d402.CW_DISABLE_VOLTAGE, drv.controlword, False),
+                     3: cia402_next(before, d402.CW_QUICK_STOP, drv.controlword, False)}.get(drv.abort_option, before)
+            drv.host_losses.append(HostLoss(seen, seen + drv.consumer_timeout_s, now, before, after))
+            if after == d402.FAULT:
+                drv.fault_code, drv.fault_active = 0x8130, False
+            self._set_state(drv, after)  # sets the state before sending: a bus without the host may refuse frames
             drv.node.emcy.send(0x8130, 0x11)  # heartbeat error; error register: generic + communication
-            if drv.abort_option == 1:
-                self._enter_fault(drv, 0x8130, persistent=False)
-            elif drv.abort_option == 2:
-                self._set_state(drv, cia402_next(drv.state, d402.CW_DISABLE_VOLTAGE, drv.controlword, False))
-            elif drv.abort_option == 3:
-                self._set_state(drv, cia402_next(drv.state, d402.CW_QUICK_STOP, drv.controlword, False))
-            drv.host_losses.append(HostLoss(seen, seen + drv.consumer_timeout_s, now, before, drv.state))
 
     # ---- SYNC, NMT, RPDO ----------------------------------------------------------------
 

@@ -56,3 +56,60 @@ def test_drives_process_answers_sync_and_reports_its_states():
 def test_a_process_that_cannot_start_says_why():
     with pytest.raises(RuntimeError, match="virtual drives' process failed"):
         VirtualRagnarProcess(rj.default_params(), (0.0, 0.0, 5.0, 0.0), VirtualConfig(mode="realtime"))
+
+
+def _host(conn, duration_s):
+    """A host in its own process: the Runner on its end of the pipe, until killed."""
+    from hil.loop import Runner, RunnerConfig
+    from hil.safety import SafetyConfig
+    from test_hil_support import make_pd
+
+    settings = drive_settings(consumer_heartbeat_ms=100, host_heartbeat_ms=20)
+    config = RunnerConfig(paced=False, tpdo_timeout_s=0.5, drive=settings,
+                          safety=SafetyConfig(max_missed_tpdo_cycles=10**6, heartbeat_timeout_s=60.0))
+    init_state, control_step = make_pd()
+    Runner(PipeBus(conn, "host"), config, control_step, init_state).run(duration_s)
+
+
+def test_a_killed_host_leaves_every_drive_quick_stopped():
+    """kill -9 of the host mid-run: nothing is sent any more, and each virtual drive, missing the
+    host's heartbeat for its consumer time (0x1016, 100 ms), quick-stops by itself (0x6007 = 3)."""
+    import signal
+    import time
+
+    from test_hil_support import DecoupledArms
+    from hil.virtual import VirtualRagnar
+
+    ctx = mp.get_context("spawn")
+    host_end, drives_end = ctx.Pipe(duplex=True)
+    bus = PipeBus(drives_end, "drives")
+    robot = VirtualRagnar(bus, DecoupledArms(), VirtualConfig(mode="realtime", period_s=1e-3))
+    robot.start()
+    host = ctx.Process(target=_host, args=(host_end, 600.0), daemon=True)
+    host.start()
+    host_end.close()
+    try:
+        def wait_for(condition, what, host_alive, guard_s=120.0):  # the guard only turns a hang into a failure
+            deadline = time.monotonic() + guard_s
+            while not condition():
+                assert time.monotonic() < deadline and (host.is_alive() or not host_alive), what
+                time.sleep(0.005)
+
+        wait_for(lambda: all(robot.state(n) == "OPERATION ENABLED" and robot.consumer_seen(n) is not None
+                             for n in (1, 2, 3, 4)) and robot.cycle > 50, "the host running its loop", True)
+        os.kill(host.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        host.join(10)
+        wait_for(lambda: all(robot.state(n) != "OPERATION ENABLED" for n in (1, 2, 3, 4)), "the drives stopping", False)
+        losses = [robot.host_loss(n) for n in (1, 2, 3, 4)]
+    finally:
+        if host.is_alive():
+            host.kill()
+        robot.stop()
+        bus.shutdown()
+    for loss in losses:
+        assert len(loss) == 1, loss
+        last_seen, expired, acted, before, after = loss[0]
+        assert (before, after) == ("OPERATION ENABLED", "SWITCH ON DISABLED")
+        assert last_seen <= t_kill and expired - last_seen == pytest.approx(0.1)  # the configured time
+        assert acted >= expired  # never before the consumer time has passed
