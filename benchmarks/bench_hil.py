@@ -16,9 +16,11 @@ late TPDO; controller compute p99 inside the loop and alone; the bus-time model 
 1 Mbit/s, nominal and worst-case stuffing, for both RPDO layouts. Targets (issue 5): p99 period
 error <= 200 us, no cycle over 2 ms, compute p99 <= 150 us, bus time <= 0.9 ms.
 The loop never sleeps (``RunnerConfig.spin_s`` = the period; ``--spin-us`` to sleep): it spins
-between cycles and polls the bus for the TPDOs, on its own CPU. Before the run a thread spins on
-the host's CPU for ``--floor-s`` and counts how often the machine itself took the CPU away for
-more than 2 ms: on a virtual machine no loop can do better than that.
+between cycles and polls the bus for the TPDOs, on its own CPU. Before and after the run a thread
+spins on the host's CPU for ``--floor-s`` each and counts how often the machine itself took the
+CPU away: on a virtual machine no loop can do better than that. The loop's late cycles (over half
+a period behind, or a TPDO late: the last torque is held) per minute are printed against the
+floor's stalls over half a period per minute, as a ratio (goal: at most 1, the loop adds none).
 The safety limits are loosened (watchdog 50 ms, 50 missed TPDO cycles) so that one stall is
 counted instead of ending the run. The host and the drives are pinned to CPUs 0 and 1
 (``--no-pin`` not), the GIL switch interval is 100 us in both processes, and the velocity
@@ -133,7 +135,7 @@ def main(argv=None) -> int:
     controller = ControllerConfig(cutoff_hz=args.velocity_cutoff_hz or None)
     init_state, control_step = make_controller(rj.default_params(), gains, period_s, config=controller)
     alone = controller_alone(control_step, init_state)
-    stalls = machine_stalls(args.floor_s) if args.floor_s > 0 else np.zeros(0)
+    stalls_before = machine_stalls(args.floor_s) if args.floor_s > 0 else np.zeros(0)
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-hil-"))
     config = RunnerConfig(
@@ -168,6 +170,8 @@ def main(argv=None) -> int:
             result = robot.stop()  # also closes host_bus
             robot_info = {"errors": result.errors, "plant_error": result.plant_error, "cycles": result.cycles,
                           "pinned": result.pinned}
+    stalls_after = machine_stalls(args.floor_s) if args.floor_s > 0 else np.zeros(0)
+    stalls = np.concatenate([stalls_before, stalls_after])
 
     with np.load(tmp / "bench.npz") as npz:
         signals = {key: npz[key] for key in npz.files}
@@ -196,11 +200,19 @@ def main(argv=None) -> int:
         print(f"  cycles > 2 ms  {int(np.sum(periods > 2e-3))}   (target 0); > 1.5 periods "
               f"{int(np.sum(periods > 1.5 * period_s))}")
     if args.floor_s > 0:
-        print(f"  machine floor: a thread spinning on the host's CPU for {args.floor_s:g} s alone lost the CPU "
-              f"{int(np.sum(stalls > 2e-3))} times for > 2 ms ({60 / args.floor_s * np.sum(stalls > 2e-3):.0f} per "
+        print(f"  machine floor: a thread spinning on the host's CPU for 2 x {args.floor_s:g} s alone lost the CPU "
+              f"{int(np.sum(stalls > 2e-3))} times for > 2 ms ({30 / args.floor_s * np.sum(stalls > 2e-3):.0f} per "
               f"minute), {int(np.sum(stalls > 1e-3))} times for > 1 ms, longest {1e3 * stalls.max(initial=0):.1f} ms")
     if report is not None:
         print(f"  deadline misses {report.missed_deadlines}   cycles with a late TPDO {report.late_tpdo_cycles}")
+        if args.floor_s > 0:
+            threshold = config.late_threshold_s
+            loop_rate = report.late_cycles / max(cycles * period_s, 1e-9) * 60
+            floor_rate = np.sum(stalls > threshold) / (2 * args.floor_s) * 60
+            ratio = loop_rate / floor_rate if floor_rate > 0 else float("inf") if loop_rate > 0 else 0.0
+            print(f"  late cycles (last torque held) {report.late_cycles}: {loop_rate:.1f} per minute; the machine's "
+                  f"own stalls over {1e3 * threshold:g} ms, measured before and after the run: {floor_rate:.1f} per "
+                  f"minute; ratio {ratio:.2f}   (goal <= 1: the loop adds no late cycles)")
     else:
         print(f"  cycles with a late TPDO {int(np.sum(~signals['tpdo_fresh'].all(axis=1)))}")
     print(f"  controller compute in the loop   p99 {us * pct(compute, 99):7.1f} us   max "
