@@ -14,8 +14,8 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import ragnar_jax as rj  # noqa: E402
-from ragnar_jax.dynamics import _accel, _terms_ad  # noqa: E402
-from ragnar_jax.integrate import _rk4  # noqa: E402
+from ragnar_jax.dynamics import dynamics_terms_autodiff, forward_dynamics  # noqa: E402
+from ragnar_jax.integrate import PlantState, rk4_step  # noqa: E402
 from ragnar_jax.workspace import reachable_poses  # noqa: E402
 
 
@@ -46,16 +46,20 @@ def main() -> None:
           f"{jax.device_count()} device(s), batch {len(poses)}, float64")
 
     rows = []
-    c, t, _ = timeit(_accel, params, poses, zd, tau, w)
+    # the public functions under jit: their input checks run once, at tracing
+    accel = jax.jit(forward_dynamics)
+    terms_ad = jax.jit(dynamics_terms_autodiff)
+    rk4 = jax.jit(lambda p, z, zd, t, w, dt: rk4_step(p, PlantState(z, zd), t, w, dt))
+    c, t, _ = timeit(accel, params, poses, zd, tau, w)
     rows.append(("forward_dynamics (lean)", c, t))
-    c, t_ad, _ = timeit(_terms_ad, params, poses, zd, repeat=3)
+    c, t_ad, _ = timeit(terms_ad, params, poses, zd, repeat=3)
     rows.append(("M, h, g by autodiff (cross-check)", c, t_ad))
     c, t_ik, _ = timeit(jax.jit(lambda p, z: rj.inverse_kinematics(p, z)), params, poses)
     rows.append(("inverse_kinematics", c, t_ik))
     c, t_fk, _ = timeit(jax.jit(lambda p, q, g: rj.forward_kinematics(p, q, g, iterations=3)),
                         params, rj.inverse_kinematics(params, poses).theta, poses + 1e-3)
     rows.append(("forward_kinematics, 3 Newton steps", c, t_fk))
-    c, t_rk, _ = timeit(_rk4, params, poses, zd, tau, w, 1e-3)
+    c, t_rk, _ = timeit(rk4, params, poses, zd, tau, w, 1e-3)
     rows.append(("rk4 step (4 dynamics evaluations)", c, t_rk))
 
     print(f"{'':38s} {'compile s':>10s} {'evals/s':>14s}")

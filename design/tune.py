@@ -32,7 +32,7 @@ from scipy.stats import qmc
 import ragnar_jax as rj
 from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.integrate import has_friction
-from ragnar_jax.simulate import Scenario, _run
+from ragnar_jax.simulate import Scenario, closed_loop
 from ragnar_jax.sweep import batch_sharding, sweep
 from ragnar_jax.workspace import reachable_poses
 
@@ -172,7 +172,7 @@ def _loss(u, params, scn: Scenario, axis, step, spec: TuneSpec, config: Controll
           friction: bool = True):
     tr = transform_for(spec)
     gains = tr.gains(u)
-    traj = _run(params, params, gains, scn, config, friction)
+    traj = closed_loop(params, params, gains, scn, config, friction)
     os, final_err, torque, div = scenario_metrics(params, traj, scn.start_pose, axis, step,
                                                   gains.kp)
     target = jnp.asarray(spec.target_overshoot)[axis]
@@ -189,7 +189,7 @@ def _loss(u, params, scn: Scenario, axis, step, spec: TuneSpec, config: Controll
 
 
 @partial(jax.jit, static_argnames=("spec", "config", "friction"))
-def _value_and_grad(u, params, scn, axis, step, spec, config, friction=True):
+def loss_and_gradient(u, params, scn, axis, step, spec, config, friction=True):
     """Loss, its aux figures and its gradient by forward mode: one jvp per parameter."""
     def jvp(t):
         return jax.jvp(lambda v: _loss(v, params, scn, axis, step, spec, config, friction),
@@ -218,7 +218,7 @@ def make_objective(params, spec: TuneSpec, sset: ScenarioSet,
     friction = has_friction(params)
     # u goes in as a host array: after an optimiser step it is replicated over the devices,
     # and a new input sharding would compile the objective a second time
-    return lambda u: _value_and_grad(np.asarray(u), params, scn, axis, step, spec, config,
+    return lambda u: loss_and_gradient(np.asarray(u), params, scn, axis, step, spec, config,
                                      friction)
 
 

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kernels, linalg4
+from .batching import is_traced
 from .linalg4 import solve4_entries
 from .params import HOME_POSE
 from .types import Array, RobotParams
@@ -28,7 +29,7 @@ VELOCITY_SOURCES = ("difference", "jacobian")
 
 
 def _concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer) and isinstance(
+    return not is_traced(x) and isinstance(
         x, (np.ndarray, jax.Array, list, tuple, float, int, np.floating))
 
 

@@ -18,13 +18,9 @@ import jax
 import jax.numpy as jnp
 
 from . import kernels
-from .kinematics import as_batch, batched, elbows_core, ik_core, rotate_x
+from .batching import as_batch, flat_batch, per_configuration, soa
+from .kinematics import elbows_core, ik_core, rotate_x
 from .types import RobotParams
-
-
-def soa(x):
-    """(N, 4) -> tuple of 4 (N,) arrays (the kernels' layout)."""
-    return tuple(x[:, k] for k in range(4))
 
 
 def _lean(params, pose, pose_dot):
@@ -80,19 +76,7 @@ def autodiff_terms(params: RobotParams, pose, pose_dot):
 
 # ---------------------------------------------------------------- public API
 
-def _flat(fn):
-    """Run a kernel on (..., 4) inputs: flatten the batch, call `fn` on (N, 4), restore it."""
-
-    def run(params, *arrays):
-        arrays = jnp.broadcast_arrays(*[jnp.asarray(a) for a in arrays])
-        lead = arrays[0].shape[:-1]
-        out = fn(params, *[a.reshape(-1, 4) for a in arrays])
-        return jax.tree_util.tree_map(lambda y: y.reshape(lead + y.shape[1:]), out)
-
-    return run
-
-
-_terms = jax.jit(_flat(_lean))
+_terms = jax.jit(flat_batch(_lean))
 
 
 def dynamics_terms(params: RobotParams, pose, pose_dot):
@@ -102,7 +86,7 @@ def dynamics_terms(params: RobotParams, pose, pose_dot):
 
 @jax.jit
 def _terms_ad(params, pose, pose_dot):
-    return batched(lambda p, z, zd: autodiff_terms(p, z, zd))(params, pose, pose_dot)
+    return per_configuration(lambda p, z, zd: autodiff_terms(p, z, zd))(params, pose, pose_dot)
 
 
 def dynamics_terms_autodiff(params: RobotParams, pose, pose_dot):
@@ -116,7 +100,7 @@ def _accel_flat(params, pose, pose_dot, tau, wrench):
     return jnp.stack(acc, -1)
 
 
-_accel = jax.jit(_flat(_accel_flat))
+_accel = jax.jit(flat_batch(_accel_flat))
 
 
 def forward_dynamics(params: RobotParams, pose, pose_dot, tau, wrench=None):
@@ -128,7 +112,7 @@ def forward_dynamics(params: RobotParams, pose, pose_dot, tau, wrench=None):
 
 @jax.jit
 def _energy(params, pose, pose_dot):
-    return batched(lambda p, z, zd: energy_core(p, z, zd))(params, pose, pose_dot)
+    return per_configuration(lambda p, z, zd: energy_core(p, z, zd))(params, pose, pose_dot)
 
 
 def energy(params: RobotParams, pose, pose_dot):

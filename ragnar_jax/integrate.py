@@ -9,8 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kernels
-from .dynamics import _flat, soa
-from .kinematics import as_batch
+from .batching import as_batch, flat_batch, is_traced, soa
 from .types import Array, RobotParams
 
 
@@ -73,7 +72,7 @@ def has_friction(params: RobotParams) -> bool:
     """False only when the friction coefficients are concrete zeros (the default robot): a
     run may then leave the friction terms out. Traced coefficients count as friction."""
     f = params.friction
-    if any(isinstance(x, jax.core.Tracer) for x in (f.coulomb, f.viscous)):
+    if any(is_traced(x) for x in (f.coulomb, f.viscous)):
         return True
     return bool(np.any(np.asarray(f.coulomb) != 0) or np.any(np.asarray(f.viscous) != 0))
 
@@ -84,7 +83,7 @@ def _rk4_flat(params, pose, pose_dot, tau, wrench, dt):
     return jnp.stack(z, -1), jnp.stack(zd, -1), disc
 
 
-_rk4 = jax.jit(lambda p, z, zd, t, w, dt: _flat(lambda *a: _rk4_flat(*a, dt))(p, z, zd, t, w))
+_rk4 = jax.jit(lambda p, z, zd, t, w, dt: flat_batch(lambda *a: _rk4_flat(*a, dt))(p, z, zd, t, w))
 
 
 def rk4_step(params: RobotParams, state: PlantState, tau, wrench=None, dt: float = 1e-3):

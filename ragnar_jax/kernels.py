@@ -122,15 +122,7 @@ def kinematics(params: RobotParams, ar: Arms, z) -> Kinematics:
         hr = (h[0] + 0.0 * phi, cphi * h[1] - sphi * h[2], sphi * h[1] + cphi * h[2])
         hd = (0.0 * phi, -hr[2], hr[1])
         d = (x + hr[0] + off[0], y + hr[1] + off[1], zz + hr[2] + off[2])
-        i_ = -2.0 * lp * (d[0] * u2[0] + d[1] * u2[1])
-        j_ = -2.0 * lp * dot3(d, u1)
-        k_ = dot3(d, d) + (lp * lp - ld * ld)
-        disc = i_ * i_ + j_ * j_ - k_ * k_
-        den = k_ - j_
-        t = (-i_ + ar.branch[i] * jnp.sqrt(jnp.maximum(disc, 0.0))) / jnp.where(den == 0, tiny, den)
-        tt = t * t
-        inv = 1.0 / (1.0 + tt)
-        ct, st = (1.0 - tt) * inv, 2.0 * t * inv
+        t, ct, st, disc, _ = arm_ik(d, u1, u2, lp, ld, ar.branch[i], tiny)
         rad = tuple(ct * a + st * b for a, b in zip(u1, u2))
         db = tuple(lp * (ct * b - st * a) for a, b in zip(u1, u2))
         rod = tuple(dk - lp * rk for dk, rk in zip(d, rad))
@@ -142,6 +134,25 @@ def kinematics(params: RobotParams, ar: Arms, z) -> Kinematics:
                       _per_component(out["db"]), _per_component(out["rad"]),
                       _per_component(out["hr"]), _per_component(out["hd"]), out["japhi"],
                       out["jb"], cphi, sphi)
+
+
+def arm_ik(d, u1, u2, lp, ld, branch, tiny):
+    """Closed-form IK of one arm (MODEL.md section 3), elementwise over any array shape.
+
+    d = C - a, and the arm's axes u1, u2 (u2's z is 0), as (x, y, z) components; lp, ld the
+    link lengths, branch s_i, tiny the smallest normal number of the dtype. Returns
+    (tan(theta / 2), cos theta, sin theta, discriminant D, (I, J, K)). Where D < 0 (out of
+    reach) the root counts as 0, so theta stays finite.
+    """
+    i_ = -2.0 * lp * (d[0] * u2[0] + d[1] * u2[1])
+    j_ = -2.0 * lp * dot3(d, u1)
+    k_ = dot3(d, d) + (lp * lp - ld * ld)
+    disc = i_ * i_ + j_ * j_ - k_ * k_
+    den = k_ - j_
+    t = (-i_ + branch * jnp.sqrt(jnp.maximum(disc, 0.0))) / jnp.where(den == 0, tiny, den)
+    tt = t * t
+    inv = 1.0 / (1.0 + tt)
+    return t, (1.0 - tt) * inv, 2.0 * t * inv, disc, (i_, j_, k_)
 
 
 # symmetric 4x4 as its 10 upper entries, row-major

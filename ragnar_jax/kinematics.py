@@ -1,8 +1,10 @@
 """3T1R kinematics (MODEL.md section 3): closed-form IK, Jacobians, robust forward kinematics.
 
-Pose `[x, y, z, phi]` (m, rad), joint angles `theta` (4,) rad. Public functions take any
-leading batch shape `(...)`; the `_`-prefixed cores act on one configuration and are what
-the dynamics and the controller build on.
+Pose `[x, y, z, phi]` (m, rad), joint angles `theta` (4,) rad. The functions named for the
+job (`inverse_kinematics`, `task_jacobian`, ...) take any leading batch shape `(...)`; the
+`*_core` and `ik_full` stages act on one configuration and are what `dynamics` and
+`workspace` build on. The closed-form IK itself is `kernels.arm_ik`, shared with the
+structure-of-arrays model.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kernels
+from .batching import as_batch, per_configuration
 from .linalg4 import inv4
 from .types import Array, Geometry, RobotParams
 
@@ -65,34 +68,21 @@ def _attachments(geom: Geometry, pose):
     return c, hr, hd
 
 
-def _ik_coefficients(geom: Geometry, pose):
-    """(I, J, K) of MODEL.md section 3 per arm, each (4,), and C (4, 3)."""
+def _ik_arms(geom: Geometry, pose):
+    """`kernels.arm_ik` for the four arms at one pose: (tan(theta/2), cos, sin, D, (I, J, K)),
+    each (4,), and C (4, 3)."""
     u1, u2 = arm_axes(geom)
     c, _, _ = _attachments(geom, pose)
     d = c - geom.base
-    lp, ld = geom.proximal_length, geom.distal_length
-    i_ = -2.0 * lp * jnp.sum(d * u2, axis=-1)
-    j_ = -2.0 * lp * jnp.sum(d * u1, axis=-1)
-    k_ = jnp.sum(d * d, axis=-1) + lp * lp - ld * ld
-    return i_, j_, k_, c
-
-
-def _half_angle_tangent(geom: Geometry, i_, j_, k_):
-    """tan(theta_i / 2) of the chosen branch, and the discriminant (both (4,)), NaN-free."""
-    disc = i_ * i_ + j_ * j_ - k_ * k_
-    root = jnp.sqrt(jnp.where(disc > 0, disc, 0.0) + jnp.where(disc > 0, 0.0, 1.0)) * (disc > 0)
-    den = k_ - j_
-    den = jnp.where(jnp.abs(den) > 1e-300, den, 1e-300)
-    return (-i_ + geom.branch * root) / den, disc
+    cols = lambda m: (m[:, 0], m[:, 1], m[:, 2])  # noqa: E731
+    tiny = jnp.finfo(jnp.result_type(d)).tiny
+    return kernels.arm_ik(cols(d), cols(u1), cols(u2), geom.proximal_length,
+                          geom.distal_length, geom.branch, tiny), c
 
 
 def ik_core(geom: Geometry, pose):
     """One pose (4,) -> (theta (4,), cos, sin, discriminant (4,), C (4, 3))."""
-    i_, j_, k_, c = _ik_coefficients(geom, pose)
-    t, disc = _half_angle_tangent(geom, i_, j_, k_)
-    tt = t * t
-    cos_t = (1.0 - tt) / (1.0 + tt)
-    sin_t = 2.0 * t / (1.0 + tt)
+    (t, cos_t, sin_t, disc, _), c = _ik_arms(geom, pose)
     return 2.0 * jnp.arctan(t), cos_t, sin_t, disc, c
 
 
@@ -125,9 +115,9 @@ def _reach_margin(geom: Geometry, i_, j_, k_, c):
     return jnp.minimum(ld - near, far - ld)
 
 
-def _ik_full(geom: Geometry, pose) -> IKResult:
-    i_, j_, k_, c = _ik_coefficients(geom, pose)
-    t, disc = _half_angle_tangent(geom, i_, j_, k_)
+def ik_full(geom: Geometry, pose) -> IKResult:
+    """IK of one pose (4,) with the reach checks: an IKResult of (4,) arrays."""
+    (t, _, _, disc, (i_, j_, k_)), c = _ik_arms(geom, pose)
     finite = jnp.all(jnp.isfinite(pose))
     theta = jnp.where(finite, 2.0 * jnp.arctan(t), 0.0)
     disc = jnp.where(finite, disc, -jnp.inf)
@@ -151,51 +141,11 @@ def fk_core(params: RobotParams, theta, guess, iterations: int):
     return jnp.stack(z), residual
 
 
-# ---------------------------------------------------------------- batching and input checks
-
-def _is_traced(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
-
-
-def as_batch(name: str, x, last: int):
-    """Check that `x` is (..., last) numbers; finite too when it is a concrete value.
-
-    Raises ValueError at the Python boundary instead of an error from inside JAX.
-    """
-    if _is_traced(x):
-        if x.ndim < 1 or x.shape[-1] != last:
-            raise ValueError(f"{name}: expected shape (..., {last}), got {x.shape}")
-        return x
-    try:
-        arr = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected an array of shape (..., {last}), got {x!r}") from None
-    if arr.ndim < 1 or arr.shape[-1] != last:
-        raise ValueError(f"{name}: expected shape (..., {last}), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        bad = np.argwhere(~np.isfinite(arr.reshape(-1, last)).all(axis=-1))[:3, 0].tolist()
-        raise ValueError(f"{name}: expected finite values, got NaN or inf (flat rows {bad})")
-    return x
-
-
-def batched(core, n_args: int = 1):
-    """Lift a one-configuration `core(params, *arrays)` to arrays with any leading shape."""
-
-    def run(params, *arrays):
-        arrays = jnp.broadcast_arrays(*[jnp.asarray(a) for a in arrays])
-        lead = arrays[0].shape[:-1]
-        flat = [a.reshape((-1, a.shape[-1])) for a in arrays]
-        out = jax.vmap(lambda *xs: core(params, *xs))(*flat)
-        return jax.tree_util.tree_map(lambda y: y.reshape(lead + y.shape[1:]), out)
-
-    return run
-
-
 # ---------------------------------------------------------------- public API
 
 @jax.jit
 def _ik(params: RobotParams, pose):
-    return batched(lambda p, z: _ik_full(p.geometry, z))(params, pose)
+    return per_configuration(lambda p, z: ik_full(p.geometry, z))(params, pose)
 
 
 def inverse_kinematics(params: RobotParams, pose) -> IKResult:
@@ -223,7 +173,7 @@ def check_reachable(params: RobotParams, pose) -> None:
 
 @jax.jit
 def _residual(params, theta, pose):
-    return batched(lambda p, q, z: constraint_core(p.geometry, q, z))(params, theta, pose)
+    return per_configuration(lambda p, q, z: constraint_core(p.geometry, q, z))(params, theta, pose)
 
 
 def constraint_residual(params: RobotParams, theta, pose):
@@ -247,7 +197,7 @@ def _passive_core(geom: Geometry, theta, pose):
 
 @jax.jit
 def _passive(params, theta, pose):
-    return batched(lambda p, q, z: _passive_core(p.geometry, q, z))(params, theta, pose)
+    return per_configuration(lambda p, q, z: _passive_core(p.geometry, q, z))(params, theta, pose)
 
 
 def passive_angles(params: RobotParams, theta, pose):
@@ -267,7 +217,7 @@ def _points_core(geom: Geometry, theta, pose):
 
 @jax.jit
 def _points(params, theta, pose):
-    return batched(lambda p, q, z: _points_core(p.geometry, q, z))(params, theta, pose)
+    return per_configuration(lambda p, q, z: _points_core(p.geometry, q, z))(params, theta, pose)
 
 
 def link_points(params: RobotParams, theta, pose):
@@ -284,7 +234,7 @@ def _jacobian_core(geom: Geometry, pose):
 
 @jax.jit
 def _jacobian(params, pose):
-    return batched(lambda p, z: _jacobian_core(p.geometry, z))(params, pose)
+    return per_configuration(lambda p, z: _jacobian_core(p.geometry, z))(params, pose)
 
 
 def task_jacobian(params: RobotParams, pose):
@@ -292,7 +242,7 @@ def task_jacobian(params: RobotParams, pose):
     return _jacobian(params, as_batch("pose", pose, 4))
 
 
-def _singularity_core(geom: Geometry, pose):
+def singularity_core(geom: Geometry, pose):
     _, cos_t, sin_t, _, _ = ik_core(geom, pose)
     ja, jb, _, _, _ = jacobian_blocks(geom, pose, cos_t, sin_t)
     serial = jnp.min(jnp.abs(jb)) / (geom.proximal_length * geom.distal_length)
@@ -303,7 +253,7 @@ def _singularity_core(geom: Geometry, pose):
 
 @jax.jit
 def _singularity(params, pose):
-    return batched(lambda p, z: _singularity_core(p.geometry, z))(params, pose)
+    return per_configuration(lambda p, z: singularity_core(p.geometry, z))(params, pose)
 
 
 def singularity_measures(params: RobotParams, pose):
@@ -335,7 +285,7 @@ def forward_kinematics(params: RobotParams, theta, guess, iterations: int = FK_I
 
 
 def _fk_batched_impl(params, theta, guess, iterations, tol):
-    return batched(lambda p, q, z: _fk_full(p, q, z, iterations, tol), 2)(params, theta, guess)
+    return per_configuration(lambda p, q, z: _fk_full(p, q, z, iterations, tol))(params, theta, guess)
 
 
 _fk_batched = jax.jit(_fk_batched_impl, static_argnums=(3,))
@@ -368,7 +318,7 @@ COLD_START_DISTINCT = 1e-6  # m or rad: two exact FK solutions further apart are
 def _fk_cold_core(params, theta, seeds, iterations, tol):
     geom, ws = params.geometry, params.workspace
     z, residual = jax.vmap(lambda s: fk_core(params, theta, s, iterations))(seeds)
-    back = jax.vmap(lambda zz: _ik_full(geom, zz))(z)
+    back = jax.vmap(lambda zz: ik_full(geom, zz))(z)
     dtheta = jnp.arctan2(jnp.sin(back.theta - theta), jnp.cos(back.theta - theta))
     mismatch = jnp.max(jnp.abs(dtheta), axis=-1)
     valid = (residual < tol) & back.reachable & (mismatch < 1e-6) & (z[:, 2] < 0)
@@ -386,7 +336,7 @@ def _fk_cold_core(params, theta, seeds, iterations, tol):
 
 @jax.jit
 def _fk_cold(params, theta, seeds):
-    return batched(lambda p, q: _fk_cold_core(p, q, seeds, 40, 1e-9))(params, theta)
+    return per_configuration(lambda p, q: _fk_cold_core(p, q, seeds, 40, 1e-9))(params, theta)
 
 
 def cold_start(params: RobotParams, theta, seeds=None) -> ColdStart:

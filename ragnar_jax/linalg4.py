@@ -153,18 +153,20 @@ def sqrtm_spd_entries(a, a_inv, det, iterations: int = 8):
     return [[0.5 * (y[i][j] + y[j][i]) for j in range(4)] for i in range(4)]
 
 
-def _entries(a):
+def as_entries(a):
+    """(..., 4, 4) array -> nested lists of its entries, e[i][j] (...,)."""
     return [[a[..., i, j] for j in range(4)] for i in range(4)]
 
 
-def _matrix(e):
+def from_entries(e):
+    """Nested lists of entries e[i][j] (...,) -> the (..., 4, 4) array."""
     return jnp.stack([jnp.stack(row, axis=-1) for row in e], axis=-2)
 
 
 def inv4(a):
     """Inverse and determinant of (..., 4, 4) matrices by cofactors: (inverse, det)."""
-    inv, det = inv4_entries(_entries(a))
-    return _matrix(inv), det
+    inv, det = inv4_entries(as_entries(a))
+    return from_entries(inv), det
 
 
 def matvec4(a, x):
@@ -174,7 +176,7 @@ def matvec4(a, x):
 
 def solve4(a, b):
     """Solve a x = b for (..., 4, 4) a and (..., 4) b by cofactors: (x, det)."""
-    x, det = solve4_entries(_entries(a), [b[..., i] for i in range(4)])
+    x, det = solve4_entries(as_entries(a), [b[..., i] for i in range(4)])
     return jnp.stack(x, axis=-1), det
 
 

@@ -19,9 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kernels, sampled
+from .batching import as_batch, is_traced
 from .controller import ControllerConfig, Gains, control_update, home_masses, init_state
 from .integrate import has_friction, plant_step
-from .kinematics import as_batch
 from .types import Array, RobotParams
 
 
@@ -112,7 +112,7 @@ class Scenario:
             as_batch(f"scenario.{name}", getattr(self, name), 4)
         for name in ("wrench_time", "measurement_delay", "actuation_delay", "payload"):
             value = getattr(self, name)
-            if isinstance(value, jax.core.Tracer):
+            if is_traced(value):
                 continue
             given = np.asarray(value)
             arr = given.astype(np.float64)
@@ -192,10 +192,12 @@ def _measure(params, ar, z, quantise):
     return sampled.encoder_theta(params.drive, kernels.joint_angles(kin), quantise)
 
 
-def _run(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
+def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
          config: ControllerConfig, friction: bool = True) -> Trajectory:
-    """The batched core: scenario leaves (B, ...), gains (B, 4) or (4,). friction (static):
-    whether the plant's friction terms are computed (`has_friction(params)`)."""
+    """The batched simulation core, traceable (`sweep` and the tuner's objective build on
+    it; `closed_loop_jit` is it compiled): scenario leaves (B, ...), gains (B, 4) or (4,),
+    unchecked (see `check_inputs`). friction (static): whether the plant's friction terms are
+    computed (`has_friction(params)`)."""
     dt, period, n_sub = scn.dt, scn.control_period, scn.substeps
     batch = scn.start_pose.shape[0]
     dtype = jnp.asarray(scn.start_pose).dtype  # float64, or float32 for fast sweeps
@@ -301,10 +303,11 @@ def _run(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
         final_pose=carry.z.T, final_pose_dot=carry.zd.T)
 
 
-_run_jit = jax.jit(_run, static_argnames=("config", "friction"))
+closed_loop_jit = jax.jit(closed_loop, static_argnames=("config", "friction"))
 
 
-def _check_inputs(gains: Gains, scenario: Scenario):
+def check_inputs(gains: Gains, scenario: Scenario):
+    """ValueError unless gains is a Gains and scenario a valid Scenario (see Scenario.check)."""
     if not isinstance(gains, Gains):
         raise ValueError(f"gains must be a ragnar_jax.Gains, got {type(gains).__name__}")
     if not isinstance(scenario, Scenario):
@@ -317,9 +320,9 @@ def simulate_batch(params: RobotParams, gains: Gains, scenarios: Scenario,
                    config: ControllerConfig = ControllerConfig()) -> Trajectory:
     """B scenarios in one structure-of-arrays run: scenario leaves with a leading axis B,
     gains kp/zeta (B, 4) or (4,). Returns a Trajectory with leading axis B."""
-    _check_inputs(gains, scenarios)
+    check_inputs(gains, scenarios)
     cparams = params if controller_params is None else controller_params
-    return _run_jit(params, cparams, gains, scenarios, config, has_friction(params))
+    return closed_loop_jit(params, cparams, gains, scenarios, config, has_friction(params))
 
 
 def simulate(params: RobotParams, gains: Gains, scenario: Scenario,
@@ -327,9 +330,9 @@ def simulate(params: RobotParams, gains: Gains, scenario: Scenario,
              config: ControllerConfig = ControllerConfig()) -> Trajectory:
     """One scenario (unbatched leaves) under `gains`; the controller uses `controller_params`
     (default: the plant's) as its model. jit- and vmap-safe."""
-    _check_inputs(gains, scenario)
+    check_inputs(gains, scenario)
     cparams = params if controller_params is None else controller_params
     one = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], scenario)
     g1 = Gains(jnp.asarray(gains.kp)[None], jnp.asarray(gains.zeta)[None], gains.damping_law)
-    traj = _run_jit(params, cparams, g1, one, config, has_friction(params))
+    traj = closed_loop_jit(params, cparams, g1, one, config, has_friction(params))
     return traj._replace(**{k: v[0] for k, v in traj._asdict().items() if k != "t"})

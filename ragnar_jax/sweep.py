@@ -24,7 +24,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .controller import ControllerConfig, Gains
 from .integrate import has_friction
-from .simulate import Scenario, Trajectory, _check_inputs, _run_jit
+from .simulate import Scenario, Trajectory, check_inputs, closed_loop_jit
 from .types import RobotParams
 
 
@@ -63,7 +63,7 @@ def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
     runs the whole simulation in single precision (about 2.5x faster on a CPU; overshoots
     agree with float64 to about 0.1 percentage point, see the benchmark), default float64.
     """
-    _check_inputs(gains, scenarios)
+    check_inputs(gains, scenarios)
     cparams = params if controller_params is None else controller_params
     n = batch_size(scenarios)
     per_row = np.ndim(gains.kp) == 2
@@ -92,7 +92,7 @@ def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
         g = gains_all
         if per_row:
             g = shard(_pad(_take(gains_all, sl), size))
-        traj = _run_jit(params, cparams, g, part, config, friction)  # sharded by its inputs
+        traj = closed_loop_jit(params, cparams, g, part, config, friction)  # sharded by its inputs
         outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x), traj))
     keep = lambda xs: np.concatenate(xs, axis=0)[:n]  # noqa: E731
     fields = {k: keep([o._asdict()[k] for o in outs]) for k in Trajectory._fields if k != "t"}

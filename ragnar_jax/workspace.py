@@ -8,7 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .kinematics import _ik_full, _singularity_core, batched
+from .batching import per_configuration
+from .kinematics import ik_full, singularity_core
 from .types import Array, RobotParams
 
 
@@ -21,10 +22,10 @@ class WorkspaceSample(NamedTuple):
 
 def _measures(params, poses):
     def one(p, z):
-        ik = _ik_full(p.geometry, z)
-        serial, parallel = _singularity_core(p.geometry, z)
+        ik = ik_full(p.geometry, z)
+        serial, parallel = singularity_core(p.geometry, z)
         return ik.reachable, jnp.where(ik.reachable, serial, 0.0), jnp.where(ik.reachable, parallel, 0.0)
-    return batched(one)(params, poses)
+    return per_configuration(one)(params, poses)
 
 
 _measures_jit = jax.jit(_measures)

@@ -5,7 +5,7 @@ import scipy.linalg
 
 from ragnar_jax.controller import ControllerConfig, Gains, modal_damping
 from ragnar_jax.dynamics import dynamics_terms
-from ragnar_jax.simulate import Scenario, _run_jit
+from ragnar_jax.simulate import Scenario, closed_loop_jit
 
 from conftest import random_poses
 
@@ -48,6 +48,6 @@ def test_modal_sweep_runs_no_lapack_call(params):
     z = np.zeros(8)
     scn = Scenario(home, home, np.zeros((8, 4)), z, z, z, z, duration=0.01).check()
     gains = Gains(jnp.full((8, 4), 1.0), jnp.full((8, 4), 0.7), "modal")
-    text = _run_jit.lower(params, params, gains, scn, ControllerConfig(), False).as_text()
+    text = closed_loop_jit.lower(params, params, gains, scn, ControllerConfig(), False).as_text()
     assert "custom_call" not in text.replace("custom_call @Sharding", "")
     assert "lapack" not in text

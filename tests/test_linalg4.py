@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 
-from ragnar_jax.linalg4 import (_entries, _matrix, cholesky_entries, cholesky_solve4, inv4, solve4,
+from ragnar_jax.linalg4 import (as_entries, cholesky_entries, cholesky_solve4, from_entries, inv4, solve4,
                                 sqrtm_spd_entries)
 
 finite = st.floats(-10, 10, allow_nan=False)
@@ -57,7 +57,7 @@ def test_sqrtm_spd_matches_the_eigendecomposition(log_cond):
     a = q @ (lam[:, :, None] * np.swapaxes(q, 1, 2))
     a_inv = q @ ((1 / lam)[:, :, None] * np.swapaxes(q, 1, 2))
     want = q @ (np.sqrt(lam)[:, :, None] * np.swapaxes(q, 1, 2))
-    got = np.asarray(_matrix(sqrtm_spd_entries(_entries(a), _entries(a_inv), np.prod(lam, axis=1))))
+    got = np.asarray(from_entries(sqrtm_spd_entries(as_entries(a), as_entries(a_inv), np.prod(lam, axis=1))))
     err = np.linalg.norm(got - want, axis=(1, 2)) / np.linalg.norm(want, axis=(1, 2))
     assert err.max() < 1e-11
     np.testing.assert_array_equal(got, np.swapaxes(got, 1, 2))  # symmetric by construction

@@ -241,15 +241,15 @@ def test_frictionless_plants_skip_the_friction_terms_exactly(params):
     """`has_friction` is False only for concrete zero coefficients; leaving the terms out of
     such a plant changes nothing."""
     from ragnar_jax.integrate import has_friction
-    from ragnar_jax.simulate import _run_jit
+    from ragnar_jax.simulate import closed_loop_jit
 
     assert not has_friction(params)
     assert has_friction(rj.params.with_report_friction(params))
     scn = step_scenario(POSE, (0.2, 0.0, 0.0, 0.0), duration=0.1, measurement_delay=0.004)
     one = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], scn)
     g1 = Gains(GAINS.kp[None], GAINS.zeta[None], GAINS.damping_law)
-    with_terms = _run_jit(params, params, g1, one, ControllerConfig(), True)
-    without = _run_jit(params, params, g1, one, ControllerConfig(), False)
+    with_terms = closed_loop_jit(params, params, g1, one, ControllerConfig(), True)
+    without = closed_loop_jit(params, params, g1, one, ControllerConfig(), False)
     np.testing.assert_allclose(np.asarray(without.pose), np.asarray(with_terms.pose), rtol=0,
                                atol=1e-15)
     rough = simulate(rj.params.with_report_friction(params), GAINS, scn)

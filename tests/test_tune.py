@@ -39,14 +39,14 @@ def test_tiny_spec_finds_the_closed_form_zeta(params):
 
 
 def test_same_seed_same_gains_and_heldout_is_new(params):
-    from design.tune import _value_and_grad
+    from design.tune import loss_and_gradient
 
     spec = TuneSpec(**SMALL)
-    before = _value_and_grad._cache_size()
+    before = loss_and_gradient._cache_size()
     a = tune(params, spec, progress=False)
-    compiled = _value_and_grad._cache_size()
+    compiled = loss_and_gradient._cache_size()
     b = tune(params, spec, progress=False)
-    assert compiled - before <= 1 and _value_and_grad._cache_size() == compiled  # compiled once
+    assert compiled - before <= 1 and loss_and_gradient._cache_size() == compiled  # compiled once
     np.testing.assert_array_equal(a.gains.kp, b.gains.kp)
     np.testing.assert_array_equal(a.gains.zeta, b.gains.zeta)
     train = sample_poses(params, spec, spec.poses, seed=spec.seed)
