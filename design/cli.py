@@ -7,13 +7,6 @@ import sys
 from pathlib import Path
 
 
-def setup_jax() -> None:
-    """float64 and the persistent compilation cache (see ragnar_jax.runtime)."""
-    from ragnar_jax.runtime import setup
-
-    setup()
-
-
 def _load_params(path):
     from ragnar_jax import default_params
     from ragnar_jax.io import load_params
@@ -124,6 +117,8 @@ def cmd_sweep(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ragnar_jax.controller import DAMPING_LAWS
+
     parser = argparse.ArgumentParser(prog="ragnar", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     info = sub.add_parser("info", help="print the robot, its kinematics and masses at a pose")
@@ -154,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     draw.set_defaults(func=cmd_draw)
     tune = sub.add_parser("tune", help="design kp and zeta for uniform overshoot; write gains.toml")
     tune.add_argument("--spec", help="tuning spec TOML (default: the built-in spec)")
-    tune.add_argument("--law", choices=("mass", "scheduled", "modal", "report", "listing"),
+    tune.add_argument("--law", choices=DAMPING_LAWS,
                       help="damping law (overrides the spec)")
     tune.add_argument("--out", default="out/tune", help="output folder (default out/tune)")
     tune.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
@@ -176,7 +171,9 @@ def main(argv=None) -> int:
 
         return hil_main(argv[1:])
     args = build_parser().parse_args(argv)
-    setup_jax()
+    from ragnar_jax.runtime import setup  # float64, one CPU device per core, compile cache
+
+    setup()
     try:
         return args.func(args)
     except ValueError as err:

@@ -14,15 +14,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from ragnar_jax.controller import DAMPING_LAWS
-
-TUNABLE_LAWS = ("mass", "scheduled", "modal", "report", "listing")
+from ragnar_jax.io import read_toml
 
 
 def closed_form_zeta(overshoot: float) -> float:
@@ -76,8 +73,8 @@ class TuneSpec:
         return dataclasses.replace(self, **kw).check()
 
     def check(self) -> "TuneSpec":
-        if self.damping_law not in TUNABLE_LAWS:
-            raise ValueError(f"damping_law must be one of {TUNABLE_LAWS}, got {self.damping_law!r}")
+        if self.damping_law not in DAMPING_LAWS:
+            raise ValueError(f"damping_law must be one of {DAMPING_LAWS}, got {self.damping_law!r}")
         four = ("target_overshoot", "wrench", "kp_init", "kp_free", "kp_min", "kp_max")
         for name in four:
             if len(getattr(self, name)) != 4:
@@ -125,7 +122,6 @@ class TuneSpec:
             raise ValueError(f"precision must be 'float64' or 'float32', got {self.precision!r}")
         if (self.box_lower is None) != (self.box_upper is None):
             raise ValueError("give both box_lower and box_upper, or neither")
-        assert set(TUNABLE_LAWS) <= set(DAMPING_LAWS)
         return self
 
     def initial_zeta(self) -> np.ndarray:
@@ -160,11 +156,5 @@ def spec_from_dict(data: dict, *, source: str = "spec") -> TuneSpec:
 
 
 def load_spec(path) -> TuneSpec:
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as err:
-        raise ValueError(f"cannot read {path}: {err.strerror}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not a valid TOML file ({err})") from None
-    return spec_from_dict(data, source=str(path))
+    """A spec from a TOML file (ValueError naming the file and the key on any error)."""
+    return spec_from_dict(read_toml(path), source=str(path))

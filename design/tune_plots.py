@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-AXES = ("x", "y", "z", "phi")
+from ragnar_jax.types import AXES
 
 
 def _save(fig: Figure, path: Path) -> Path:

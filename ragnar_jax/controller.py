@@ -26,6 +26,8 @@ from .types import Array, RobotParams
 
 DAMPING_LAWS = ("report", "listing", "mass", "scheduled", "modal")
 VELOCITY_SOURCES = ("difference", "jacobian")
+REPORT_KP = (12.0, 8.0, 4.0, 4.0)  # the report's hand-picked gains, N/m, N/m, N/m, N m/rad
+REPORT_ZETA = 0.8  # with the `report` law
 
 
 def _concrete(x) -> bool:
@@ -69,8 +71,8 @@ class Gains:
 
     @classmethod
     def report(cls) -> "Gains":
-        """The report's hand-picked gains: kp = (12, 8, 4, 4), zeta = 0.8, `report` law."""
-        return cls(np.array([12.0, 8.0, 4.0, 4.0]), np.full(4, 0.8), "report")
+        """The report's hand-picked gains: kp = REPORT_KP, zeta = REPORT_ZETA, `report` law."""
+        return cls(np.array(REPORT_KP), np.full(4, REPORT_ZETA), "report")
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""The only bridge to files: robot parameter files and gains files (TOML).
+"""The only bridge to files: robot parameter files, gains files and `read_toml` for
+other TOML inputs (the tuning spec of `design.spec`).
 
 A parameter file overrides any subset of the defaults of MODEL.md:
 
@@ -70,7 +71,8 @@ def params_from_dict(data: dict, *, source: str = "parameters") -> RobotParams:
         raise ValueError(f"{source}: {err}") from None
 
 
-def _read_toml(path) -> dict:
+def read_toml(path) -> dict:
+    """A TOML file as a dict; ValueError naming the file if it cannot be read or parsed."""
     path = Path(path)
     try:
         text = path.read_bytes()
@@ -84,7 +86,7 @@ def _read_toml(path) -> dict:
 
 def load_params(path) -> RobotParams:
     """Read a parameter file; keys it does not set keep their defaults."""
-    return params_from_dict(_read_toml(path), source=str(path))
+    return params_from_dict(read_toml(path), source=str(path))
 
 
 def save_params(params: RobotParams, path) -> None:
@@ -246,7 +248,7 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
 
 def load_gains(path) -> GainsFile:
     """Read and validate a gains file (schema ragnar-gains/1): ValueError naming the field."""
-    return gains_file_from_dict(_read_toml(path), source=str(path))
+    return gains_file_from_dict(read_toml(path), source=str(path))
 
 
 def save_gains(gf: GainsFile, path) -> None:

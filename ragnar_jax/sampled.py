@@ -5,6 +5,7 @@ Arrays are in the kernels' layout: one row per joint, (4, B).
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -12,22 +13,25 @@ import jax.numpy as jnp
 from .types import Array, Drive
 
 
-def counts_per_arm_radian(drive: Drive):
-    """Encoder counts per radian of arm angle: counts_per_rev * K / (2 pi)."""
-    return drive.counts_per_rev * drive.belt_ratio / (2.0 * jnp.pi)
+def counts_per_arm_rad(counts_per_rev, belt_ratio):
+    """Encoder counts per radian of arm angle: counts_per_rev * K / (2 pi).
+
+    Plain numbers or arrays: the simulation and `hil`'s drive units share this conversion.
+    """
+    return counts_per_rev * belt_ratio / (2.0 * math.pi)
 
 
 def encoder_theta(drive: Drive, theta, quantise: bool):
     """What the encoders report, as arm angles (rad): rounded to whole counts if `quantise`."""
     if not quantise:
         return theta
-    scale = counts_per_arm_radian(drive)
+    scale = counts_per_arm_rad(drive.counts_per_rev, drive.belt_ratio)
     return jnp.round(theta * scale) / scale
 
 
-def arm_torque_per_permille(drive: Drive):
-    """Arm torque (N m) of one per-mille step: rated * K / 1000."""
-    return drive.rated_torque * drive.belt_ratio / 1000.0
+def arm_nm_per_permille(rated_torque_nm, belt_ratio):
+    """Arm torque (N m) of one per-mille step of the drive's torque command: rated * K / 1000."""
+    return rated_torque_nm * belt_ratio / 1000.0
 
 
 def torque_command(drive: Drive, tau, quantise: bool):
@@ -36,7 +40,7 @@ def torque_command(drive: Drive, tau, quantise: bool):
 
     Saturation is on the per-mille value, as in the drive; returns arm torques (N m).
     """
-    step = arm_torque_per_permille(drive)
+    step = arm_nm_per_permille(drive.rated_torque, drive.belt_ratio)
     permille = tau / step
     if quantise:
         permille = jnp.round(permille)

@@ -12,6 +12,8 @@ import numpy as np
 
 Array = np.ndarray  # a jax.Array or numpy array; used only in annotations
 
+AXES = ("x", "y", "z", "phi")  # the task coordinates, in the order of a pose (MODEL.md section 1)
+
 
 class Geometry(NamedTuple):
     """Kinematic parameters, MODEL.md section 2."""

@@ -70,13 +70,13 @@ def test_delay_changes_the_response_and_is_differentiable(params):
 def test_quantisation_and_saturation(params):
     from ragnar_jax import sampled
 
-    step = float(sampled.arm_torque_per_permille(params.drive))
+    step = float(sampled.arm_nm_per_permille(params.drive.rated_torque, params.drive.belt_ratio))
     assert abs(step - 0.015) < 1e-12  # 3.5 mN m at the motor, 15 mN m at the arm
     limit = float(rj.arm_torque_limit(params))
     tau = jnp.array([[0.0074], [0.0076], [20.0], [-20.0]])
     out = np.asarray(sampled.torque_command(params.drive, tau, True))[:, 0]
     np.testing.assert_allclose(out, [0.0, step, limit, -limit], atol=1e-15)
-    cpr = float(sampled.counts_per_arm_radian(params.drive))
+    cpr = float(sampled.counts_per_arm_rad(params.drive.counts_per_rev, params.drive.belt_ratio))
     theta = jnp.array([[0.1], [-0.2], [1.0], [1e-5]])
     q = np.asarray(sampled.encoder_theta(params.drive, theta, True))
     assert np.allclose(q * cpr, np.round(q * cpr)) and np.abs(q - np.asarray(theta)).max() <= 0.5 / cpr
