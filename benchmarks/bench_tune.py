@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 import ragnar_jax as rj  # noqa: E402
-from design.job import run_tune  # noqa: E402
+from design.workflow import run_tune  # noqa: E402
 from design.spec import TuneSpec  # noqa: E402
 from design.tune import make_objective, sample_poses, scenario_set, transform_for  # noqa: E402
 

@@ -52,7 +52,8 @@ def cmd_info(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from design.journals import metrics_table, run_journals
+    from design.report import metrics_table, run_journals
+    from ragnar_jax.types import AXES
 
     params = _load_params(args.params)
     report = run_journals(params, args.journal, duration=args.duration, out_dir=args.out,
@@ -66,7 +67,7 @@ def cmd_report(args) -> int:
 
         over = 100 * np.asarray(hm["overshoot"], dtype=float)
         print("\nworkspace map (report gains, z = {:.2f} m, phi = {:g}):".format(hm["z"], hm["phi"]))
-        for a, name in enumerate(("x", "y", "z", "phi")):
+        for a, name in enumerate(AXES):
             ok = over[a][np.isfinite(over[a])]
             rng = f"{ok.min():6.1f} .. {ok.max():6.1f} %" if ok.size else "n/a"
             print(f"  {name:>3} step  overshoot {rng} over {ok.size} poses, "
@@ -94,7 +95,7 @@ def _load_spec(args):
 
 
 def cmd_tune(args) -> int:
-    from design.job import run_tune
+    from design.workflow import run_tune
 
     params = _load_params(args.params)
     spec = _load_spec(args)
@@ -103,7 +104,7 @@ def cmd_tune(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from design.job import run_sweep
+    from design.workflow import score_gains_file
     from ragnar_jax.io import load_gains, params_digest
 
     params = _load_params(args.params)
@@ -112,7 +113,7 @@ def cmd_sweep(args) -> int:
         print(f"note: {args.gains} was designed for other robot parameters "
               f"(sha256 {gf.params_sha256[:12]}...)", file=sys.stderr)
     spec = _load_spec(args).replace(control_period_s=gf.control_period_s)
-    run_sweep(params, gf.gains, spec)
+    score_gains_file(params, gf.gains, spec)
     return 0
 
 

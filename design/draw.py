@@ -12,6 +12,10 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from ragnar_jax.types import AXES
+
+from .plots import AXIS_COLOURS, LABELS, alive_mask
+
 ROD_SPACING = 0.05  # m between the two rods of a distal pair (drawing only)
 MOTOR_RADIUS = 0.032  # m (drawing only)
 MOTOR_LENGTH = 0.075  # m (drawing only)
@@ -276,8 +280,6 @@ def animate_run(params, journal: dict, k: int, path, frames: int = 50, dpi: int 
     from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-    from .plots import AXES, AXIS_COLOURS, LABELS, _alive
-
     if int(frames) != frames or frames < 2:
         raise ValueError(f"an animation needs at least 2 frames, got {frames}")
     run, trace = journal["runs"][k], journal["traces"][k]
@@ -286,7 +288,7 @@ def animate_run(params, journal: dict, k: int, path, frames: int = 50, dpi: int 
     start = np.asarray(run["start_pose"])
     t_end = t[-1]
     idx = np.unique(np.searchsorted(t, np.linspace(t[0], t_end, frames)).clip(0, len(t) - 1))
-    alive = _alive(t, run)
+    alive = alive_mask(t, run)
     last = int(np.flatnonzero(alive)[-1])
     shown = np.minimum(idx, last)  # after a divergence the state is frozen: show it frozen
     tips = np.array([robot_geometry(params, pose[i])["tool"][1] for i in shown])

@@ -13,9 +13,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from matplotlib.ticker import NullFormatter
 
-from .journals import REPORT_SIGNS, TEST_LOAD
+from ragnar_jax.types import AXES
 
-AXES = ("x", "y", "z", "phi")
 LABELS = ("x", "y", "z", "φ")
 UNITS = ("mm", "mm", "mm", "mrad")
 SCALE = 1e3  # m -> mm and rad -> mrad
@@ -39,7 +38,7 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _alive(t, run: dict):
+def alive_mask(t, run: dict):
     """Samples up to the divergence (the state is frozen after it); all if it never diverged."""
     t_div = run.get("t_diverged_s")
     return np.ones_like(t, bool) if not run["diverged"] or t_div is None else t <= t_div + 1e-12
@@ -91,7 +90,7 @@ def run_figure(journal: dict, k: int, path: Path) -> Path:
     t = np.asarray(trace["t"])
     pose = np.asarray(trace["pose"])
     start = np.asarray(run["start_pose"])
-    alive = _alive(t, run)
+    alive = alive_mask(t, run)
     err = start[None, :] - pose  # reference held at the start pose
     fig = _figure(13, 9.5, layout=None)  # a fixed layout: constrained layout costs seconds here
     axs = fig.subplots(4, 3, sharex=True)
@@ -192,6 +191,8 @@ def _comparison_panel(ax, journal: dict, a: int, cmap, legend: bool) -> bool:
     n = journal["journal"]
     runs, traces = journal["runs"], journal["traces"]
     loaded_any = any(r["axes"][AXES[a]]["wrench"] for r in runs)
+    if n == 9:
+        own_target = next(r for r in runs if r["name"] == "all axes")["axes"][AXES[a]]["target"]
     ys, marks = [], []
     for k, (run, trace) in enumerate(zip(runs, traces)):
         t, y, unit = _normalised(run, trace, a)
@@ -203,9 +204,8 @@ def _comparison_panel(ax, journal: dict, a: int, cmap, legend: bool) -> bool:
                 style = dict(color=AXIS_COLOURS[a], lw=2.0, label=f"{LABELS[a]} loaded alone")
             else:
                 # cross-talk, in units of this axis's own static deflection under its own test
-                # load (0.2 N or N m in the report's direction)
-                y = (np.asarray(trace["pose"])[:, a] - run["start_pose"][a]) / (
-                    TEST_LOAD * REPORT_SIGNS[a] / run["kp"][a])
+                # load, the target of this axis in the all-axes run
+                y = (np.asarray(trace["pose"])[:, a] - run["start_pose"][a]) / own_target
                 src = AXES.index(run["name"].split()[0])
                 style = dict(color=AXIS_COLOURS[src], lw=1.0, alpha=0.8,
                              label=f"{LABELS[src]} step (cross-talk)")
@@ -213,7 +213,7 @@ def _comparison_panel(ax, journal: dict, a: int, cmap, legend: bool) -> bool:
             if unit is not None and loaded_any:
                 continue
             style = dict(color=cmap[k], lw=1.6, label=_legend(run, None))
-        alive = _alive(t, run)
+        alive = alive_mask(t, run)
         ax.plot(t[alive], y[alive], **style)
         kk = np.flatnonzero(alive)
         if run["diverged"] and len(kk):

@@ -36,9 +36,8 @@ from ragnar_jax.simulate import Scenario, closed_loop
 from ragnar_jax.sweep import batch_sharding, sweep
 from ragnar_jax.workspace import reachable_poses
 
+from .journals import REPORT_SIGNS
 from .spec import TuneSpec
-
-STEP_SIGNS = np.array([1.0, -1.0, -1.0, 1.0])  # the report's +x, -y, -z, +phi
 
 
 class ScenarioSet(NamedTuple):
@@ -95,7 +94,7 @@ def scenario_set(spec: TuneSpec, poses, delays, record: bool = False) -> Scenari
     pidx = np.array([r[0] for r in rows])
     delay = np.array([r[1] for r in rows], dtype=float)
     axis = np.array([r[2] for r in rows])
-    step = STEP_SIGNS[axis] * np.asarray(spec.wrench, float)[axis]
+    step = np.asarray(REPORT_SIGNS)[axis] * np.asarray(spec.wrench, float)[axis]  # +x -y -z +phi
     wrench = np.zeros((len(rows), 4))
     wrench[np.arange(len(rows)), axis] = step
     start = np.asarray(poses, float)[pidx]
@@ -235,16 +234,16 @@ def optimizer_for(spec: TuneSpec):
 
 # ---------------------------------------------------------------- evaluation
 
-def evaluate(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec,
+def metrics_on_set(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec,
              config: ControllerConfig = ControllerConfig(), progress: bool = False) -> dict:
     """Exact metrics of gains on a scenario set (numpy), plus summary figures; "trajectory"
     holds the runs."""
-    return evaluate_sets(params, gains, [sset], spec, config, progress)[0]
+    return metrics_on_sets(params, gains, [sset], spec, config, progress)[0]
 
 
-def evaluate_sets(params, gains: Gains, sets, spec: TuneSpec,
+def metrics_on_sets(params, gains: Gains, sets, spec: TuneSpec,
                   config: ControllerConfig = ControllerConfig(), progress: bool = False) -> list:
-    """`evaluate` on each of several scenario sets with the same static settings, in one
+    """`metrics_on_set` on each of several scenario sets with the same static settings, in one
     sweep (one compilation)."""
     scn = jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]),
                                  *[s.scenarios for s in sets])
@@ -329,7 +328,7 @@ def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig = Cont
     gains = Gains(np.asarray(g.kp, np.float64), np.asarray(g.zeta, np.float64), spec.damping_law)
     held = heldout_set(params, spec, train_poses)
     train_rec = scenario_set(spec, train_poses, list(spec.delays_s), record=True)
-    train_metrics, heldout_metrics = evaluate_sets(params, gains, [train_rec, held], spec, config,
+    train_metrics, heldout_metrics = metrics_on_sets(params, gains, [train_rec, held], spec, config,
                                                    progress=progress)
     return TuneResult(gains, history, train_metrics, heldout_metrics, spec, held)
 

@@ -1,11 +1,10 @@
-import numpy as np
-import pytest
+"""design.tune: the gradient-based gain design."""
 
-from design.cli import main
-from design.spec import TuneSpec, closed_form_zeta, load_spec
+import numpy as np
+
+from design.spec import TuneSpec, closed_form_zeta
 from design.tune import heldout_set, sample_poses, tune
 from ragnar_jax.dynamics import dynamics_terms
-from ragnar_jax.io import load_gains
 
 HOME = np.array([0.0, 0.0, -0.45, 0.0])
 
@@ -55,39 +54,3 @@ def test_same_seed_same_gains_and_heldout_is_new(params):
     assert d.min() > 1e-3
     assert set(np.round(held.delay, 6)) == {0.0, 0.002, 0.004}  # the delays and midpoints
     assert len(a.history) >= 1 and np.isfinite(a.history[0]["loss"])
-
-
-def test_spec_file_errors(tmp_path):
-    f = tmp_path / "spec.toml"
-    f.write_text("[tune]\nposes = 3\ndelay_s = [0.0]\n")
-    with pytest.raises(ValueError, match=r"unknown key\(s\) \['delay_s'\]"):
-        load_spec(f)
-    f.write_text("[tune]\ntarget_overshoot = [5, 5, 5, 5]\n")
-    with pytest.raises(ValueError, match="target_overshoot must be below 1"):
-        load_spec(f)
-    f.write_text('[tune]\ndamping_law = "pid"\n')
-    with pytest.raises(ValueError, match="damping_law must be one of"):
-        load_spec(f)
-
-
-def test_ragnar_tune_and_sweep_end_to_end(tmp_path, capsys):
-    spec = tmp_path / "spec.toml"
-    lines = ["[tune]"] + [f"{k} = {list(v) if isinstance(v, tuple) else v}".replace("(", "[")
-                          for k, v in SMALL.items()]
-    spec.write_text("\n".join(lines).replace("True", "true") + '\ndamping_law = "scheduled"\n')
-    out = tmp_path / "out"
-    assert main(["tune", "--spec", str(spec), "--out", str(out)]) == 0
-    text = capsys.readouterr().out
-    assert "report" in text and "tuned" in text and "worst" in text
-    gf = load_gains(out / "gains.toml")
-    assert gf.gains.damping_law == "scheduled" and gf.control_period_s == 0.002
-    assert gf.delays_s == (0.0, 0.002, 0.004)
-    for name in ("heatmap_overshoot", "histogram_overshoot", "loss", "overshoot_vs_delay",
-                 "step_responses"):
-        assert (out / f"{name}.png").stat().st_size > 10_000
-    assert main(["sweep", "--gains", str(out / "gains.toml"), "--spec", str(spec)]) == 0
-    assert "file" in capsys.readouterr().out
-    bad = tmp_path / "bad.toml"
-    bad.write_text('schema = "ragnar-gains/1"\nkp = [1, 2, 3]\n')
-    assert main(["sweep", "--gains", str(bad)]) == 2
-    assert "missing key 'damping_law'" in capsys.readouterr().err

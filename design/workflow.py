@@ -1,4 +1,5 @@
-"""The main job: tune, verify, write the gains file and the plots, print the table."""
+"""The `ragnar tune` and `ragnar sweep` workflows: tune and verify, write the gains file and
+the plots, print the table; or score a gains file on the held-out set."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from ragnar_jax.io import GainsFile, params_digest, save_gains
 
 from . import tune_plots
 from .spec import TuneSpec
-from .tune import ScenarioSet, evaluate, format_table, heldout_set, summary_row, tune
+from .tune import (ScenarioSet, format_table, heldout_set, metrics_on_set, sample_poses, summary_row,
+                   tune)
 
 
 def gains_file(params, spec: TuneSpec, gains: Gains, heldout: dict, delays, command: str):
@@ -55,7 +57,7 @@ def run_tune(params, spec: TuneSpec, out: Path, command: str, progress: bool = T
     out.mkdir(parents=True, exist_ok=True)
     res = tune(params, spec, progress=progress)
     report = Gains.report()
-    base = evaluate(params, report, res.heldout, spec)
+    base = metrics_on_set(params, report, res.heldout, spec)
     rows = [summary_row("report", report, base), summary_row("tuned", res.gains, res.heldout_metrics)]
     delays = sorted(set(res.heldout.delay.tolist()))
     gf = gains_file(params, spec, res.gains, res.heldout_metrics, delays, command)
@@ -80,13 +82,11 @@ def run_tune(params, spec: TuneSpec, out: Path, command: str, progress: bool = T
     return summary
 
 
-def run_sweep(params, gains: Gains, spec: TuneSpec, progress: bool = True) -> list:
+def score_gains_file(params, gains: Gains, spec: TuneSpec, progress: bool = True) -> list:
     """Evaluate gains (and the report's) on the spec's held-out set and print the table."""
-    from .tune import sample_poses
-
     train_poses = sample_poses(params, spec, spec.poses, seed=spec.seed)
     held = heldout_set(params, spec, train_poses)
-    rows = [summary_row("report", Gains.report(), evaluate(params, Gains.report(), held, spec)),
-            summary_row("file", gains, evaluate(params, gains, held, spec, progress=progress))]
+    rows = [summary_row("report", Gains.report(), metrics_on_set(params, Gains.report(), held, spec)),
+            summary_row("file", gains, metrics_on_set(params, gains, held, spec, progress=progress))]
     print(format_table(rows))
     return rows
