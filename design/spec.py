@@ -67,7 +67,7 @@ class TuneSpec:
     divergence_weight: float = 1.0
     torque_weight: float = 1.0
     settle_weight: float = 0.2
-    precision: str = "float32"  # of the training runs (2.3x faster); held-out checks run in float64
+    precision: str = "float32"  # of the training runs (faster); held-out checks run in float64
 
     def replace(self, **kw) -> "TuneSpec":
         return dataclasses.replace(self, **kw).check()

@@ -52,23 +52,13 @@ def arms(params: RobotParams) -> Arms:
 
 
 def cos_sin(params: RobotParams, angle):
-    """(cos, sin) of an angle array, each computed once.
-
-    XLA on the CPU fused the two into every consumer, `optimization_barrier` or not (the
-    compiled program keeps none): the ~20 fused loops of one dynamics evaluation each
-    recomputed both (a sine costs about 35 multiply-adds there), a third of its time.
-    Computed inside a `lax.cond` they are materialised once. Both branches are the same
-    function, so the predicate never changes the result; it is `l_d == l_d` on the robot's
-    distal length: traced under `jit`, it cannot be folded away, and unlike a test on
-    `angle` it needs no reduction over a batch that may be sharded over devices. Constant
-    parameters fold the cond away (same numbers, no saving). Other platforms compute them
-    plainly.
-    """
+    """(cos, sin) of an angle array, computed once: on the CPU inside a `lax.cond` with equal
+    branches, since XLA would otherwise recompute both in every fused consumer. The predicate
+    `l_d == l_d` is traced under jit (not folded away) and needs no reduction over the batch."""
     key = jnp.asarray(params.geometry.distal_length)
     both = lambda a: (jnp.cos(a), jnp.sin(a))  # noqa: E731
     once = lambda a: jax.lax.cond(key == key, both, both, a)  # noqa: E731
-    # only on the CPU: a GPU computes a sine cheaply, and its conditionals read the
-    # predicate back to the host
+    # a GPU computes a sine cheaply, and its conditionals read the predicate back to the host
     return jax.lax.platform_dependent(angle, cpu=once, default=both)
 
 
@@ -174,9 +164,8 @@ def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
     geo, inr = params.geometry, params.inertia
     lp, grav = geo.proximal_length, inr.gravity
     md, mp = inr.distal_mass, inr.proximal_mass
-    # one barrier per layer, meant to keep XLA from fusing the shared kinematics (and below,
-    # each arm's accelerations) into every consumer; on the CPU (jax 0.10) the compiled
-    # dynamics are the same without them (same time, 2 flops less), see `cos_sin`
+    # one barrier per layer: the shared kinematics (and below, each arm's accelerations) are
+    # meant to be computed once, not fused into every consumer (for the sines see `cos_sin`)
     kin = jax.lax.optimization_barrier(kinematics(params, ar, z))
     phid = zd[3]
     phid2 = phid * phid
@@ -279,8 +268,7 @@ def stack_rows(rows):
     """Stack 4 (B,) rows into (4, B), each row computed once in its own vector loop.
 
     Built by in-place updates: from `jnp.stack`, XLA fuses the rows' whole expressions into
-    one concatenation whose per-element row select keeps the loop from vectorising (on one
-    device that fusion was a third of the closed-loop run; the run is 1.7x faster without it).
+    one concatenation whose per-element row select keeps the loop from vectorising.
     """
     rows = [jnp.asarray(r) for r in rows]
     out = jnp.zeros((len(rows),) + rows[0].shape, rows[0].dtype)

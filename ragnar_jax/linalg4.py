@@ -147,8 +147,7 @@ def sqrtm_spd_entries(a, a_inv, det, iterations: int = 8):
              for i in range(4)]
         return (y, m), None
 
-    # a loop, not unrolled: seven copies of the step made a sweep compile 1.6-2x longer and
-    # the B = 1 cycle of `hil` slower
+    # a loop, not unrolled: one traced step keeps compile time and the B = 1 cycle of `hil` short
     (y, _), _ = jax.lax.scan(step, (y, m), None, length=iterations - 1)
     return [[0.5 * (y[i][j] + y[j][i]) for j in range(4)] for i in range(4)]
 

@@ -14,8 +14,8 @@ def cpu_flags(devices: int | None = None) -> str:
     """XLA_FLAGS for the CPU backend: one host device per core, which `sweep` and `tune`
     shard their batches over. Flags already in $XLA_FLAGS win.
 
-    (`--xla_cpu_prefer_vector_width=512` was tried on AVX-512 and rejected: with jax 0.10.2
-    it miscompiles the batched controller, every run loses its FK estimate at t = 0.)
+    No vector-width flag: with jax 0.10.2 `--xla_cpu_prefer_vector_width=512` miscompiles the
+    batched controller (every run loses its FK estimate at t = 0).
     """
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" in flags:

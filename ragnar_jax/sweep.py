@@ -60,8 +60,8 @@ def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
     gains kp / zeta are (4,) for all scenarios or (N, 4), one row per scenario (use
     `product` for every gains-scenario pair). Returns a Trajectory of numpy arrays with
     leading axis N. chunk is rounded up to a multiple of the device count. dtype=float32
-    runs the whole simulation in single precision (about 2.5x faster on a CPU; overshoots
-    agree with float64 to about 0.1 percentage point, see the benchmark), default float64.
+    runs the whole simulation in single precision (faster; the benchmark `bench_sweep`
+    compares its overshoots with float64), default float64.
     """
     check_inputs(gains, scenarios)
     cparams = params if controller_params is None else controller_params
