@@ -1,5 +1,14 @@
 """ragnar_jax: a differentiable model of the Ragnar 3T1R parallel manipulator.
 
+Modules, each importing only modules before it in this list: `types` (data: parameter
+pytrees, AXES), `params` (defaults, checks), `batching` (input checks, batch layouts),
+`linalg4` (unrolled 4x4 algebra), `kernels` (the structure-of-arrays model: IK, Jacobians,
+M h g, FK Newton), `kinematics` (IK, FK, Jacobians for any batch shape), `dynamics`,
+`integrate` (RK4), `sampled` (encoders, torque commands, delay lines), `controller`,
+`simulate` (the closed loop), `sweep` (chunked, sharded); beside them `metrics`, `workspace`,
+`io` (the only module that touches files) and `runtime` (JAX settings for entry points).
+Nothing here imports `design` or `hil`.
+
 The model is meant for float64: call `jax.config.update("jax_enable_x64", True)` in your
 entry point (the `ragnar` command and the tests do). Importing this package changes no
 global JAX setting.
