@@ -117,6 +117,16 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def cmd_identify(args) -> int:
+    from design.identify import IdentifyOptions, run_identify
+
+    opts = IdentifyOptions(cutoff_hz=args.cutoff_hz, max_rel_se=args.max_rel_se)
+    run_identify(_load_params(args.params), args.signals, Path(args.out),
+                 command=" ".join(["ragnar"] + sys.argv[1:]),
+                 plots=None if args.plots is None else Path(args.plots), opts=opts)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ragnar_jax.controller import DAMPING_LAWS
 
@@ -160,6 +170,17 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--spec", help="tuning spec TOML (default: the built-in spec)")
     swp.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
     swp.set_defaults(func=cmd_sweep)
+    ident = sub.add_parser("identify", help="fit masses, inertias and friction to signal logs")
+    ident.add_argument("--signals", action="append", required=True,
+                       help="signal log (.npz) of a run; repeat for several")
+    ident.add_argument("--params", help="prior robot parameter TOML (default: the built-in robot)")
+    ident.add_argument("--out", required=True, help="identified parameter TOML to write")
+    ident.add_argument("--plots", help="folder for the measured/predicted torque plot")
+    ident.add_argument("--cutoff-hz", type=float, default=8.0,
+                       help="zero-phase low-pass on angles and torques (default 8 Hz)")
+    ident.add_argument("--max-rel-se", type=float, default=0.1,
+                       help="largest relative standard error of a fitted parameter (default 0.1)")
+    ident.set_defaults(func=cmd_identify)
     sub.add_parser("hil", help="run the controller on the drives (see `ragnar hil --help`)",
                    add_help=False)
     return parser

@@ -16,9 +16,15 @@ are errors that name the key and say what was expected.
 from __future__ import annotations
 
 import hashlib
+import io
+import os
+import tempfile
 import tomllib
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import tomli_w
@@ -48,6 +54,8 @@ def params_from_dict(data: dict, *, source: str = "parameters") -> RobotParams:
     schema = data.pop("schema", PARAMS_SCHEMA)
     if schema != PARAMS_SCHEMA:
         raise ValueError(f"{source}: schema must be {PARAMS_SCHEMA!r}, got {schema!r}")
+    if not isinstance(data.pop("provenance", {}), dict):  # where the numbers came from
+        raise ValueError(f"{source}: [provenance] must be a table")
     unknown = set(data) - set(SECTIONS)
     if unknown:
         raise ValueError(f"{source}: unknown section(s) {sorted(unknown)}; "
@@ -89,9 +97,14 @@ def load_params(path) -> RobotParams:
     return params_from_dict(read_toml(path), source=str(path))
 
 
-def save_params(params: RobotParams, path) -> None:
-    """Write every parameter to a TOML file that `load_params` reads back exactly."""
-    Path(path).write_text(tomli_w.dumps(params_to_dict(params)))
+def save_params(params: RobotParams, path, provenance: dict | None = None) -> None:
+    """Write every parameter to a TOML file that `load_params` reads back exactly, with an
+    optional [provenance] table (`load_provenance`). Written to a temporary file and renamed,
+    so a failure leaves no partial file."""
+    data = params_to_dict(params)
+    if provenance is not None:
+        data["provenance"] = provenance
+    _write_atomic(path, tomli_w.dumps(data).encode())
 
 
 def params_digest(params: RobotParams) -> str:
@@ -256,3 +269,142 @@ def save_gains(gf: GainsFile, path) -> None:
     data = gains_file_to_dict(gf)
     gains_file_from_dict(data, source="gains to save")  # never write a file we would reject
     Path(path).write_text(tomli_w.dumps(data))
+
+
+# ---------------------------------------------------------------- provenance, signal logs
+
+def _write_atomic(path, data: bytes) -> None:
+    """Write `data` to a temporary file beside `path`, then rename it over `path`."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_provenance(path) -> dict:
+    """The [provenance] table of a parameter file ({} when it has none)."""
+    return dict(_read_toml(path).get("provenance", {}))
+
+
+def file_sha256(path) -> str:
+    """sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+#: Keys of a HIL signal log (`hil.loop.SignalLog.save`) that identification needs.
+SIGNAL_KEYS = ("t_s", "counts", "theta", "tau_cmd_nm", "torque_permille", "tpdo_fresh", "pose")
+
+
+class Signals(NamedTuple):
+    """A validated signal log: N cycles of 4 drives, in the units of `hil.loop.SignalLog`."""
+
+    source: str  # the path it was read from
+    sha256: str  # of the file
+    t_s: np.ndarray  # (N,) s, strictly increasing
+    counts: np.ndarray  # (N, 4) encoder counts (motor side)
+    theta: np.ndarray  # (N, 4) rad, arm angles
+    tau_cmd_nm: np.ndarray  # (N, 4) N m requested (before clamping; NaN where none)
+    torque_permille: np.ndarray  # (N, 4) per mille of rated torque, what was sent
+    tpdo_fresh: np.ndarray  # (N, 4) bool, the feedback of that cycle arrived in time
+    pose: np.ndarray  # (N, 4) the controller's pose estimate (NaN where none)
+    meta: dict  # meta_* entries, without the prefix
+
+
+def save_signals(path, arrays: dict, meta: dict) -> None:
+    """Write a signal log in the layout of `hil.loop.SignalLog.save` (NPZ, meta_ keys for
+    `meta`), atomically."""
+    data = {key: np.asarray(value) for key, value in arrays.items()}
+    data.update({f"meta_{key}": np.asarray(value) for key, value in meta.items()})
+    buf = io.BytesIO()
+    np.savez(buf, **data)
+    _write_atomic(path, buf.getvalue())
+
+
+def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
+    """Read and validate a HIL signal log (NPZ). Refuses, with a ValueError that names the
+    file and the problem: an unreadable or truncated file, missing keys, wrong shapes or
+    number of drives, too few cycles, non-finite or non-monotonic time, non-finite angles or
+    torques, angles that disagree with the counts, a dry run (no torque was sent), and, when
+    `drive` (a ragnar_jax Drive) is given, drive units other than its own."""
+    source = str(path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            data = {key: npz[key] for key in npz.files}
+    except FileNotFoundError:
+        raise ValueError(f"{source}: no such signal log") from None
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error) as err:
+        raise ValueError(f"{source}: not a readable NPZ signal log (truncated or corrupt?): "
+                         f"{err}") from None
+    missing = [key for key in SIGNAL_KEYS if key not in data]
+    if missing:
+        raise ValueError(f"{source}: missing key(s) {missing}; a signal log of hil.loop has "
+                         f"{list(SIGNAL_KEYS)}")
+    t = np.asarray(data["t_s"])
+    if t.ndim != 1 or not np.issubdtype(t.dtype, np.number):
+        raise ValueError(f"{source}: t_s must be a 1-d array of seconds, got shape {t.shape}")
+    n = t.shape[0]
+    if n < 10:
+        raise ValueError(f"{source}: only {n} cycles logged; too few to identify anything")
+    for key in SIGNAL_KEYS[1:]:
+        arr = np.asarray(data[key])
+        if arr.ndim != 2 or arr.shape[0] != n:
+            raise ValueError(f"{source}: {key} has shape {arr.shape}, expected ({n}, "
+                             f"{n_drives}) like t_s ({n} cycles)")
+        if arr.shape[1] != (4 if key == "pose" else n_drives):
+            raise ValueError(f"{source}: {key} has {arr.shape[1]} columns, expected "
+                             f"{4 if key == 'pose' else n_drives} "
+                             f"({'x, y, z, phi' if key == 'pose' else 'one per drive'})")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"{source}: t_s holds NaN or inf at cycle "
+                         f"{int(np.argmin(np.isfinite(t)))}")
+    steps = np.diff(t)
+    if np.any(steps <= 0):
+        k = int(np.argmax(steps <= 0))
+        raise ValueError(f"{source}: t_s is not strictly increasing at cycle {k + 1} "
+                         f"({t[k]!r} -> {t[k + 1]!r} s)")
+    theta = np.asarray(data["theta"], dtype=np.float64)
+    permille = np.asarray(data["torque_permille"], dtype=np.float64)
+    for key, arr in (("theta", theta), ("torque_permille", permille),
+                     ("counts", np.asarray(data["counts"], dtype=np.float64))):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            k, i = np.argwhere(bad)[0]
+            raise ValueError(f"{source}: {key} holds NaN or inf (cycle {k}, drive {i + 1})")
+    meta = {key[5:]: data[key] for key in data if key.startswith("meta_")}
+    if bool(np.asarray(meta.get("dry_run", False))):
+        raise ValueError(f"{source}: a dry run (zero torque was sent); nothing to identify")
+    units = {"counts_per_rev": "counts_per_rev", "belt_ratio": "belt_ratio",
+             "rated_torque_nm": "rated_torque"}
+    if drive is not None:
+        for key, field_ in units.items():
+            if key in meta:
+                logged, ours = float(np.asarray(meta[key])), float(np.asarray(getattr(drive, field_)))
+                if not np.isclose(logged, ours, rtol=1e-9):
+                    raise ValueError(f"{source}: logged with {key} = {logged:g}, but the robot "
+                                     f"parameters have drive.{field_} = {ours:g}")
+        per_rad = float(np.asarray(drive.counts_per_rev * drive.belt_ratio)) / (2 * np.pi)
+        offsets = np.asarray(meta.get("zero_offset_counts", np.zeros(n_drives)), dtype=np.float64)
+        if offsets.shape != (n_drives,):
+            raise ValueError(f"{source}: meta zero_offset_counts has shape {offsets.shape}, "
+                             f"expected ({n_drives},)")
+        expect = (np.asarray(data["counts"], dtype=np.float64) - offsets) / per_rad
+        off = np.abs(expect - theta)
+        if off.max() > 0.5 / per_rad:
+            k, i = np.unravel_index(np.argmax(off), off.shape)
+            raise ValueError(f"{source}: theta disagrees with counts at cycle {k}, drive "
+                             f"{i + 1} ({theta[k, i]:.6f} rad against {expect[k, i]:.6f} rad "
+                             f"from the counts): mismatched drive units or a corrupt log")
+    return Signals(source, file_sha256(path), t.astype(np.float64),
+                   np.asarray(data["counts"]), theta,
+                   np.asarray(data["tau_cmd_nm"], dtype=np.float64), permille,
+                   np.asarray(data["tpdo_fresh"], dtype=bool),
+                   np.asarray(data["pose"], dtype=np.float64), meta)

@@ -1,0 +1,247 @@
+"""Excitation for identification: a safe multi-sine reference and a virtual run of it.
+
+`reference(spec, t)` is a sum of sines per task axis around a centre pose, faded in and out
+so it starts and ends at rest. Every axis has its own frequencies (no two axes share one),
+so the motion is rich enough to separate the masses, inertias and per-arm friction of
+`ragnar_jax.identification`. `check_reference` refuses a reference that leaves the workspace
+box or comes near a singularity (MODEL.md 5.1: the parallel measure reaches 0 on a band near
+x = 0.03-0.07 m at z = -0.45 m; the default centre sits at x = -0.06 m, clear of it).
+
+`simulate_log` runs the reference on a virtual robot: the impedance controller of
+`ragnar_jax.controller` (with its own model, the prior) on quantised encoders, per-mille
+torque commands, and an RK4 plant (with the plant's own, hidden parameters). It returns the
+arrays of a HIL signal log (`hil.loop.SignalLog`), so `ragnar identify` reads a virtual run
+and a real one alike; the torque stays inside `torque_margin` of the drive limit or the run
+is refused. A later `ragnar hil --excite` can run the same `reference` on the drives.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ragnar_jax import kernels, sampled
+from ragnar_jax.controller import ControllerConfig, control_update, home_masses, init_state
+from ragnar_jax.integrate import plant_step
+from ragnar_jax.kinematics import inverse_kinematics, singularity_measures
+from ragnar_jax.types import RobotParams
+
+
+@dataclass(frozen=True)
+class ExcitationSpec:
+    """A multi-sine excitation. Poses are [x, y, z, phi] (m, m, m, rad).
+
+    amplitude: peak deviation from `centre` per axis (the sum of its sines is scaled to it);
+    base_hz: frequency grid step; the sines of axis a sit at base_hz * (a + 1 + 4 k),
+    k = 0..sines-1, with seeded random phases; fade_s: raised-cosine fade in and out.
+    Control: period_s (the HIL cycle, 1 ms by default), kp (N/m, N m/rad) and zeta of the
+    `mass` damping law, stiff enough to follow the reference; velocity_cutoff_hz low-passes
+    the controller's velocity estimate (the raw difference of encoder counts is coarse).
+    """
+
+    centre: tuple = (-0.06, 0.0, -0.42, 0.0)
+    amplitude: tuple = (0.04, 0.07, 0.06, 0.15)
+    base_hz: float = 0.1
+    sines: int = 4
+    duration_s: float = 20.0
+    fade_s: float = 1.0
+    seed: int = 0
+    period_s: float = 1e-3
+    kp: tuple = (400.0, 400.0, 400.0, 4.0)
+    zeta: float = 0.7
+    velocity_cutoff_hz: float = 40.0
+    torque_margin: float = 0.8  # largest |command| as a share of the drive limit
+    serial_margin: float = 0.1
+    parallel_margin: float = 0.05
+
+    def replace(self, **kw) -> "ExcitationSpec":
+        return dataclasses.replace(self, **kw)
+
+    def times(self) -> np.ndarray:
+        n = int(round(self.duration_s / self.period_s))
+        return np.arange(n) * self.period_s
+
+
+def _fade(spec: ExcitationSpec, t):
+    up = np.clip(t / spec.fade_s, 0.0, 1.0)
+    down = np.clip((spec.duration_s - spec.period_s - t) / spec.fade_s, 0.0, 1.0)
+    return 0.5 * (1 - np.cos(np.pi * up)) * 0.5 * (1 - np.cos(np.pi * down))
+
+
+def reference(spec: ExcitationSpec, t) -> np.ndarray:
+    """Reference poses (N, 4) at times t (N,) s."""
+    t = np.asarray(t, dtype=np.float64)
+    rng = np.random.default_rng(spec.seed)
+    grid = np.arange(0.0, spec.duration_s, 1e-2)
+    out = np.tile(np.asarray(spec.centre, dtype=np.float64), (t.size, 1))
+    for a in range(4):
+        freqs = spec.base_hz * (a + 1 + 4 * np.arange(spec.sines))
+        phases = rng.uniform(0, 2 * np.pi, spec.sines)
+        weights = 1.0 / np.sqrt(freqs / freqs[0])  # less displacement at higher frequency
+        wave = lambda tt: np.sin(2 * np.pi * freqs * tt[:, None] + phases) @ weights  # noqa
+        peak = np.max(np.abs(wave(grid)))
+        out[:, a] += spec.amplitude[a] * wave(t) / peak * _fade(spec, t)
+    return out
+
+
+def check_reference(params: RobotParams, spec: ExcitationSpec) -> np.ndarray:
+    """The reference on the control grid (N, 4), or ValueError if it is unsafe: outside the
+    workspace box, unreachable, or nearer a singularity than the spec's margins."""
+    ref = reference(spec, spec.times())
+    lo, hi = np.asarray(params.workspace.lower), np.asarray(params.workspace.upper)
+    if np.any(ref < lo) or np.any(ref > hi):
+        bad = np.argwhere((ref < lo) | (ref > hi))[0]
+        raise ValueError(f"excitation leaves the workspace box on axis {'xyzp'[bad[1]]} at "
+                         f"t = {spec.times()[bad[0]]:.3f} s: pose {ref[bad[0]].tolist()}")
+    coarse = ref[:: max(1, int(round(0.01 / spec.period_s)))]
+    if not bool(np.all(np.asarray(inverse_kinematics(params, coarse).reachable))):
+        raise ValueError("excitation reaches an unreachable pose; reduce the amplitude")
+    serial, parallel = (np.asarray(m) for m in singularity_measures(params, coarse))
+    if serial.min() < spec.serial_margin or parallel.min() < spec.parallel_margin:
+        k = int(np.argmin(np.minimum(serial / spec.serial_margin, parallel / spec.parallel_margin)))
+        raise ValueError(f"excitation comes near a singularity at pose {coarse[k].tolist()} "
+                         f"(serial {serial[k]:.3f}, parallel {parallel[k]:.3f}; margins "
+                         f"{spec.serial_margin}, {spec.parallel_margin})")
+    return ref
+
+
+def _closed_loop(plant, cparams, kp, zeta, config, ref, start, period, quantise):
+    ar_p, ar_c = kernels.arms(plant), kernels.arms(cparams)
+    drive = plant.drive
+    step = sampled.arm_torque_per_permille(drive)
+    m_home = home_masses(cparams)[:, None]
+    col = lambda v: jnp.asarray(v)[:, None]  # noqa: E731
+
+    def measure(z):
+        theta = kernels.joint_angles(kernels.kinematics(plant, ar_p, z))
+        return sampled.encoder_theta(drive, theta, quantise)
+
+    z0 = col(start)
+    theta0 = measure(z0)
+    ctrl0 = init_state(cparams, z0, theta0)
+
+    def cycle(carry, r):
+        z, zd, ctrl = carry
+        theta = measure(z)
+        ctrl, out = control_update(cparams, ar_c, "mass", col(kp), col(zeta), m_home, config,
+                                   ctrl, theta, r[:, None], period)
+        permille = out.tau / step
+        permille = jnp.round(permille) if quantise else permille
+        permille = jnp.clip(permille, -drive.max_torque_permille, drive.max_torque_permille)
+        z1, zd1, disc = plant_step(plant, ar_p, tuple(z), tuple(zd), permille * step,
+                                   (0.0, 0.0, 0.0, 0.0), period)
+        z1, zd1 = kernels.stack_rows(z1), kernels.stack_rows(zd1)
+        ok = out.fk_ok[0] & (disc[0] >= 0)
+        return (z1, zd1, ctrl), (theta[:, 0], out.tau[:, 0], permille[:, 0], ctrl.pose[:, 0],
+                                 z[:, 0], ok)
+
+    _, rows = jax.lax.scan(cycle, (z0, jnp.zeros_like(z0), ctrl0), ref)
+    return rows
+
+
+_closed_loop_jit = jax.jit(_closed_loop, static_argnames=("config", "period", "quantise"))
+
+
+def simulate_log(plant: RobotParams, controller_params: RobotParams, spec: ExcitationSpec,
+                 quantise: bool = True) -> tuple[dict, dict]:
+    """Run the excitation on a virtual robot whose true parameters are `plant`; the controller
+    uses `controller_params`. Returns (arrays, meta) in the layout of a HIL signal log
+    (`ragnar_jax.io.save_signals` writes them); also `true_pose` (N, 4) in arrays, which a
+    real log lacks. ValueError if the reference is unsafe, the run failed, or the torque
+    went past the spec's margin."""
+    ref = check_reference(controller_params, spec)
+    # the controller holds no velocity reference (it damps toward rest); leading the pose
+    # reference by K_v / K_p times its rate makes K_p e + K_v (0 - z_dot) the tracking law
+    # K_p (r - z) + K_v (r_dot - z_dot) of the `mass` law exactly
+    kp = np.asarray(spec.kp, dtype=np.float64)
+    kv = 2.0 * spec.zeta * np.sqrt(kp * np.asarray(home_masses(controller_params)))
+    ref_cmd = ref + kv / kp * np.gradient(ref, spec.period_s, axis=0)
+    config = ControllerConfig(fk_iterations=3, cutoff_hz=spec.velocity_cutoff_hz)
+    theta, tau, permille, est, true_pose, ok = (np.asarray(a) for a in _closed_loop_jit(
+        plant, controller_params, jnp.asarray(kp), jnp.full(4, spec.zeta), config,
+        jnp.asarray(ref_cmd), jnp.asarray(ref[0]), spec.period_s,
+        quantise))
+    if not ok.all():
+        k = int(np.argmin(ok))
+        raise ValueError(f"virtual excitation failed at t = {k * spec.period_s:.3f} s "
+                         f"(FK lost or singular)")
+    limit = float(plant.drive.max_torque_permille)
+    peak = float(np.max(np.abs(permille)))
+    if peak > spec.torque_margin * limit:
+        raise ValueError(f"excitation needs {peak:.0f} per mille, more than "
+                         f"{spec.torque_margin:.0%} of the {limit:.0f} per mille limit")
+    drive = plant.drive
+    per_rad = float(sampled.counts_per_arm_radian(drive))
+    counts = np.rint(theta * per_rad).astype(np.int64)
+    n = theta.shape[0]
+    t = spec.times()
+    arrays = {
+        "t_s": t, "t_sync_s": t, "cycle_period_s": np.full(n, spec.period_s),
+        "tpdo_wait_s": np.zeros(n), "compute_s": np.zeros(n),
+        "counts": counts, "velocity_raw": np.zeros((n, 4), np.int64),
+        "theta": counts / per_rad, "tau_cmd_nm": tau,
+        "torque_permille": permille.astype(np.int64) if quantise else permille,
+        "statusword": np.full((n, 4), 0x27, np.int64), "tpdo_fresh": np.ones((n, 4), bool),
+        "pose": est, "true_pose": true_pose,
+    }
+    meta = {"period_s": spec.period_s, "node_ids": np.array([1, 2, 3, 4]), "dry_run": False,
+            "paced": False, "trip": "", "error": "",
+            "torque_limit_permille": limit, "counts_per_rev": float(drive.counts_per_rev),
+            "belt_ratio": float(drive.belt_ratio), "rated_torque_nm": float(drive.rated_torque),
+            "zero_offset_counts": np.zeros(4, np.int64), "source": "virtual excitation"}
+    return arrays, meta
+
+
+def hold_arm_poses(params: RobotParams, spec: ExcitationSpec, arm: int) -> np.ndarray:
+    """The spec's reference (N, 4) with z re-solved at every sample so that arm `arm` (0..3)
+    keeps its starting angle: x, y and phi move, that arm never does."""
+    ref = reference(spec, spec.times())
+    theta0 = np.asarray(inverse_kinematics(params, ref[0]).theta)[arm]
+
+    def angle(pose):
+        return inverse_kinematics(params, pose).theta[..., arm]
+
+    def newton(pose, _):
+        f = angle(pose) - theta0
+        df = jax.vmap(jax.grad(lambda p: angle(p)))(pose)[:, 2]
+        return pose.at[:, 2].add(-f / df), None
+
+    poses, _ = jax.lax.scan(newton, jnp.asarray(ref), None, length=8)
+    return np.asarray(poses)
+
+
+def prescribed_log(plant: RobotParams, poses, period_s: float, quantise: bool = True
+                   ) -> tuple[dict, dict]:
+    """A signal log of a prescribed motion: poses (N, 4) on a grid of period_s, driven by
+    exactly the torques the plant's inverse dynamics asks for (computed torque, perfect
+    tracking), encoders and torques quantised as the drives would. No controller and no
+    integration: for tests whose point is a motion no closed loop makes exactly (an arm
+    held still)."""
+    from ragnar_jax.identification import arm_torques
+
+    poses = np.asarray(poses, dtype=np.float64)
+    pose_dot = np.gradient(poses, period_s, axis=0, edge_order=2)
+    pose_ddot = np.gradient(pose_dot, period_s, axis=0, edge_order=2)
+    tau = np.asarray(arm_torques(plant, jnp.asarray(poses), jnp.asarray(pose_dot),
+                                 jnp.asarray(pose_ddot)))
+    drive = plant.drive
+    step = float(sampled.arm_torque_per_permille(drive))
+    permille = np.clip(np.rint(tau / step) if quantise else tau / step,
+                       -float(drive.max_torque_permille), float(drive.max_torque_permille))
+    theta = np.asarray(inverse_kinematics(plant, poses).theta)
+    per_rad = float(sampled.counts_per_arm_radian(drive))
+    counts = np.rint(theta * per_rad).astype(np.int64)
+    n = poses.shape[0]
+    t = np.arange(n) * period_s
+    arrays = {"t_s": t, "counts": counts, "theta": counts / per_rad, "tau_cmd_nm": tau,
+              "torque_permille": permille.astype(np.int64) if quantise else permille,
+              "tpdo_fresh": np.ones((n, 4), bool), "pose": poses, "true_pose": poses}
+    meta = {"period_s": period_s, "dry_run": False, "trip": "",
+            "counts_per_rev": float(drive.counts_per_rev), "belt_ratio": float(drive.belt_ratio),
+            "rated_torque_nm": float(drive.rated_torque),
+            "zero_offset_counts": np.zeros(4, np.int64), "source": "prescribed motion"}
+    return arrays, meta

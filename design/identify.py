@@ -1,0 +1,382 @@
+"""`ragnar identify`: fit the robot's masses, inertias and friction to logged runs.
+
+Method: inverse-dynamics residual. From each signal log, the arm angles (encoder counts) are
+low-passed with a zero-phase Butterworth filter, taken through forward kinematics, and
+differentiated twice; the torque actually sent (per mille of rated torque, through the belt)
+goes through the same filter, so the filter's own distortion cancels to first order. The
+residual is measured minus predicted arm torque,
+
+    tau - J^T (M(z) z_ddot + h(z, z_dot) + g(z)) - f(theta_dot),
+
+evaluated on the differentiable kernels (`ragnar_jax.identification.arm_torques`). Why this and
+not simulation error over windows: the robot is fully actuated, so every logged sample gives
+four equations without integrating anything; the residual is linear in every mass, inertia
+and friction coefficient (the nonlinearity left is the reparametrisation that keeps them
+physical), so the fit has one minimum and its Jacobian gives the identifiability analysis
+directly; and a simulation of the closed loop would need the controller, the delays and the
+quantisation right too, and drifts (the impedance controller is soft) so that windows must be
+short anyway. The price is the bias of differentiating quantised encoders, which the filter
+keeps small at the excitation's frequencies (a few Hz against an 8 Hz cutoff;
+at 20 Hz the closed loop's own jitter leaks in and the residual grows fivefold).
+
+The samples are thinned to about two per filter cutoff period (`decimate`) so that the
+residuals are roughly independent and the standard errors below are honest.
+
+Identifiability: the Jacobian of the residual with respect to the physical parameters, its
+columns scaled by each parameter's typical magnitude (`Parameter.scale`, or the prior if
+larger), gives the Fisher information. Parameters whose relative standard error exceeds
+`max_rel_se` are dropped one at a time, the worst first (a parameter with no information,
+such as friction on an arm that never moved, has an infinite one), and keep their prior
+values. Only the rest are fitted: Levenberg-Marquardt (optimistix), in variables where the
+parameters stay physical (masses and inertias scale * exp(u), friction scale * softplus(u)).
+The report gives, at the solution, each parameter's standard error, the correlations, and the
+singular directions of the scaled Jacobian (which combinations the data pins down best and
+worst).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from scipy import signal as sps
+
+import ragnar_jax as rj
+from ragnar_jax import identification as idn
+from ragnar_jax.io import Signals, load_signals, save_params
+from ragnar_jax.kinematics import forward_kinematics_cold
+from ragnar_jax.sampled import arm_torque_per_permille
+from ragnar_jax.types import RobotParams
+
+
+@dataclass(frozen=True)
+class IdentifyOptions:
+    """cutoff_hz: zero-phase low-pass (4th-order Butterworth) on angles and torques;
+    decimate: keep every n-th sample (None: about two per cutoff period); edge_s: dropped at
+    the start and end of a log and around stale feedback (filter transients); max_rel_se:
+    largest relative standard error (against max(|prior|, typical scale)) of a parameter
+    that is fitted; names: the candidate parameters (default: all of
+    `identification.PARAMETERS`)."""
+
+    cutoff_hz: float = 8.0
+    decimate: int | None = None
+    edge_s: float = 0.3
+    max_rel_se: float = 0.1
+    names: tuple = idn.PARAMETER_NAMES
+    max_steps: int = 100
+
+    def check(self) -> "IdentifyOptions":
+        if not self.cutoff_hz > 0:
+            raise ValueError(f"cutoff_hz must be > 0, got {self.cutoff_hz}")
+        if self.decimate is not None and self.decimate < 1:
+            raise ValueError(f"decimate must be >= 1, got {self.decimate}")
+        if not self.max_rel_se > 0:
+            raise ValueError(f"max_rel_se must be > 0, got {self.max_rel_se}")
+        for name in self.names:
+            idn.parameter(name)
+        return self
+
+
+@dataclass
+class Prepared:
+    """One log, ready for the residual: the thinned samples and, for plots, full-rate ones."""
+
+    source: str
+    sha256: str
+    data: idn.MotionData  # thinned samples
+    t_s: np.ndarray  # times of the thinned samples
+    cycles: int
+
+
+def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepared:
+    """Filtered, differentiated and thinned samples of one signal log (see the module
+    docstring). ValueError if the log is too short for the filter or FK fails on it."""
+    t = sig.t_s
+    period = float(np.median(np.diff(t)))
+    if np.max(np.abs(np.diff(t) - period)) > 0.01 * period:
+        raise ValueError(f"{sig.source}: cycles are not evenly spaced (period {period:g} s, "
+                         f"steps {np.diff(t).min():g}..{np.diff(t).max():g} s); identify needs "
+                         f"the nominal cycle times t_s = k * period")
+    fs = 1.0 / period
+    if opts.cutoff_hz >= 0.5 * fs:
+        raise ValueError(f"cutoff {opts.cutoff_hz} Hz is above the Nyquist frequency "
+                         f"{0.5 * fs:g} Hz of {sig.source}")
+    edge = int(np.ceil(opts.edge_s * fs))
+    n = t.size
+    if n < 4 * edge + 10:
+        raise ValueError(f"{sig.source}: {n} cycles ({n * period:.2f} s) is too short; "
+                         f"identify needs well over {4 * opts.edge_s:.1f} s of motion")
+    step = float(arm_torque_per_permille(params.drive))
+    sent = sig.torque_permille * step
+    # a command is held for one cycle (zero-order hold): centred on the sample it lies
+    # half a cycle later, so the sample at t_k sees the mean of commands k-1 and k
+    tau = np.concatenate([sent[:1], 0.5 * (sent[1:] + sent[:-1])])
+    b, a = sps.butter(4, opts.cutoff_hz / (0.5 * fs))
+    theta_f = sps.filtfilt(b, a, sig.theta, axis=0)
+    tau_f = sps.filtfilt(b, a, tau, axis=0)
+    start = sig.pose[0]
+    if not np.all(np.isfinite(start)):  # no estimate logged: a cold start (slower to compile)
+        cold = forward_kinematics_cold(params, theta_f[0])
+        if not bool(cold.converged):
+            raise ValueError(f"{sig.source}: forward kinematics finds no pose for the first "
+                             f"angles {sig.theta[0].tolist()} rad")
+        start = np.asarray(cold.pose)
+    pose, residual = (np.asarray(x) for x in idn.track_poses(params, theta_f, start))
+    if not np.all(residual < 1e-8):
+        k = int(np.argmax(~(residual < 1e-8)))
+        raise ValueError(f"{sig.source}: forward kinematics lost the pose at cycle {k} "
+                         f"(residual {residual[k]:.2e} m)")
+    pose_dot = np.gradient(pose, period, axis=0)
+    pose_ddot = np.gradient(pose_dot, period, axis=0)
+    valid = np.ones(n, bool)
+    valid[:edge] = valid[-edge:] = False
+    stale = ~sig.tpdo_fresh.all(axis=1)
+    if str(np.asarray(sig.meta.get("trip", ""))):
+        stale[-1] = True  # the cycle that tripped sent no torque
+    for k in np.flatnonzero(stale):
+        valid[max(0, k - edge): k + edge + 1] = False
+    thin = opts.decimate or max(1, int(round(0.5 * fs / opts.cutoff_hz)))
+    keep = np.flatnonzero(valid)[::thin]
+    if keep.size < 20:
+        raise ValueError(f"{sig.source}: only {keep.size} usable samples after dropping "
+                         f"stale feedback and filter edges")
+    data = idn.MotionData(pose[keep], pose_dot[keep], pose_ddot[keep], tau_f[keep])
+    return Prepared(sig.source, sig.sha256, data, t[keep], n)
+
+
+def _concat(parts) -> idn.MotionData:
+    return idn.MotionData(*(jnp.asarray(np.concatenate(x)) for x in zip(*[p.data for p in parts])))
+
+
+# ---------------------------------------------------------------- fit and report
+
+@dataclass
+class Report:
+    names: tuple  # candidate parameters
+    prior: np.ndarray  # (n,)
+    value: np.ndarray  # (n,) identified (prior where not identifiable)
+    identifiable: np.ndarray  # (n,) bool
+    std_error: np.ndarray  # (n,) at the solution (over the identifiable set; inf otherwise)
+    rel_std_error: np.ndarray  # (n,) against max(|prior|, scale)
+    correlation: np.ndarray  # (k, k) among the identifiable ones
+    singular_values: np.ndarray  # of the column-scaled Jacobian of the identifiable set
+    directions: np.ndarray  # (k, k) right singular vectors, rows
+    rms_prior_nm: float  # torque residual RMS with the prior
+    rms_fit_nm: float  # with the identified values
+    samples: int  # thinned samples used (4 residuals each)
+    solver_steps: int
+    solver_result: str
+    wall_s: float
+    params: RobotParams = field(repr=False, default=None)
+
+    def table(self) -> str:
+        lines = [f"{'parameter':<30}{'prior':>12}{'identified':>12}{'std err':>11}"
+                 f"{'rel':>8}  status"]
+        for j, name in enumerate(self.names):
+            ok = self.identifiable[j]
+            se = f"{self.std_error[j]:11.3g}" if ok else f"{'-':>11}"
+            rel = (f"{100 * self.rel_std_error[j]:7.2f}%" if self.rel_std_error[j] < 10
+                   else f"{'>1000%':>8}")
+            lines.append(f"{name:<30}{self.prior[j]:12.5g}{self.value[j]:12.5g}{se}{rel}  "
+                         f"{'identified' if ok else 'unidentifiable: kept prior'}")
+        lines.append(f"torque residual RMS: {1e3 * self.rms_prior_nm:.2f} mN m with the prior, "
+                     f"{1e3 * self.rms_fit_nm:.2f} mN m identified ({self.samples} samples x 4 "
+                     f"arms; {self.solver_steps} LM steps, {self.solver_result})")
+        ids = [n for n, ok in zip(self.names, self.identifiable) if ok]
+        if len(ids) > 1:
+            corr = self.correlation.copy()
+            np.fill_diagonal(corr, 0.0)
+            i, j = np.unravel_index(np.argmax(np.abs(corr)), corr.shape)
+            lines.append(f"strongest correlation: {ids[i]} / {ids[j]} {corr[i, j]:+.3f}")
+            sv = self.singular_values
+            weak = self.directions[-1]
+            top = np.argsort(-np.abs(weak))[:3]
+            combo = " ".join(f"{weak[k]:+.2f} {ids[k]}" for k in top)
+            lines.append(f"scaled Jacobian singular values {sv[0]:.3g} .. {sv[-1]:.3g} "
+                         f"(condition {sv[0] / sv[-1]:.3g}); weakest combination: {combo}")
+        return "\n".join(lines)
+
+    def provenance(self) -> dict:
+        ids = [n for n, ok in zip(self.names, self.identifiable) if ok]
+        return {
+            "fit_rms_nm": float(self.rms_fit_nm),
+            "prior_rms_nm": float(self.rms_prior_nm),
+            "samples": int(self.samples),
+            "identified": ids,
+            "unidentifiable": [n for n, ok in zip(self.names, self.identifiable) if not ok],
+            "std_error": {n: float(self.std_error[j]) for j, n in enumerate(self.names)
+                          if self.identifiable[j]},
+        }
+
+
+def _residual_and_jacobian(params, names, values, data):
+    """(residual (m,), its Jacobian (m, n)) with respect to the physical values (n,)."""
+    fn = lambda v: idn.torque_residual(params, names, v, data)  # noqa: E731
+    jac = jax.jacfwd(fn)(values)
+    return fn(values), jac
+
+
+_residual_and_jacobian_jit = jax.jit(_residual_and_jacobian, static_argnums=(1,))
+
+
+def _linearised(u, args):
+    """Scaled residual of the fitted parameters in solver variables u."""
+    r0, jac, prior, sigma, kinds, scales = args
+    return (r0 + jac @ (idn.to_physical(kinds, scales, u) - prior)) / sigma
+
+
+def _reference_scale(names, prior):
+    scales = np.array([idn.parameter(n).scale for n in names])
+    return np.maximum(np.abs(prior), scales)
+
+
+def _rel_std_errors(jac_scaled, sigma):
+    """Relative standard errors (k,) from a column-scaled Jacobian (m, k): sigma times the
+    root of the diagonal of the inverse information matrix, regularised by 1e-12 of its mean
+    eigenvalue so that a direction with no information gives an error of about 1e6 sigma
+    to the parameters in it, and nothing to the others."""
+    if jac_scaled.shape[1] == 0:
+        return np.zeros(0)
+    info = jac_scaled.T @ jac_scaled
+    eps = 1e-12 * max(np.trace(info) / info.shape[0], 1e-300)
+    cov = np.linalg.inv(info + eps * np.eye(info.shape[0]))
+    return sigma * np.sqrt(np.clip(np.diag(cov), 0.0, None))
+
+
+def select_identifiable(jac, ref_scale, sigma, max_rel_se):
+    """Boolean mask (n,): drop the parameter with the largest relative standard error while
+    any exceeds max_rel_se. jac (m, n) physical; ref_scale (n,)."""
+    keep = np.ones(jac.shape[1], bool)
+    scaled = jac * ref_scale[None, :]
+    # a column with no information at all (e.g. an arm that never moved) goes first
+    norms = np.linalg.norm(scaled, axis=0)
+    keep &= norms > 1e-12 * max(norms.max(), 1e-300)
+    while keep.any():
+        idx = np.flatnonzero(keep)
+        rel = _rel_std_errors(scaled[:, idx], sigma)
+        worst = int(np.argmax(rel))
+        if rel[worst] <= max_rel_se:
+            break
+        keep[idx[worst]] = False
+    return keep
+
+
+def identify(params: RobotParams, logs: list[Signals], opts: IdentifyOptions = IdentifyOptions()
+             ) -> tuple[Report, list[Prepared]]:
+    """Fit the identifiable parameters of `opts.names` to the logs; `params` is the prior.
+    Returns (Report with the identified RobotParams, the prepared logs)."""
+    opts.check()
+    t0 = time.perf_counter()
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), params)
+    parts = [prepare(params, sig, opts) for sig in logs]
+    data = _concat(parts)
+    names = tuple(opts.names)
+    prior = idn.values_of(params, names)
+    ref = _reference_scale(names, prior)
+    m = int(data.tau.size)
+    r_prior, jac = (np.asarray(x) for x in _residual_and_jacobian_jit(
+        params, names, jnp.asarray(prior), data))
+    # noise level from a linear least-squares fit of all candidates (the residual is linear
+    # in them), truncated where the data carry no information
+    dx, *_ = np.linalg.lstsq(jac, -r_prior, rcond=1e-8)
+    rank = np.linalg.matrix_rank(jac * ref[None, :], tol=None)
+    sigma0 = float(np.linalg.norm(r_prior + jac @ dx) / np.sqrt(max(m - rank, 1)))
+    keep = select_identifiable(jac, ref, sigma0, opts.max_rel_se)
+    fit_names = tuple(n for n, k in zip(names, keep) if k)
+    value = prior.copy()
+    steps, result = 0, "nothing to fit"
+    if fit_names:
+        # The residual is linear in every candidate (masses, inertias and friction
+        # coefficients enter M, h, g and f linearly), so r(p) = r(prior) + J (p - prior)
+        # holds exactly and the fit runs on that form: no model evaluation per step. It is
+        # checked against the model at the solution below.
+        kinds = tuple(idn.parameter(n).kind for n in fit_names)
+        scales = tuple(idn.parameter(n).scale for n in fit_names)
+        u0 = jnp.asarray(idn.from_physical(kinds, scales, prior[keep]))
+        args = (jnp.asarray(r_prior), jnp.asarray(jac[:, keep]), jnp.asarray(prior[keep]),
+                sigma0, kinds, scales)
+        sol = _solve(u0, args, opts.max_steps)
+        value[keep] = np.asarray(idn.to_physical(kinds, scales, sol.value))
+        steps = int(sol.stats["num_steps"])
+        result = ("converged" if sol.result == optx.RESULTS.successful
+                  else f"stopped after {steps} steps")
+    r_fit, jac = (np.asarray(x) for x in _residual_and_jacobian_jit(
+        params, names, jnp.asarray(value), data))
+    predicted = r_prior + jac @ (value - prior)
+    if not np.allclose(r_fit, predicted, rtol=1e-6, atol=1e-9):
+        raise RuntimeError("the torque residual is not linear in the fitted parameters "
+                           f"(off by {np.max(np.abs(r_fit - predicted)):.3g} N m); "
+                           "the linearised fit does not apply")
+    k = int(keep.sum())
+    sigma = float(np.linalg.norm(r_fit) / np.sqrt(max(m - k, 1)))
+    se = np.full(len(names), np.inf)
+    rel = np.full(len(names), np.inf)
+    corr = np.zeros((k, k))
+    sv, vt = np.zeros(k), np.zeros((k, k))
+    if k:
+        scaled = jac[:, keep] * ref[keep][None, :]
+        _, sv, vt = np.linalg.svd(scaled, full_matrices=False)
+        cov = sigma ** 2 * (vt.T / sv ** 2) @ vt  # in scaled units
+        rel[keep] = np.sqrt(np.diag(cov))
+        se[keep] = rel[keep] * ref[keep]
+        d = np.sqrt(np.diag(cov))
+        corr = cov / np.outer(d, d)
+    rel_all = _rel_std_errors(jac * ref[None, :], sigma)  # of the unfitted, for the report
+    rel[~keep] = rel_all[~keep] if rel_all.size else np.inf
+    identified = rj.validate_params(jax.tree_util.tree_map(
+        np.asarray, idn.with_values(params, names, jnp.asarray(value))))
+    report = Report(names, prior, value, keep, se, rel, corr, sv, vt,
+                    float(np.sqrt(np.mean(r_prior ** 2))), float(np.sqrt(np.mean(r_fit ** 2))),
+                    int(data.tau.shape[0]), steps, result, time.perf_counter() - t0, identified)
+    return report, parts
+
+
+def _solve(u0, args, max_steps):
+    solver = optx.LevenbergMarquardt(rtol=1e-9, atol=1e-9)
+    return optx.least_squares(_linearised, solver, u0, args=args, max_steps=max_steps,
+                              throw=False)
+
+
+def predicted_torques(params: RobotParams, part: Prepared) -> np.ndarray:
+    """Model torques (N, 4) N m on a prepared log's samples."""
+    d = part.data
+    return np.asarray(idn.arm_torques(params, *(jnp.asarray(x) for x in d[:3])))
+
+
+# ---------------------------------------------------------------- the command
+
+def run_identify(prior: RobotParams, signal_paths, out: Path, command: str,
+                 plots: Path | None = None, opts: IdentifyOptions = IdentifyOptions()) -> Report:
+    """Read the logs, identify, write `out` (ragnar-params/1 with [provenance]) and, if asked,
+    the plots; print the report. Nothing is written unless everything before succeeded."""
+    logs = [load_signals(p, drive=prior.drive) for p in signal_paths]
+    report, parts = identify(prior, logs, opts)
+    print(report.table())
+    provenance = {
+        "tool": "ragnar identify", "tool_version": rj.__version__,
+        "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        "command": command,
+        "signals": [{"file": str(p.source), "sha256": p.sha256, "cycles": int(p.cycles)}
+                    for p in parts],
+        **report.provenance(),
+    }
+    out = Path(out)
+    if plots is not None:
+        from . import identify_plots
+
+        plots = Path(plots)
+        plots.mkdir(parents=True, exist_ok=True)
+        path = identify_plots.torque_fit(prior, report.params, parts[0],
+                                         predicted_torques(prior, parts[0]),
+                                         predicted_torques(report.params, parts[0]),
+                                         plots / "identify_torques.png")
+        print(f"wrote {path}")
+    save_params(report.params, out, provenance=provenance)
+    print(f"wrote {out}")
+    return report

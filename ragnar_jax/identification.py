@@ -1,0 +1,184 @@
+"""Model side of parameter identification: pure functions of frozen pytrees, no file I/O.
+
+The inverse dynamics of MODEL.md section 4 solved for the arm torques,
+
+    tau = J^T (M(z) z_ddot + h(z, z_dot) + g(z)) + f(theta_dot),   J^T = J_b J_a^-T,
+
+is linear in every mass, inertia and friction coefficient (for a fixed friction rate), which
+is what makes them identifiable from logged motion and torque. The parameters that an
+identification may fit are named once, in `PARAMETERS`; `with_values` writes a vector of
+them into a RobotParams, so the same differentiable kernels that `simulate` runs give the
+residual and its Jacobian. `design.identify` runs the fit and writes the result.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import kernels
+from .linalg4 import solve4_entries
+from .types import Array, RobotParams
+
+
+class Parameter(NamedTuple):
+    """One scalar an identification can fit: RobotParams.<section>.<key>[index]."""
+
+    name: str  # as printed and in the report, e.g. "friction.coulomb[2]"
+    section: str
+    key: str
+    index: int | None  # None for a scalar field
+    kind: str  # "positive" (log-parametrised) or "non_negative" (softplus-parametrised)
+    scale: float  # typical magnitude (SI): relative standard errors are taken against
+    # max(|prior|, scale), and the softplus of a non-negative parameter is in these units
+
+
+def _fields():
+    out = [
+        Parameter("inertia.effector_mass", "inertia", "effector_mass", None, "positive", 0.1),
+        Parameter("inertia.subplatform_mass[0]", "inertia", "subplatform_mass", 0, "positive", 0.05),
+        Parameter("inertia.subplatform_mass[1]", "inertia", "subplatform_mass", 1, "positive", 0.05),
+        Parameter("inertia.effector_inertia", "inertia", "effector_inertia", None, "positive", 1e-4),
+        Parameter("inertia.proximal_mass", "inertia", "proximal_mass", None, "positive", 0.16),
+        Parameter("inertia.proximal_inertia", "inertia", "proximal_inertia", None, "positive",
+                  3.5e-3),
+        Parameter("inertia.distal_mass", "inertia", "distal_mass", None, "positive", 0.126),
+    ]
+    out += [Parameter(f"friction.coulomb[{i}]", "friction", "coulomb", i, "non_negative", 0.05)
+            for i in range(4)]
+    out += [Parameter(f"friction.viscous[{i}]", "friction", "viscous", i, "non_negative", 0.02)
+            for i in range(4)]
+    return tuple(out)
+
+
+#: Every parameter `design.identify` may fit, in report order.
+PARAMETERS: tuple[Parameter, ...] = _fields()
+PARAMETER_NAMES = tuple(p.name for p in PARAMETERS)
+
+
+def parameter(name: str) -> Parameter:
+    for p in PARAMETERS:
+        if p.name == name:
+            return p
+    raise ValueError(f"unknown parameter {name!r}; expected one of {list(PARAMETER_NAMES)}")
+
+
+def values_of(params: RobotParams, names) -> np.ndarray:
+    """The current values (n,) of the named parameters."""
+    out = []
+    for name in names:
+        p = parameter(name)
+        leaf = np.asarray(getattr(getattr(params, p.section), p.key), dtype=np.float64)
+        out.append(float(leaf if p.index is None else leaf[p.index]))
+    return np.asarray(out)
+
+
+def with_values(params: RobotParams, names, values) -> RobotParams:
+    """`params` with the named parameters set to `values` (n,); traceable in `values`."""
+    sections = {s: getattr(params, s)._asdict() for s in ("inertia", "friction")}
+    for j, name in enumerate(names):
+        p = parameter(name)
+        leaf = jnp.asarray(sections[p.section][p.key])
+        if p.index is None:
+            leaf = values[j] + 0.0 * leaf
+        else:
+            leaf = leaf.astype(jnp.result_type(leaf, values)).at[p.index].set(values[j])
+        sections[p.section][p.key] = leaf
+    return params._replace(inertia=type(params.inertia)(**sections["inertia"]),
+                           friction=type(params.friction)(**sections["friction"]))
+
+
+# ---------------------------------------------------------------- reparametrisation
+
+def to_physical(kinds, scales, u):
+    """Unbounded solver variables u (n,) -> physical values: positive ones are
+    scale * exp(u), non-negative ones scale * softplus(u). kinds, scales: static tuples."""
+    out = []
+    for j, (kind, scale) in enumerate(zip(kinds, scales)):
+        out.append(scale * (jnp.exp(u[j]) if kind == "positive" else jax.nn.softplus(u[j])))
+    return jnp.stack(out)
+
+
+def from_physical(kinds, scales, values, floor: float = 0.05) -> np.ndarray:
+    """Inverse of `to_physical`; a non-negative value below floor * scale starts at the floor
+    (softplus reaches 0 only at -inf)."""
+    out = []
+    for kind, scale, v in zip(kinds, scales, np.asarray(values, dtype=np.float64)):
+        r = v / scale
+        if kind == "positive":
+            out.append(np.log(r))
+        else:
+            r = max(r, floor)
+            out.append(r + np.log(-np.expm1(-r)))  # softplus^-1
+    return np.asarray(out)
+
+
+# ---------------------------------------------------------------- inverse dynamics
+
+def arm_torques(params: RobotParams, pose, pose_dot, pose_ddot, friction: bool = True):
+    """Arm torques (N, 4) N m that produce pose_ddot at (pose, pose_dot), each (N, 4), with no
+    external wrench: J_b J_a^-T (M z_ddot + h + g) + friction(theta_dot). The inverse of
+    `dynamics.forward_dynamics`."""
+    ar = kernels.arms(params)
+    z = tuple(pose[:, k] for k in range(4))
+    zd = tuple(pose_dot[:, k] for k in range(4))
+    tm = kernels.terms(params, ar, z, zd)
+    m = tm.mass
+    full = lambda i, j: m[(min(i, j), max(i, j))]  # noqa: E731
+    force = [sum(full(k, j) * pose_ddot[:, j] for j in range(4)) + tm.coriolis[k]
+             + tm.gravity[k] for k in range(4)]
+    kin = tm.kin
+    rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]  # J_a[i] = (rod_i, ja_phi_i)
+    y, _ = solve4_entries([[rows[r][c] for c in range(4)] for r in range(4)], force)  # J_a^T
+    tau = [kin.jb[i] * y[i] for i in range(4)]
+    if friction:
+        fr = kernels.friction(params, tm.theta_dot)
+        tau = [t + f for t, f in zip(tau, fr)]
+    return jnp.stack(tau, axis=-1)
+
+
+class MotionData(NamedTuple):
+    """Samples for the inverse-dynamics residual, all (N, 4): pose, its first and second
+    derivatives, and the arm torques (N m) that were applied."""
+
+    pose: Array
+    pose_dot: Array
+    pose_ddot: Array
+    tau: Array
+
+
+def torque_residual(params: RobotParams, names, values, data: MotionData):
+    """Measured minus predicted arm torque, flattened (4 N,) N m, for the named parameters
+    set to `values` (n,)."""
+    model = with_values(params, names, values)
+    return (data.tau - arm_torques(model, data.pose, data.pose_dot, data.pose_ddot)).reshape(-1)
+
+
+# ---------------------------------------------------------------- poses of a log
+
+def _track(params, theta, start, iterations):
+    ar = kernels.arms(params)
+
+    def step(guess, th):
+        cos_t, sin_t = jnp.cos(th)[:, None], jnp.sin(th)[:, None]
+        z, res = kernels.fk_newton(params, ar, list(cos_t), list(sin_t),
+                                   tuple(g[None] for g in guess), iterations)
+        z = jnp.stack([zk[0] for zk in z])
+        return z, (z, res[0])
+
+    _, (poses, residuals) = jax.lax.scan(step, start, theta)
+    return poses, residuals
+
+
+_track_jit = jax.jit(_track, static_argnums=(3,))
+
+
+def track_poses(params: RobotParams, theta, start, iterations: int = 6):
+    """Forward kinematics along a log: theta (N, 4) rad, start (4,) a pose near the first
+    sample (e.g. from `forward_kinematics_cold`). Each sample warm-starts from the one before.
+    Returns (poses (N, 4), residual (N,) m)."""
+    theta = jnp.asarray(theta)
+    return _track_jit(params, theta, jnp.asarray(start, theta.dtype), iterations)
