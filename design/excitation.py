@@ -211,7 +211,14 @@ def hold_arm_poses(params: RobotParams, spec: ExcitationSpec, arm: int) -> np.nd
         return pose.at[:, 2].add(-f / df), None
 
     poses, _ = jax.lax.scan(newton, jnp.asarray(ref), None, length=8)
-    return np.asarray(poses)
+    poses = np.asarray(poses)
+    ik = inverse_kinematics(params, poses)
+    serial, parallel = (np.asarray(m) for m in singularity_measures(params, poses))
+    if (not bool(np.all(np.asarray(ik.reachable)))
+            or np.max(np.abs(np.asarray(ik.theta)[:, arm] - theta0)) > 1e-9
+            or serial.min() < spec.serial_margin or parallel.min() < spec.parallel_margin):
+        raise ValueError(f"no safe motion of this spec keeps arm {arm + 1} still")
+    return poses
 
 
 def prescribed_log(plant: RobotParams, poses, period_s: float, quantise: bool = True

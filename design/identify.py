@@ -150,10 +150,6 @@ def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepare
     return Prepared(sig.source, sig.sha256, data, t[keep], n)
 
 
-def _concat(parts) -> idn.MotionData:
-    return idn.MotionData(*(jnp.asarray(np.concatenate(x)) for x in zip(*[p.data for p in parts])))
-
-
 # ---------------------------------------------------------------- fit and report
 
 @dataclass
@@ -225,6 +221,16 @@ def _residual_and_jacobian(params, names, values, data):
 _residual_and_jacobian_jit = jax.jit(_residual_and_jacobian, static_argnums=(1,))
 
 
+def _stacked(params, names, values, parts):
+    """Residual and Jacobian of all logs, one log at a time (logs of one length share one
+    compiled function)."""
+    out = [_residual_and_jacobian_jit(params, names, jnp.asarray(values),
+                                      jax.tree_util.tree_map(jnp.asarray, p.data))
+           for p in parts]
+    return (np.concatenate([np.asarray(r) for r, _ in out]),
+            np.concatenate([np.asarray(j) for _, j in out]))
+
+
 def _linearised(u, args):
     """Scaled residual of the fitted parameters in solver variables u."""
     r0, jac, prior, sigma, kinds, scales = args
@@ -275,13 +281,11 @@ def identify(params: RobotParams, logs: list[Signals], opts: IdentifyOptions = I
     t0 = time.perf_counter()
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), params)
     parts = [prepare(params, sig, opts) for sig in logs]
-    data = _concat(parts)
     names = tuple(opts.names)
     prior = idn.values_of(params, names)
     ref = _reference_scale(names, prior)
-    m = int(data.tau.size)
-    r_prior, jac = (np.asarray(x) for x in _residual_and_jacobian_jit(
-        params, names, jnp.asarray(prior), data))
+    m = sum(int(p.data.tau.size) for p in parts)
+    r_prior, jac = _stacked(params, names, prior, parts)
     # noise level from a linear least-squares fit of all candidates (the residual is linear
     # in them), truncated where the data carry no information
     dx, *_ = np.linalg.lstsq(jac, -r_prior, rcond=1e-8)
@@ -306,8 +310,7 @@ def identify(params: RobotParams, logs: list[Signals], opts: IdentifyOptions = I
         steps = int(sol.stats["num_steps"])
         result = ("converged" if sol.result == optx.RESULTS.successful
                   else f"stopped after {steps} steps")
-    r_fit, jac = (np.asarray(x) for x in _residual_and_jacobian_jit(
-        params, names, jnp.asarray(value), data))
+    r_fit, jac = _stacked(params, names, value, parts)
     predicted = r_prior + jac @ (value - prior)
     if not np.allclose(r_fit, predicted, rtol=1e-6, atol=1e-9):
         raise RuntimeError("the torque residual is not linear in the fitted parameters "
@@ -333,7 +336,7 @@ def identify(params: RobotParams, logs: list[Signals], opts: IdentifyOptions = I
         np.asarray, idn.with_values(params, names, jnp.asarray(value))))
     report = Report(names, prior, value, keep, se, rel, corr, sv, vt,
                     float(np.sqrt(np.mean(r_prior ** 2))), float(np.sqrt(np.mean(r_fit ** 2))),
-                    int(data.tau.shape[0]), steps, result, time.perf_counter() - t0, identified)
+                    m // 4, steps, result, time.perf_counter() - t0, identified)
     return report, parts
 
 

@@ -1,0 +1,154 @@
+"""ragnar identify on virtual logs: the nominal robot comes back within its standard errors,
+a perturbed one close to its hidden values, a parameter without information keeps its prior,
+and the written file round-trips."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from design.excitation import ExcitationSpec, hold_arm_poses, prescribed_log, simulate_log
+from design.identify import IdentifyOptions, identify, run_identify
+from ragnar_jax import identification as idn
+from ragnar_jax.dynamics import forward_dynamics
+from ragnar_jax.io import load_params, load_provenance, load_signals, save_signals
+
+SPEC = ExcitationSpec(duration_s=20.0)
+
+
+def perturbed(params):
+    """Masses and inertias off by up to +-30 %, a 0.2 kg payload, friction per arm."""
+    inr, f = params.inertia, params.friction
+    return params._replace(
+        inertia=inr._replace(effector_mass=np.float64(0.1 * 1.2 + 0.2),
+                             subplatform_mass=np.array([0.05 * 0.75, 0.05 * 1.15]),
+                             effector_inertia=np.float64(1e-4 * 1.3),
+                             proximal_mass=np.float64(0.16 * 0.8),
+                             proximal_inertia=np.float64(0.0035 * 1.25),
+                             distal_mass=np.float64(0.126 * 1.3)),
+        friction=f._replace(coulomb=np.array([0.02, 0.03, 0.04, 0.05]),
+                            viscous=np.array([0.01, 0.02, 0.015, 0.025])))
+
+
+def write_log(tmp, name, plant, prior, spec):
+    arrays, meta = simulate_log(plant, prior, spec)
+    path = tmp / name
+    save_signals(path, arrays, meta)
+    return path
+
+
+@pytest.fixture(scope="module")
+def nominal_log(params, tmp_path_factory):
+    return write_log(tmp_path_factory.mktemp("nominal"), "nominal.npz", params, params,
+                     SPEC.replace(seed=2))
+
+
+@pytest.fixture(scope="module")
+def hidden_logs(params, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("hidden")
+    return [write_log(tmp, f"hidden{s}.npz", perturbed(params), params, SPEC.replace(seed=s))
+            for s in (0, 1)]
+
+
+def test_arm_torques_invert_forward_dynamics(params):
+    p = perturbed(params)
+    rng = np.random.default_rng(0)
+    pose = np.array([[0.0, 0.0, -0.45, 0.0], [0.1, -0.1, -0.4, 0.1], [-0.05, 0.05, -0.42, -0.1]])
+    pose_dot = 0.3 * rng.normal(size=(3, 4))
+    tau = rng.normal(size=(3, 4))
+    acc = forward_dynamics(p, pose, pose_dot, tau)
+    back = idn.arm_torques(p, jnp.asarray(pose), jnp.asarray(pose_dot), acc)
+    np.testing.assert_allclose(back, tau, atol=1e-12)
+
+
+def test_residual_is_linear_in_the_parameters(params):
+    """The fit relies on it: r(p) = r(p0) + J (p - p0) for every candidate."""
+    rng = np.random.default_rng(1)
+    n = 6
+    data = idn.MotionData(jnp.asarray(np.tile([-0.06, 0.0, -0.42, 0.05], (n, 1))
+                                      + 0.02 * rng.normal(size=(n, 4))),
+                          jnp.asarray(0.3 * rng.normal(size=(n, 4))),
+                          jnp.asarray(rng.normal(size=(n, 4))), jnp.zeros((n, 4)))
+    names = idn.PARAMETER_NAMES
+    p0 = jnp.asarray(idn.values_of(params, names))
+    p1 = p0 * (1 + 0.3 * rng.uniform(-1, 1, p0.size)) + 0.03
+    import jax
+
+    r = lambda v: idn.torque_residual(params, names, v, data)  # noqa: E731
+    jac = jax.jacfwd(r)(p0)
+    np.testing.assert_allclose(r(p1), r(p0) + jac @ (p1 - p0), atol=1e-12)
+
+
+def test_nominal_robot_comes_back_within_standard_errors(params, nominal_log):
+    rep, _ = identify(params, [load_signals(nominal_log, drive=params.drive)])
+    ok = rep.identifiable
+    assert ok.sum() >= 7, rep.table()  # at least the masses and inertias of the arms
+    z = (rep.value[ok] - rep.prior[ok]) / rep.std_error[ok]
+    assert np.all(np.abs(z) < 3.0), rep.table()
+    assert np.array_equal(rep.value[~ok], rep.prior[~ok])
+    assert rep.rms_fit_nm <= rep.rms_prior_nm + 1e-12
+
+
+def test_perturbed_robot_is_recovered(params, hidden_logs):
+    hidden = perturbed(params)
+    rep, _ = identify(params, [load_signals(p, drive=params.drive) for p in hidden_logs])
+    truth = idn.values_of(hidden, rep.names)
+    err = np.abs(rep.value - truth) / np.abs(truth)
+    is_friction = np.array([n.startswith("friction") for n in rep.names])
+    # measured on this log: every parameter identifiable, worst errors 1.0 % on the masses,
+    # 5.5 % on the effector's inertia and 3.0 % on friction
+    assert rep.identifiable.all(), rep.table()
+    inertial = err[~is_friction]
+    assert np.all(np.delete(inertial, rep.names.index("inertia.effector_inertia")) < 0.05), \
+        rep.table()
+    assert err[rep.names.index("inertia.effector_inertia")] < 0.10, rep.table()
+    assert np.all(err[is_friction] < 0.10), rep.table()
+    assert rep.rms_fit_nm < 0.05 * rep.rms_prior_nm
+
+
+def test_friction_of_an_arm_that_never_moved_keeps_its_prior(params, tmp_path):
+    hidden = perturbed(params)
+    prior = params._replace(friction=params.friction._replace(
+        coulomb=np.array([0.0, 0.0, 0.0, 0.03]), viscous=np.array([0.0, 0.0, 0.0, 0.01])))
+    spec = SPEC.replace(duration_s=10.0, seed=0)
+    arrays, meta = prescribed_log(hidden, hold_arm_poses(params, spec, arm=3), spec.period_s)
+    assert np.ptp(arrays["counts"][:, 3]) == 0 and np.ptp(arrays["counts"][:, 0]) > 100
+    save_signals(tmp_path / "still4.npz", arrays, meta)
+    rep, _ = identify(prior, [load_signals(tmp_path / "still4.npz", drive=params.drive)])
+    for name, value in (("friction.coulomb[3]", 0.03), ("friction.viscous[3]", 0.01)):
+        j = rep.names.index(name)
+        assert not rep.identifiable[j], rep.table()
+        assert rep.value[j] == value
+        assert rep.rel_std_error[j] > 10  # no information at all, not a near miss
+    assert rep.identifiable[rep.names.index("friction.coulomb[0]")]
+    assert rep.identifiable[rep.names.index("inertia.effector_mass")]
+    assert "unidentifiable: kept prior" in rep.table()
+
+
+def test_command_writes_a_loadable_file_with_provenance(params, nominal_log, tmp_path, capsys):
+    from design.cli import main
+
+    out = tmp_path / "identified.toml"
+    rc = main(["identify", "--signals", str(nominal_log), "--out", str(out),
+               "--plots", str(tmp_path / "plots")])
+    assert rc == 0
+    q = load_params(out)  # what tune, sweep and hil --params read
+    assert abs(float(q.inertia.effector_mass) - 0.1) < 0.01
+    prov = load_provenance(out)
+    sig = load_signals(nominal_log)
+    assert prov["signals"][0]["sha256"] == sig.sha256
+    assert prov["tool"] == "ragnar identify" and prov["fit_rms_nm"] > 0
+    assert (tmp_path / "plots" / "identify_torques.png").stat().st_size > 10_000
+    assert "identified" in capsys.readouterr().out
+
+
+def test_bad_log_writes_nothing(params, nominal_log, tmp_path, capsys):
+    from design.cli import main
+
+    data = nominal_log.read_bytes()
+    (tmp_path / "cut.npz").write_bytes(data[:1000])
+    out = tmp_path / "identified.toml"
+    rc = main(["identify", "--signals", str(nominal_log), "--signals",
+               str(tmp_path / "cut.npz"), "--out", str(out)])
+    assert rc == 2
+    assert "cut.npz: not a readable NPZ signal log" in capsys.readouterr().err
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["cut.npz"]
