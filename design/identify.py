@@ -50,7 +50,7 @@ from scipy import signal as sps
 import ragnar_jax as rj
 from ragnar_jax import identification as idn
 from ragnar_jax.io import Signals, load_signals, save_params
-from ragnar_jax.kinematics import forward_kinematics_cold
+from ragnar_jax.kinematics import forward_kinematics, forward_kinematics_cold
 from ragnar_jax.sampled import arm_torque_per_permille
 from ragnar_jax.types import RobotParams
 
@@ -120,14 +120,16 @@ def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepare
     b, a = sps.butter(4, opts.cutoff_hz / (0.5 * fs))
     theta_f = sps.filtfilt(b, a, sig.theta, axis=0)
     tau_f = sps.filtfilt(b, a, tau, axis=0)
-    start = sig.pose[0]
-    if not np.all(np.isfinite(start)):  # no estimate logged: a cold start (slower to compile)
+    if np.all(np.isfinite(sig.pose)):
+        # the controller's own estimate of every cycle warm-starts a batched FK
+        fk = forward_kinematics(params, theta_f, sig.pose, iterations=8, tol=1e-8)
+        pose, residual = np.asarray(fk.pose), np.asarray(fk.residual)
+    else:  # no estimate logged: track the pose along the log from a cold start
         cold = forward_kinematics_cold(params, theta_f[0])
         if not bool(cold.converged):
             raise ValueError(f"{sig.source}: forward kinematics finds no pose for the first "
                              f"angles {sig.theta[0].tolist()} rad")
-        start = np.asarray(cold.pose)
-    pose, residual = (np.asarray(x) for x in idn.track_poses(params, theta_f, start))
+        pose, residual = (np.asarray(x) for x in idn.track_poses(params, theta_f, cold.pose))
     if not np.all(residual < 1e-8):
         k = int(np.argmax(~(residual < 1e-8)))
         raise ValueError(f"{sig.source}: forward kinematics lost the pose at cycle {k} "
@@ -233,8 +235,9 @@ def _stacked(params, names, values, parts):
 
 def _linearised(u, args):
     """Scaled residual of the fitted parameters in solver variables u."""
-    r0, jac, prior, sigma, kinds, scales = args
-    return (r0 + jac @ (idn.to_physical(kinds, scales, u) - prior)) / sigma
+    r0, jac, prior, keep, sigma, kinds, scales = args
+    step = jnp.where(keep, idn.to_physical(kinds, scales, u) - prior, 0.0)
+    return (r0 + jac @ step) / sigma
 
 
 def _reference_scale(names, prior):
@@ -299,14 +302,15 @@ def identify(params: RobotParams, logs: list[Signals], opts: IdentifyOptions = I
         # The residual is linear in every candidate (masses, inertias and friction
         # coefficients enter M, h, g and f linearly), so r(p) = r(prior) + J (p - prior)
         # holds exactly and the fit runs on that form: no model evaluation per step. It is
-        # checked against the model at the solution below.
-        kinds = tuple(idn.parameter(n).kind for n in fit_names)
-        scales = tuple(idn.parameter(n).scale for n in fit_names)
-        u0 = jnp.asarray(idn.from_physical(kinds, scales, prior[keep]))
-        args = (jnp.asarray(r_prior), jnp.asarray(jac[:, keep]), jnp.asarray(prior[keep]),
-                sigma0, kinds, scales)
+        # checked against the model at the solution below. The parameters left out keep
+        # their columns, zeroed, so that one compiled solver serves every selection.
+        kinds = tuple(idn.parameter(n).kind for n in names)
+        scales = tuple(idn.parameter(n).scale for n in names)
+        u0 = jnp.asarray(idn.from_physical(kinds, scales, prior))
+        args = (jnp.asarray(r_prior), jnp.asarray(jac * keep[None, :]), jnp.asarray(prior),
+                jnp.asarray(keep), sigma0, kinds, scales)
         sol = _solve(u0, args, opts.max_steps)
-        value[keep] = np.asarray(idn.to_physical(kinds, scales, sol.value))
+        value[keep] = np.asarray(idn.to_physical(kinds, scales, sol.value))[keep]
         steps = int(sol.stats["num_steps"])
         result = ("converged" if sol.result == optx.RESULTS.successful
                   else f"stopped after {steps} steps")

@@ -1,6 +1,9 @@
 """ragnar identify on virtual logs: the nominal robot comes back within its standard errors,
 a perturbed one close to its hidden values, a parameter without information keeps its prior,
-and the written file round-trips."""
+and the written file round-trips.
+
+Every identify call also checks that the torque residual is linear in the fitted parameters
+(the linearised fit relies on it) and raises if it is not."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -60,24 +63,6 @@ def test_arm_torques_invert_forward_dynamics(params):
     np.testing.assert_allclose(back, tau, atol=1e-12)
 
 
-def test_residual_is_linear_in_the_parameters(params):
-    """The fit relies on it: r(p) = r(p0) + J (p - p0) for every candidate."""
-    rng = np.random.default_rng(1)
-    n = 6
-    data = idn.MotionData(jnp.asarray(np.tile([-0.06, 0.0, -0.42, 0.05], (n, 1))
-                                      + 0.02 * rng.normal(size=(n, 4))),
-                          jnp.asarray(0.3 * rng.normal(size=(n, 4))),
-                          jnp.asarray(rng.normal(size=(n, 4))), jnp.zeros((n, 4)))
-    names = idn.PARAMETER_NAMES
-    p0 = jnp.asarray(idn.values_of(params, names))
-    p1 = p0 * (1 + 0.3 * rng.uniform(-1, 1, p0.size)) + 0.03
-    import jax
-
-    r = lambda v: idn.torque_residual(params, names, v, data)  # noqa: E731
-    jac = jax.jacfwd(r)(p0)
-    np.testing.assert_allclose(r(p1), r(p0) + jac @ (p1 - p0), atol=1e-12)
-
-
 def test_nominal_robot_comes_back_within_standard_errors(params, nominal_log):
     rep, _ = identify(params, [load_signals(nominal_log, drive=params.drive)])
     ok = rep.identifiable
@@ -109,7 +94,7 @@ def test_friction_of_an_arm_that_never_moved_keeps_its_prior(params, tmp_path):
     hidden = perturbed(params)
     prior = params._replace(friction=params.friction._replace(
         coulomb=np.array([0.0, 0.0, 0.0, 0.03]), viscous=np.array([0.0, 0.0, 0.0, 0.01])))
-    spec = SPEC.replace(duration_s=10.0, seed=0)
+    spec = SPEC.replace(seed=0)  # 20 s: the shapes of the other logs
     arrays, meta = prescribed_log(hidden, hold_arm_poses(params, spec, arm=3), spec.period_s)
     assert np.ptp(arrays["counts"][:, 3]) == 0 and np.ptp(arrays["counts"][:, 0]) > 100
     save_signals(tmp_path / "still4.npz", arrays, meta)
