@@ -138,7 +138,7 @@ def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepare
     pose_ddot = np.gradient(pose_dot, period, axis=0)
     valid = np.ones(n, bool)
     valid[:edge] = valid[-edge:] = False
-    stale = ~sig.tpdo_fresh.all(axis=1)
+    stale = ~sig.tpdo_fresh.all(axis=1) | sig.late  # old feedback, or a command held over
     if str(np.asarray(sig.meta.get("trip", ""))):
         stale[-1] = True  # the cycle that tripped sent no torque
     for k in np.flatnonzero(stale):

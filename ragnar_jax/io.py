@@ -317,6 +317,7 @@ class Signals(NamedTuple):
     tpdo_fresh: np.ndarray  # (N, 4) bool, the feedback of that cycle arrived in time
     pose: np.ndarray  # (N, 4) the controller's pose estimate (NaN where none)
     meta: dict  # meta_* entries, without the prefix
+    late: np.ndarray  # (N,) bool, the loop held the last torque (all False if not logged)
 
 
 def save_signals(path, arrays: dict, meta: dict) -> None:
@@ -379,6 +380,10 @@ def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
         if bad.any():
             k, i = np.argwhere(bad)[0]
             raise ValueError(f"{source}: {key} holds NaN or inf (cycle {k}, drive {i + 1})")
+    late = np.asarray(data.get("late", np.zeros(n, bool)))
+    if late.shape != (n,):
+        raise ValueError(f"{source}: late has shape {late.shape}, expected ({n},)")
+    late = late.astype(bool)
     meta = {key[5:]: data[key] for key in data if key.startswith("meta_")}
     if bool(np.asarray(meta.get("dry_run", False))):
         raise ValueError(f"{source}: a dry run (zero torque was sent); nothing to identify")
@@ -407,4 +412,4 @@ def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
                    np.asarray(data["counts"]), theta,
                    np.asarray(data["tau_cmd_nm"], dtype=np.float64), permille,
                    np.asarray(data["tpdo_fresh"], dtype=bool),
-                   np.asarray(data["pose"], dtype=np.float64), meta)
+                   np.asarray(data["pose"], dtype=np.float64), meta, late)

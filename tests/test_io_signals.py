@@ -116,3 +116,20 @@ def test_failed_save_leaves_no_file(params, tmp_path):
     with pytest.raises(TypeError):  # not TOML-serialisable: fails while writing
         save_params(params, tmp_path / "id2.toml", provenance={"tool": object()})
     assert list(tmp_path.iterdir()) == []
+
+
+def test_late_cycles_are_read_and_checked(params, tmp_path):
+    arrays, meta = small_log(params)
+    assert not load_signals(_saved(tmp_path / "a.npz", arrays, meta)).late.any()
+    arrays["late"] = np.zeros(200, bool)
+    arrays["late"][[3, 70]] = True
+    assert np.flatnonzero(load_signals(_saved(tmp_path / "b.npz", arrays, meta)).late).tolist() \
+        == [3, 70]
+    arrays["late"] = np.zeros(150, bool)
+    with pytest.raises(ValueError, match=r"late has shape \(150,\), expected \(200,\)"):
+        load_signals(_saved(tmp_path / "c.npz", arrays, meta))
+
+
+def _saved(path, arrays, meta):
+    save_signals(path, arrays, meta)
+    return path
