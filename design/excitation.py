@@ -112,7 +112,7 @@ def check_reference(params: RobotParams, spec: ExcitationSpec) -> np.ndarray:
 def _closed_loop(plant, cparams, kp, zeta, config, ref, start, period, quantise):
     ar_p, ar_c = kernels.arms(plant), kernels.arms(cparams)
     drive = plant.drive
-    step = sampled.arm_torque_per_permille(drive)
+    step = sampled.arm_nm_per_permille(drive.rated_torque, drive.belt_ratio)
     m_home = home_masses(cparams)[:, None]
     col = lambda v: jnp.asarray(v)[:, None]  # noqa: E731
 
@@ -175,7 +175,7 @@ def simulate_log(plant: RobotParams, controller_params: RobotParams, spec: Excit
         raise ValueError(f"excitation needs {peak:.0f} per mille, more than "
                          f"{spec.torque_margin:.0%} of the {limit:.0f} per mille limit")
     drive = plant.drive
-    per_rad = float(sampled.counts_per_arm_radian(drive))
+    per_rad = float(sampled.counts_per_arm_rad(drive.counts_per_rev, drive.belt_ratio))
     counts = np.rint(theta * per_rad).astype(np.int64)
     n = theta.shape[0]
     t = spec.times()
@@ -236,11 +236,11 @@ def prescribed_log(plant: RobotParams, poses, period_s: float, quantise: bool = 
     tau = np.asarray(arm_torques(plant, jnp.asarray(poses), jnp.asarray(pose_dot),
                                  jnp.asarray(pose_ddot)))
     drive = plant.drive
-    step = float(sampled.arm_torque_per_permille(drive))
+    step = float(sampled.arm_nm_per_permille(drive.rated_torque, drive.belt_ratio))
     permille = np.clip(np.rint(tau / step) if quantise else tau / step,
                        -float(drive.max_torque_permille), float(drive.max_torque_permille))
     theta = np.asarray(inverse_kinematics(plant, poses).theta)
-    per_rad = float(sampled.counts_per_arm_radian(drive))
+    per_rad = float(sampled.counts_per_arm_rad(drive.counts_per_rev, drive.belt_ratio))
     counts = np.rint(theta * per_rad).astype(np.int64)
     n = poses.shape[0]
     t = np.arange(n) * period_s

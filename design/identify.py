@@ -51,7 +51,7 @@ import ragnar_jax as rj
 from ragnar_jax import identification as idn
 from ragnar_jax.io import Signals, load_signals, save_params
 from ragnar_jax.kinematics import forward_kinematics, forward_kinematics_cold
-from ragnar_jax.sampled import arm_torque_per_permille
+from ragnar_jax.sampled import arm_nm_per_permille
 from ragnar_jax.types import RobotParams
 
 
@@ -112,7 +112,7 @@ def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepare
     if n < 4 * edge + 10:
         raise ValueError(f"{sig.source}: {n} cycles ({n * period:.2f} s) is too short; "
                          f"identify needs well over {4 * opts.edge_s:.1f} s of motion")
-    step = float(arm_torque_per_permille(params.drive))
+    step = float(arm_nm_per_permille(params.drive.rated_torque, params.drive.belt_ratio))
     sent = sig.torque_permille * step
     # a command is held for one cycle (zero-order hold): centred on the sample it lies
     # half a cycle later, so the sample at t_k sees the mean of commands k-1 and k

@@ -288,7 +288,7 @@ def _write_atomic(path, data: bytes) -> None:
 
 def load_provenance(path) -> dict:
     """The [provenance] table of a parameter file ({} when it has none)."""
-    return dict(_read_toml(path).get("provenance", {}))
+    return dict(read_toml(path).get("provenance", {}))
 
 
 def file_sha256(path) -> str:

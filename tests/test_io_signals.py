@@ -6,13 +6,13 @@ import pytest
 
 from ragnar_jax.io import (load_params, load_provenance, load_signals, save_params,
                            save_signals)
-from ragnar_jax.sampled import counts_per_arm_radian
+from ragnar_jax.sampled import counts_per_arm_rad
 
 
 def small_log(params, n=200):
     """A well-formed log of n cycles at 1 ms: slow sines on the arms, some torque."""
     t = np.arange(n) * 1e-3
-    per_rad = float(counts_per_arm_radian(params.drive))
+    per_rad = float(counts_per_arm_rad(params.drive.counts_per_rev, params.drive.belt_ratio))
     theta = np.array([1.53, 1.65, -1.65, -1.53]) + 0.1 * np.sin(2 * np.pi * t)[:, None]
     counts = np.rint(theta * per_rad).astype(np.int64)
     arrays = {"t_s": t, "counts": counts, "theta": counts / per_rad,
