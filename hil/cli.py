@@ -152,6 +152,11 @@ def _load(args: argparse.Namespace):
     return params, gf, source
 
 
+# The lockstep virtual run's transport and host-loss times: it runs as fast as the machine lets it,
+# so these only bound a hang (a paced run, and the real robot, keep DriveSettings' own).
+LOCKSTEP_DRIVE_TIMES = dict(sdo_timeout_s=2.0, state_timeout_s=4.0, shutdown_timeout_s=2.0, consumer_heartbeat_ms=5000)
+
+
 def _configs(args: argparse.Namespace, params, gf):
     from hil.drive import DriveSettings
     from hil.loop import ConfigError, RunnerConfig
@@ -166,12 +171,15 @@ def _configs(args: argparse.Namespace, params, gf):
     units = DriveUnits(counts_per_rev=int(round(float(params.drive.counts_per_rev))),
                        belt_ratio=float(params.drive.belt_ratio), rated_torque_nm=float(params.drive.rated_torque),
                        zero_offset_counts=tuple(args.zero_offset_counts))
+    drive = DriveSettings(max_torque_permille=drive_max, controlword_in_rpdo1=args.rpdo == "combined")
+    lockstep = args.virtual and not args.realtime
+    if lockstep:  # not paced, so wall-clock limits only detect a hang: the machine's load must not trip them
+        drive = dataclasses.replace(drive, **LOCKSTEP_DRIVE_TIMES)
     try:
         config = RunnerConfig(
             node_ids=tuple(args.node_ids), period_s=args.period_ms / 1e3,
-            paced=not args.virtual or args.realtime, tpdo_deadline_s=0.7 * args.period_ms / 1e3, dry_run=args.dry_run,
-            bitrate_bps=float(args.bitrate or 1_000_000), units=units,
-            drive=DriveSettings(max_torque_permille=drive_max, controlword_in_rpdo1=args.rpdo == "combined"),
+            paced=not lockstep, tpdo_deadline_s=0.7 * args.period_ms / 1e3, dry_run=args.dry_run,
+            bitrate_bps=float(args.bitrate or 1_000_000), units=units, drive=drive,
             safety=SafetyConfig(torque_limit_permille=limit,
                                 workspace=WorkspaceBox(tuple(gf.workspace_lower), tuple(gf.workspace_upper))),
             can_log=args.log, signal_log=args.signals,
