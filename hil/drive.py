@@ -1,8 +1,9 @@
 """CiA 402 drives (Nanotec PD4-C) over CANopen, through the ``canopen`` library.
 
-Layering, as in canopen: object dictionary (``build_object_dictionary``) -> protocols (SDO client,
-NMT, EMCY, heartbeat of ``canopen.RemoteNode``; PDO frames packed here) -> device profile
-(``DriveGroup``: bring-up, CiA 402 state machine, cyclic I/O, shutdown). The bus is handed in.
+Layering, as in canopen: object dictionary and PDO maps (``hil.objects``) -> protocols (SDO client,
+NMT, EMCY, heartbeat of ``canopen.RemoteNode``; PDO frames packed here, received into
+``hil.feedback``) -> device profile (``DriveGroup``: bring-up, the CiA 402 states of ``hil.cia402``,
+cyclic I/O, shutdown). The bus is handed in.
 
 Bring-up, per node, every SDO write confirmed by the SDO response and the values below read back:
 1. NMT pre-operational; read 0x6041 (presence); 0x6071 := 0; a drive found switched on is
@@ -33,9 +34,9 @@ confirmed powered off is then commanded by SDO (0x6071 := 0, 0x6040 := 0x02, 0x0
 resort reset by NMT. Errors name the node, the step and what was expected.
 """
 
+
 from __future__ import annotations
 
-import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -46,145 +47,47 @@ import canopen
 import numpy as np
 from canopen import objectdictionary as od
 
-# Controlword commands (CiA 402).
-CW_DISABLE_VOLTAGE = 0x00
-CW_QUICK_STOP = 0x02
-CW_SHUTDOWN = 0x06
-CW_SWITCH_ON = 0x07
-CW_ENABLE_OPERATION = 0x0F
-CW_FAULT_RESET = 0x80
-
-MODE_PROFILE_TORQUE = 4
-NMT_STATE_OPERATIONAL = 0x05  # heartbeat state byte (CiA 301)
-
-# Statusword decoding: (state, mask, value).
-NOT_READY = "NOT READY TO SWITCH ON"
-SWITCH_ON_DISABLED = "SWITCH ON DISABLED"
-READY_TO_SWITCH_ON = "READY TO SWITCH ON"
-SWITCHED_ON = "SWITCHED ON"
-OPERATION_ENABLED = "OPERATION ENABLED"
-QUICK_STOP_ACTIVE = "QUICK STOP ACTIVE"
-FAULT_REACTION_ACTIVE = "FAULT REACTION ACTIVE"
-FAULT = "FAULT"
-_SW_STATES = (
-    (NOT_READY, 0x4F, 0x00),
-    (SWITCH_ON_DISABLED, 0x4F, 0x40),
-    (READY_TO_SWITCH_ON, 0x6F, 0x21),
-    (SWITCHED_ON, 0x6F, 0x23),
-    (OPERATION_ENABLED, 0x6F, 0x27),
-    (QUICK_STOP_ACTIVE, 0x6F, 0x07),
-    (FAULT_REACTION_ACTIVE, 0x4F, 0x0F),
-    (FAULT, 0x4F, 0x08),
+from hil.cia402 import (
+    CW_DISABLE_VOLTAGE,
+    CW_ENABLE_OPERATION,
+    CW_FAULT_RESET,
+    CW_QUICK_STOP,
+    CW_SHUTDOWN,
+    CW_SWITCH_ON,
+    MODE_PROFILE_TORQUE,
+    OPERATION_ENABLED,
+    READY_TO_SWITCH_ON,
+    STATUSWORD_FOR,
+    SWITCHED_ON,
+    describe_statusword,
+    is_fault,
+    is_power_off,
 )
-STATUSWORD_FOR = {name: (mask, value) for name, mask, value in _SW_STATES}
-POWER_OFF_STATES = frozenset({NOT_READY, SWITCH_ON_DISABLED, READY_TO_SWITCH_ON, FAULT})
-SW_FAULT_BIT = 0x0008
-
-
-def state_of(statusword: int) -> str:
-    """CiA 402 state name of a statusword."""
-    for name, mask, value in _SW_STATES:
-        if statusword & mask == value:
-            return name
-    return f"UNKNOWN (0x{statusword:04X})"
-
-
-def is_power_off(statusword: int) -> bool:
-    """True when the power stage is off: the drive cannot apply torque."""
-    return state_of(statusword) in POWER_OFF_STATES
-
-
-def is_fault(statusword: int) -> bool:
-    return bool(statusword & SW_FAULT_BIT)
-
-
-def describe_statusword(statusword: int | None) -> str:
-    if statusword is None:
-        return "none read"
-    return f"0x{statusword:04X} ({state_of(statusword)})"
+from hil.feedback import Feedback
+from hil.objects import (
+    NMT_STATE_OPERATIONAL,
+    PDO_DISABLED,
+    RPDO1_MAP_COMBINED,
+    RPDO1_MAP_TORQUE,
+    RPDO2_MAP_CONTROLWORD,
+    RPDO_BASE,
+    RPDO_COM,
+    RPDO_COMBINED_STRUCT,
+    RPDO_CONTROLWORD_STRUCT,
+    RPDO_MAP,
+    RPDO_TORQUE_STRUCT,
+    TPDO1_MAP,
+    TPDO2_MAP,
+    TPDO_BASE,
+    TPDO_COM,
+    TPDO_MAP,
+    build_object_dictionary,
+    mapping_entry,
+)
 
 
 # --------------------------------------------------------------------------------------------
-# Object dictionary: the objects this project uses, with a factory drive's defaults.
-
-PDO_DISABLED = 0x8000_0000
-TPDO_COM, TPDO_MAP, RPDO_COM, RPDO_MAP = 0x1800, 0x1A00, 0x1400, 0x1600
-TPDO_BASE = (0x180, 0x280, 0x380, 0x480)
-RPDO_BASE = (0x200, 0x300, 0x400, 0x500)
-
-_VARIABLES = (
-    # index, name, type, access, default
-    (0x1000, "Device type", od.UNSIGNED32, "ro", 0x0002_0192),
-    (0x1001, "Error register", od.UNSIGNED8, "ro", 0),
-    (0x1017, "Producer heartbeat time", od.UNSIGNED16, "rw", 0),
-    (0x6007, "Abort connection option code", od.INTEGER16, "rw", 1),
-    (0x603F, "Error code", od.UNSIGNED16, "ro", 0),
-    (0x6040, "Controlword", od.UNSIGNED16, "rw", 0),
-    (0x6041, "Statusword", od.UNSIGNED16, "ro", 0),
-    (0x6060, "Modes of operation", od.INTEGER8, "rw", 0),
-    (0x6061, "Modes of operation display", od.INTEGER8, "ro", 0),
-    (0x6064, "Position actual value", od.INTEGER32, "ro", 0),
-    (0x606C, "Velocity actual value", od.INTEGER32, "ro", 0),
-    (0x6071, "Target torque", od.INTEGER16, "rw", 0),
-    (0x6072, "Max torque", od.UNSIGNED16, "rw", 0),
-    (0x6077, "Torque actual value", od.INTEGER16, "ro", 0),
-    (0x6087, "Torque slope", od.UNSIGNED32, "rw", 0),
-)
-PDO_MAPPABLE = frozenset({0x6040, 0x6041, 0x6060, 0x6061, 0x6064, 0x606C, 0x6071, 0x6077})
-
-
-def _variable(name, index, subindex, data_type, access, default) -> od.ODVariable:
-    var = od.ODVariable(name, index, subindex)
-    var.data_type, var.access_type, var.default = data_type, access, default
-    var.pdo_mappable = index in PDO_MAPPABLE
-    return var
-
-
-def build_object_dictionary(node_id: int) -> canopen.ObjectDictionary:
-    """Object dictionary of one PD4-C, as far as this project uses it.
-
-    Defaults are a factory drive's: 0x6072 and 0x6087 are 0 (no torque), TPDO1 sends the
-    statusword on change, RPDO1 takes the controlword, heartbeat off.
-    """
-    if not 1 <= node_id <= 127:
-        raise ValueError(f"node id {node_id} is outside 1..127")
-    dictionary = canopen.ObjectDictionary()
-    dictionary.node_id = node_id
-    for index, name, data_type, access, default in _VARIABLES:
-        dictionary.add_object(_variable(name, index, 0, data_type, access, default))
-    factory_maps = {
-        TPDO_MAP: [0x6041_0010],
-        RPDO_MAP: [0x6040_0010],
-    }
-    consumer = od.ODArray("Consumer heartbeat time", 0x1016)
-    consumer.add_member(_variable("Highest sub-index", 0x1016, 0, od.UNSIGNED8, "const", 1))
-    consumer.add_member(_variable("Consumer heartbeat time 1", 0x1016, 1, od.UNSIGNED32, "rw", 0))
-    dictionary.add_object(consumer)
-    for com, mapping, bases, kind in (
-        (TPDO_COM, TPDO_MAP, TPDO_BASE, "TPDO"),
-        (RPDO_COM, RPDO_MAP, RPDO_BASE, "RPDO"),
-    ):
-        for n in range(4):
-            rec = od.ODRecord(f"{kind}{n + 1} communication parameter", com + n)
-            valid = 0 if n == 0 else PDO_DISABLED
-            rec.add_member(_variable("Highest sub-index", com + n, 0, od.UNSIGNED8, "const", 5))
-            rec.add_member(_variable("COB-ID", com + n, 1, od.UNSIGNED32, "rw", valid | (bases[n] + node_id)))
-            rec.add_member(_variable("Transmission type", com + n, 2, od.UNSIGNED8, "rw", 255))
-            rec.add_member(_variable("Inhibit time", com + n, 3, od.UNSIGNED16, "rw", 0))
-            rec.add_member(_variable("Event timer", com + n, 5, od.UNSIGNED16, "rw", 0))
-            dictionary.add_object(rec)
-            rec = od.ODRecord(f"{kind}{n + 1} mapping parameter", mapping + n)
-            entries = factory_maps[mapping] if n == 0 else []
-            rec.add_member(_variable("Number of entries", mapping + n, 0, od.UNSIGNED8, "rw", len(entries)))
-            for sub in range(1, 9):
-                value = entries[sub - 1] if sub <= len(entries) else 0
-                rec.add_member(_variable(f"Mapping entry {sub}", mapping + n, sub, od.UNSIGNED32, "rw", value))
-            dictionary.add_object(rec)
-    return dictionary
-
-
-# --------------------------------------------------------------------------------------------
-# Settings and PDO layout.
+# Settings, and the cyclic payload they give.
 
 
 @dataclass(frozen=True)
@@ -243,23 +146,6 @@ class DriveSettings:
         for name in ("sdo_timeout_s", "state_timeout_s", "shutdown_timeout_s", "poll_interval_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
-
-
-# (index, subindex, bits); the struct formats below follow these maps.
-TPDO1_MAP = ((0x6064, 0, 32), (0x606C, 0, 32))
-TPDO2_MAP = ((0x6041, 0, 16),)
-RPDO1_MAP_COMBINED = ((0x6071, 0, 16), (0x6040, 0, 16))
-RPDO1_MAP_TORQUE = ((0x6071, 0, 16),)
-RPDO2_MAP_CONTROLWORD = ((0x6040, 0, 16),)
-TPDO1_STRUCT = struct.Struct("<ii")
-TPDO2_STRUCT = struct.Struct("<H")
-RPDO_COMBINED_STRUCT = struct.Struct("<hH")
-RPDO_TORQUE_STRUCT = struct.Struct("<h")
-RPDO_CONTROLWORD_STRUCT = struct.Struct("<H")
-
-
-def mapping_entry(index: int, subindex: int, bits: int) -> int:
-    return (index << 16) | (subindex << 8) | bits
 
 
 def cyclic_payload_bytes(settings: DriveSettings) -> tuple[int, int, int]:
@@ -345,124 +231,6 @@ class _HostNetwork(canopen.Network):
             self.bus.send(msg)
         if self._on_frame is not None:
             self._on_frame(msg)
-
-
-# --------------------------------------------------------------------------------------------
-# Feedback: what the drives sent, updated by the notifier thread, read by the loop.
-
-
-@dataclass
-class Snapshot:
-    """Feedback at one instant; arrays are (n_drives,)."""
-
-    counts: np.ndarray
-    velocity_raw: np.ndarray
-    fresh: np.ndarray  # TPDO1 received since begin_cycle()
-    statusword: np.ndarray
-    statusword_age_s: np.ndarray  # since the last statusword (TPDO2 or SDO), inf before the first
-    heartbeat_age_s: np.ndarray  # inf before the first heartbeat
-    heartbeat_state: np.ndarray  # NMT state byte of the last heartbeat, -1 before the first
-    emcy: list[tuple[int, int, int]]  # (node id, error code, error register) since the last snapshot
-    bootups: list[int]  # node ids that sent a boot-up since the last snapshot
-    malformed: list[str]
-
-
-class Feedback:
-    def __init__(self, node_ids: Sequence[int], clock: Callable[[], float] = time.monotonic):
-        n = len(node_ids)
-        self.node_ids = tuple(node_ids)
-        self._clock = clock
-        self._lock = threading.Lock()
-        self._all_fresh = threading.Event()
-        self._counts = np.zeros(n, np.int64)
-        self._velocity = np.zeros(n, np.int64)
-        self._fresh = np.zeros(n, bool)
-        self._n_fresh = 0
-        self._statusword = np.zeros(n, np.int64)
-        self._sw_seq = np.zeros(n, np.int64)
-        self._sw_time = np.full(n, -np.inf)
-        self._hb_time = np.full(n, -np.inf)
-        self._hb_state = np.full(n, -1, np.int64)
-        self._emcy: list[tuple[int, int, int]] = []
-        self._bootups: list[int] = []
-        self._malformed: list[str] = []
-
-    def on_tpdo1(self, i: int, data: bytes) -> None:
-        if len(data) != TPDO1_STRUCT.size:
-            with self._lock:
-                self._malformed.append(f"node {self.node_ids[i]}: TPDO1 has {len(data)} bytes, expected 8")
-            return
-        position, velocity = TPDO1_STRUCT.unpack(data)
-        with self._lock:
-            self._counts[i], self._velocity[i] = position, velocity
-            if not self._fresh[i]:
-                self._fresh[i] = True
-                self._n_fresh += 1
-                if self._n_fresh == len(self.node_ids):
-                    self._all_fresh.set()
-
-    def set_counts(self, counts: np.ndarray) -> None:
-        with self._lock:
-            self._counts[:] = counts
-
-    def on_statusword(self, i: int, statusword: int) -> None:
-        with self._lock:
-            self._statusword[i] = statusword
-            self._sw_seq[i] += 1
-            self._sw_time[i] = self._clock()
-
-    def on_tpdo2(self, i: int, data: bytes) -> None:
-        if len(data) != TPDO2_STRUCT.size:
-            with self._lock:
-                self._malformed.append(f"node {self.node_ids[i]}: TPDO2 has {len(data)} bytes, expected 2")
-            return
-        self.on_statusword(i, TPDO2_STRUCT.unpack(data)[0])
-
-    def on_heartbeat(self, i: int, state: int) -> None:
-        with self._lock:
-            self._hb_time[i] = self._clock()
-            self._hb_state[i] = state
-            if state == 0:
-                self._bootups.append(self.node_ids[i])
-
-    def on_emcy(self, i: int, code: int, register: int) -> None:
-        with self._lock:
-            self._emcy.append((self.node_ids[i], code, register))
-
-    def heartbeat_times(self) -> np.ndarray:
-        with self._lock:
-            return self._hb_time.copy()
-
-    def begin_cycle(self) -> None:
-        with self._lock:
-            self._fresh[:] = False
-            self._n_fresh = 0
-            self._all_fresh.clear()
-
-    def wait_all_fresh(self, timeout_s: float) -> bool:
-        """Block until every TPDO1 of this cycle is in (another thread receives); False on timeout."""
-        return self._all_fresh.wait(max(timeout_s, 0.0))
-
-    def all_fresh(self) -> bool:
-        return self._all_fresh.is_set()
-
-    def snapshot(self) -> Snapshot:
-        now = self._clock()
-        with self._lock:
-            snap = Snapshot(
-                counts=self._counts.copy(),
-                velocity_raw=self._velocity.copy(),
-                fresh=self._fresh.copy(),
-                statusword=self._statusword.copy(),
-                statusword_age_s=now - self._sw_time,
-                heartbeat_age_s=now - self._hb_time,
-                heartbeat_state=self._hb_state.copy(),
-                emcy=self._emcy,
-                bootups=self._bootups,
-                malformed=self._malformed,
-            )
-            self._emcy, self._bootups, self._malformed = [], [], []
-        return snap
 
 
 # --------------------------------------------------------------------------------------------

@@ -51,9 +51,8 @@ import can
 import numpy as np
 
 from hil.bustime import BusTime, bus_time, pdo_cycle_payloads
+from hil.cia402 import OPERATION_ENABLED, SWITCHED_ON
 from hil.drive import (
-    OPERATION_ENABLED,
-    SWITCHED_ON,
     DriveGroup,
     DriveSettings,
     ShutdownReport,

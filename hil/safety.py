@@ -12,7 +12,8 @@ from typing import Sequence
 
 import numpy as np
 
-from hil.drive import NMT_STATE_OPERATIONAL, OPERATION_ENABLED, SW_FAULT_BIT, describe_statusword, state_of
+from hil.cia402 import OPERATION_ENABLED, SW_FAULT_BIT, describe_statusword, state_of
+from hil.objects import NMT_STATE_OPERATIONAL
 from hil.units import DriveUnits, arm_torque_to_permille, int32_diff
 
 
@@ -246,7 +247,7 @@ class Safety:
         return self.watchdog.check(now_s) if self.watchdog is not None else None
 
     def check_feedback(self, snap) -> str | None:
-        """``snap`` is a ``drive.Snapshot``."""
+        """``snap`` is a ``feedback.Snapshot``."""
         if snap.malformed:
             return f"malformed frame: {snap.malformed[0]}"
         for reason in (

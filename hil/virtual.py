@@ -1,7 +1,7 @@
 """A virtual Ragnar: four emulated PD4-C drives on a python-can bus around an injected plant.
 
 Each drive is a ``canopen.LocalNode`` (SDO server, NMT slave with heartbeat producer, EMCY
-producer) over the object dictionary of ``drive.build_object_dictionary``, plus what a PD4-C does
+producer) over the object dictionary of ``objects.build_object_dictionary``, plus what a PD4-C does
 with it: the CiA 402 state machine driven by the controlword, PDOs packed and unpacked from the
 mapping the host wrote (CiA 301 rules for changing a mapping are enforced), torque applied only
 in OPERATION ENABLED, limited to 0x6072 and rate-limited by 0x6087.
@@ -51,7 +51,27 @@ import numpy as np
 from canopen.objectdictionary import datatypes as od_types
 from canopen.sdo import SdoAbortedError
 
-from hil import drive as d402
+from hil.cia402 import (
+    CW_DISABLE_VOLTAGE,
+    CW_QUICK_STOP,
+    FAULT,
+    FAULT_REACTION_ACTIVE,
+    MODE_PROFILE_TORQUE,
+    OPERATION_ENABLED,
+    SWITCH_ON_DISABLED,
+    cia402_next,
+    statusword_of,
+)
+from hil.objects import (
+    PDO_DISABLED,
+    PDO_MAPPABLE,
+    RPDO_COM,
+    RPDO_MAP,
+    TPDO_COM,
+    TPDO_MAP,
+    build_object_dictionary,
+    variable,
+)
 from hil.units import DriveUnits, arm_rad_s_to_velocity_raw, arm_rad_to_counts, int32_wrap, permille_to_arm_torque
 
 
@@ -90,69 +110,6 @@ class VirtualConfig:
             raise ValueError(f"the Ragnar has four distinct drives, got node ids {self.node_ids}")
         if self.period_s <= 0 or self.realtime_tick_s <= 0:
             raise ValueError("period_s and realtime_tick_s must be positive")
-
-
-# ---- CiA 402 state machine (pure) -----------------------------------------------------------
-
-_SW_BITS = {
-    d402.NOT_READY: 0x00,
-    d402.SWITCH_ON_DISABLED: 0x40,
-    d402.READY_TO_SWITCH_ON: 0x21,
-    d402.SWITCHED_ON: 0x23,
-    d402.OPERATION_ENABLED: 0x27,
-    d402.QUICK_STOP_ACTIVE: 0x07,
-    d402.FAULT_REACTION_ACTIVE: 0x0F,
-    d402.FAULT: 0x08,
-}
-_VOLTAGE_ENABLED = frozenset({d402.READY_TO_SWITCH_ON, d402.SWITCHED_ON, d402.OPERATION_ENABLED, d402.QUICK_STOP_ACTIVE})
-_POWERED = frozenset({d402.SWITCHED_ON, d402.OPERATION_ENABLED, d402.QUICK_STOP_ACTIVE})
-
-
-def statusword_of(state: str) -> int:
-    """Statusword a PD4-C reports in ``state``: state bits, voltage enabled (bit 4), remote (bit 9)."""
-    return _SW_BITS[state] | (0x10 if state in _VOLTAGE_ENABLED else 0) | 0x200
-
-
-def cia402_step(state: str, controlword: int) -> str:
-    """One transition of the CiA 402 device control for a controlword level (not the fault reset)."""
-    if state in (d402.FAULT, d402.FAULT_REACTION_ACTIVE, d402.NOT_READY) or controlword & 0x80:
-        return state
-    if not controlword & 0x02:  # disable voltage: 7, 9, 10, 12
-        return d402.SWITCH_ON_DISABLED if state in _VOLTAGE_ENABLED else state
-    if controlword & 0x06 == 0x02:  # quick stop: 7, 10, 11
-        return {
-            d402.READY_TO_SWITCH_ON: d402.SWITCH_ON_DISABLED,
-            d402.SWITCHED_ON: d402.SWITCH_ON_DISABLED,
-            d402.OPERATION_ENABLED: d402.QUICK_STOP_ACTIVE,
-        }.get(state, state)
-    if controlword & 0x07 == 0x06:  # shutdown: 2, 6, 8
-        if state in (d402.SWITCH_ON_DISABLED, d402.SWITCHED_ON, d402.OPERATION_ENABLED):
-            return d402.READY_TO_SWITCH_ON
-        return state
-    if controlword & 0x0F == 0x07:  # switch on / disable operation: 3, 5
-        if state in (d402.READY_TO_SWITCH_ON, d402.OPERATION_ENABLED):
-            return d402.SWITCHED_ON
-        return state
-    if controlword & 0x0F == 0x0F:  # switch on + enable operation: 3 then 4
-        return {d402.READY_TO_SWITCH_ON: d402.SWITCHED_ON, d402.SWITCHED_ON: d402.OPERATION_ENABLED}.get(state, state)
-    return state
-
-
-def cia402_next(state: str, controlword: int, previous_controlword: int, fault_active: bool) -> str:
-    """State after a controlword write: fault reset on the 0->1 edge of bit 7, else transitions
-    for the controlword level until stable; a quick stop completes at once."""
-    if state == d402.FAULT:
-        if controlword & 0x80 and not previous_controlword & 0x80 and not fault_active:
-            return d402.SWITCH_ON_DISABLED
-        return state
-    for _ in range(3):
-        new = cia402_step(state, controlword)
-        if new == d402.QUICK_STOP_ACTIVE:
-            new = d402.SWITCH_ON_DISABLED
-        if new == state:
-            break
-        state = new
-    return state
 
 
 # ---- frame classification and fault rules ---------------------------------------------------
@@ -212,8 +169,8 @@ class FrameFault:
 
 # ---- emulated drive -------------------------------------------------------------------------
 
-_PDO_COM = {base + n: (kind, n) for kind, base in (("tpdo", d402.TPDO_COM), ("rpdo", d402.RPDO_COM)) for n in range(4)}
-_PDO_MAP = {base + n: (kind, n) for kind, base in (("tpdo", d402.TPDO_MAP), ("rpdo", d402.RPDO_MAP)) for n in range(4)}
+_PDO_COM = {base + n: (kind, n) for kind, base in (("tpdo", TPDO_COM), ("rpdo", RPDO_COM)) for n in range(4)}
+_PDO_MAP = {base + n: (kind, n) for kind, base in (("tpdo", TPDO_MAP), ("rpdo", RPDO_MAP)) for n in range(4)}
 ABORT_VALUE_RANGE = 0x0609_0030
 ABORT_CANNOT_MAP = 0x0604_0041
 ABORT_PDO_LENGTH = 0x0604_0042
@@ -256,7 +213,7 @@ class HostLoss(NamedTuple):
 class _Drive:
     node: canopen.LocalNode
     index: int
-    state: str = d402.SWITCH_ON_DISABLED
+    state: str = SWITCH_ON_DISABLED
     controlword: int = 0
     target_permille: int = 0
     applied_permille: float = 0.0
@@ -356,7 +313,7 @@ class VirtualRagnar:
         self.network = _VirtualNetwork(bus, self)
         self.drives: list[_Drive] = []
         for i, node_id in enumerate(config.node_ids):
-            node = canopen.LocalNode(node_id, d402.build_object_dictionary(node_id))
+            node = canopen.LocalNode(node_id, build_object_dictionary(node_id))
             self.network.add_node(node)
             drv = _Drive(node=node, index=i)
             node.add_read_callback(lambda index, subindex, od, drv=drv: self._on_read(drv, index, subindex))
@@ -615,11 +572,11 @@ class VirtualRagnar:
                 continue
             drv.producer_seen_s = None  # monitoring starts again with the next heartbeat
             before = drv.state
-            after = {1: d402.FAULT,
-                     2: cia402_next(before, d402.CW_DISABLE_VOLTAGE, drv.controlword, False),
-                     3: cia402_next(before, d402.CW_QUICK_STOP, drv.controlword, False)}.get(drv.abort_option, before)
+            after = {1: FAULT,
+                     2: cia402_next(before, CW_DISABLE_VOLTAGE, drv.controlword, False),
+                     3: cia402_next(before, CW_QUICK_STOP, drv.controlword, False)}.get(drv.abort_option, before)
             drv.host_losses.append(HostLoss(seen, seen + drv.consumer_timeout_s, now, before, after))
-            if after == d402.FAULT:
+            if after == FAULT:
                 drv.fault_code, drv.fault_active = 0x8130, False
             self._set_state(drv, after)  # sets the state before sending: a bus without the host may refuse frames
             drv.node.emcy.send(0x8130, 0x11)  # heartbeat error; error register: generic + communication
@@ -688,7 +645,7 @@ class VirtualRagnar:
         if application:
             drv.abort_option = 1
             drv.node.data_store.clear()
-            drv.state, drv.controlword, drv.target_permille, drv.applied_permille = d402.SWITCH_ON_DISABLED, 0, 0, 0.0
+            drv.state, drv.controlword, drv.target_permille, drv.applied_permille = SWITCH_ON_DISABLED, 0, 0, 0.0
             drv.max_torque_permille = drv.torque_slope_permille_per_s = drv.mode = 0
         else:
             for index in [i for i in drv.node.data_store if 0x1000 <= i <= 0x1FFF]:
@@ -720,11 +677,11 @@ class VirtualRagnar:
             if index == 0x603F:
                 return drv.fault_code
             if index == 0x1001:
-                return 0x01 if drv.state in (d402.FAULT, d402.FAULT_REACTION_ACTIVE) else 0x00
+                return 0x01 if drv.state in (FAULT, FAULT_REACTION_ACTIVE) else 0x00
             return None
 
     def _stored(self, drv: _Drive, index: int, subindex: int) -> int:
-        obj = drv.node._find_object(index, subindex)
+        obj = variable(drv.node.object_dictionary, index, subindex)
         raw = drv.node.data_store.get(index, {}).get(subindex)
         return obj.decode_raw(raw) if raw is not None else obj.default
 
@@ -734,23 +691,23 @@ class VirtualRagnar:
             previous = drv.controlword
             drv.controlword = value
             ignored = drv.ignored_controlwords is None or value in drv.ignored_controlwords
-            if ignored or (value == previous and drv.state != d402.FAULT):
+            if ignored or (value == previous and drv.state != FAULT):
                 return  # the same level again: no new transition
             new_state = cia402_next(drv.state, value, previous, drv.fault_active)
-            if drv.state == d402.FAULT and new_state != d402.FAULT:
+            if drv.state == FAULT and new_state != FAULT:
                 drv.fault_code = 0
                 drv.node.emcy.reset()
             self._set_state(drv, new_state)
         elif index == 0x6071:
             drv.target_permille = int(value)
         elif index == 0x6060:
-            if value not in (0, d402.MODE_PROFILE_TORQUE):
+            if value not in (0, MODE_PROFILE_TORQUE):
                 raise SdoAbortedError(ABORT_VALUE_RANGE)
             drv.mode = int(value)
 
     def _on_write(self, drv: _Drive, index: int, subindex: int, data: bytes) -> None:
         with self._lock:
-            obj = drv.node._find_object(index, subindex)
+            obj = variable(drv.node.object_dictionary, index, subindex)
             value = obj.decode_raw(bytes(data))
             if index in (0x6040, 0x6071, 0x6060):
                 self._apply(drv, index, value)
@@ -772,8 +729,8 @@ class VirtualRagnar:
         if index in _PDO_COM:
             kind, n = _PDO_COM[index]
             if subindex == 1:
-                was_valid = not self._stored(drv, index, 1) & d402.PDO_DISABLED
-                now_valid = not value & d402.PDO_DISABLED
+                was_valid = not self._stored(drv, index, 1) & PDO_DISABLED
+                now_valid = not value & PDO_DISABLED
                 if was_valid and now_valid and value != self._stored(drv, index, 1):
                     raise SdoAbortedError(ABORT_VALUE_RANGE)  # CiA 301: disable before changing the COB-ID
                 drv.pdo_cache.clear()
@@ -781,8 +738,8 @@ class VirtualRagnar:
                 self._refresh_rpdo_subscriptions(drv)
             return
         kind, n = _PDO_MAP[index]
-        com = (d402.TPDO_COM if kind == "tpdo" else d402.RPDO_COM) + n
-        if not self._stored(drv, com, 1) & d402.PDO_DISABLED:
+        com = (TPDO_COM if kind == "tpdo" else RPDO_COM) + n
+        if not self._stored(drv, com, 1) & PDO_DISABLED:
             raise SdoAbortedError(ABORT_DEVICE_STATE)  # mapping of a valid PDO cannot change
         if subindex == 0:
             if value > 8:
@@ -791,7 +748,7 @@ class VirtualRagnar:
             total = 0
             for entry in entries:
                 obj_index, obj_bits = entry >> 16, entry & 0xFF
-                if obj_index not in d402.PDO_MAPPABLE or len(drv.node.object_dictionary[obj_index]) != obj_bits:
+                if obj_index not in PDO_MAPPABLE or len(drv.node.object_dictionary[obj_index]) != obj_bits:
                     raise SdoAbortedError(ABORT_CANNOT_MAP)
                 total += obj_bits
             if total > 64:
@@ -812,8 +769,8 @@ class VirtualRagnar:
         key = (kind, n)
         config = drv.pdo_cache.get(key)
         if config is None:
-            com = (d402.TPDO_COM if kind == "tpdo" else d402.RPDO_COM) + n
-            base = (d402.TPDO_MAP if kind == "tpdo" else d402.RPDO_MAP) + n
+            com = (TPDO_COM if kind == "tpdo" else RPDO_COM) + n
+            base = (TPDO_MAP if kind == "tpdo" else RPDO_MAP) + n
             cob = int(self._stored(drv, com, 1))
             entries = tuple(
                 (e >> 16, (e >> 8) & 0xFF, e & 0xFF)
@@ -821,7 +778,7 @@ class VirtualRagnar:
             )
             codes = "".join(_STRUCT_CODE[drv.node.object_dictionary[index].data_type] for index, _, _ in entries)
             config = _PdoConfig(
-                valid=not cob & d402.PDO_DISABLED, cob_id=cob & 0x7FF,
+                valid=not cob & PDO_DISABLED, cob_id=cob & 0x7FF,
                 transmission_type=int(self._stored(drv, com, 2)), inhibit_100us=int(self._stored(drv, com, 3)),
                 event_timer_ms=int(self._stored(drv, com, 5)),
                 entries=entries, fmt=struct.Struct("<" + codes),
@@ -888,21 +845,21 @@ class VirtualRagnar:
 
     def _set_state(self, drv: _Drive, state: str) -> None:
         drv.state = state
-        if state != d402.OPERATION_ENABLED:
+        if state != OPERATION_ENABLED:
             drv.applied_permille = 0.0
         self._event_tpdos(drv)
 
     def _enter_fault(self, drv: _Drive, error_code: int, persistent: bool) -> None:
         drv.fault_code, drv.fault_active = error_code, persistent
         drv.node.emcy.send(error_code, 0x01)
-        self._set_state(drv, d402.FAULT)
+        self._set_state(drv, FAULT)
 
     def _advance(self, duration_s: float) -> None:
         if duration_s <= 0:
             return
         tau_permille = np.zeros(len(self.drives))
         for drv in self.drives:
-            if drv.state == d402.OPERATION_ENABLED:
+            if drv.state == OPERATION_ENABLED:
                 limit = drv.max_torque_permille
                 target = min(max(drv.target_permille, -limit), limit)
                 max_step = drv.torque_slope_permille_per_s * duration_s

@@ -18,8 +18,6 @@ from hil.drive import (  # noqa: E402
     DriveSdoError,
     DriveSettings,
     DriveStateError,
-    is_power_off,
-    state_of,
 )
 
 FAST = drive_settings()
@@ -243,12 +241,6 @@ def test_torque_beyond_the_limit_is_never_sent():
         assert not [c for c, _ in frames(rig.sniffed()[before:]) if 0x200 < c < 0x280]
         group.shutdown()
         group.close()
-
-
-def test_statusword_decoding():
-    assert state_of(0x0237) == "OPERATION ENABLED" and state_of(0x0208) == "FAULT"
-    assert state_of(0x0007) == "QUICK STOP ACTIVE" and state_of(0x0040) == "SWITCH ON DISABLED"
-    assert is_power_off(0x0231) and is_power_off(0x0208) and not is_power_off(0x0233) and not is_power_off(0x0007)
 
 
 def test_settings_validation():

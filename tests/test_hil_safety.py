@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hil.drive import Snapshot
+from hil.feedback import Snapshot
 from hil.safety import (
     EncoderJumpMonitor,
     Safety,

@@ -13,10 +13,9 @@ from test_hil_support import DecoupledArms, Rig, drive_settings, frames  # noqa:
 
 from hil.drive import DriveGroup, DriveSdoError  # noqa: E402
 from hil.units import DriveUnits, arm_rad_to_counts, permille_to_arm_torque  # noqa: E402
-from hil.virtual import FrameFault, VirtualConfig, cia402_next, frame_kind, statusword_of  # noqa: E402
+from hil.virtual import FrameFault, VirtualConfig, frame_kind  # noqa: E402
 
-SOD, RTSO, SO, OE, QSA, FAULT = (
-    "SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED", "QUICK STOP ACTIVE", "FAULT")
+SOD, FAULT = "SWITCH ON DISABLED", "FAULT"
 FAST = drive_settings()
 
 
@@ -47,30 +46,6 @@ def sync_and_collect(group, n=1, timeout_s=0.5):
         group.feedback.wait_all_fresh(timeout_s)
         out.append(group.feedback.snapshot())
     return out
-
-
-@pytest.mark.parametrize("state, cw, expected", [
-    (SOD, 0x06, RTSO), (RTSO, 0x07, SO), (SO, 0x0F, OE),  # 2, 3, 4
-    (RTSO, 0x0F, OE),  # 3 then 4 for the same level
-    (OE, 0x07, SO), (SO, 0x06, RTSO), (OE, 0x06, RTSO),  # 5, 6, 8
-    (RTSO, 0x00, SOD), (OE, 0x00, SOD), (SO, 0x00, SOD),  # 7, 9, 10
-    (OE, 0x02, SOD),  # 11 then 12 at once (quick stop option code 2, instantaneous ramp)
-    (RTSO, 0x02, SOD), (SO, 0x02, SOD),  # 7, 10
-    (SOD, 0x07, SOD), (SOD, 0x0F, SOD), (SO, 0x80, SO),  # no such transition
-])
-def test_cia402_transitions(state, cw, expected):
-    assert cia402_next(state, cw, previous_controlword=0x00, fault_active=False) == expected
-
-
-def test_fault_reset_needs_a_rising_edge_and_a_cleared_fault():
-    assert cia402_next(FAULT, 0x80, 0x00, fault_active=False) == SOD
-    assert cia402_next(FAULT, 0x80, 0x80, fault_active=False) == FAULT
-    assert cia402_next(FAULT, 0x80, 0x00, fault_active=True) == FAULT
-    assert cia402_next(FAULT, 0x0F, 0x00, fault_active=False) == FAULT
-
-
-def test_statuswords():
-    assert [statusword_of(s) for s in (SOD, RTSO, SO, OE, QSA, FAULT)] == [0x0240, 0x0231, 0x0233, 0x0237, 0x0217, 0x0208]
 
 
 def test_frame_kinds_and_rules():
@@ -393,3 +368,4 @@ def test_tpdo_inhibit_time_holds_back_a_statusword_change():
         group.close()
     faulted = [k for k, snap in enumerate(snaps, start=2) if snap.statusword[1] & 0x0008]
     assert faulted[0] == 10  # the fault at 3 ms reached the host with the 10 ms TPDO after the last
+
