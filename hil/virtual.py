@@ -1,10 +1,10 @@
 """A virtual Ragnar: four emulated PD4-C drives on a python-can bus around an injected plant.
 
-Each drive is a ``canopen.LocalNode`` (SDO server, NMT slave with heartbeat producer, EMCY
-producer) over the object dictionary of ``objects.build_object_dictionary``, plus what a PD4-C does
-with it: the CiA 402 state machine driven by the controlword, PDOs packed and unpacked from the
-mapping the host wrote (CiA 301 rules for changing a mapping are enforced), torque applied only
-in OPERATION ENABLED, limited to 0x6072 and rate-limited by 0x6087.
+Each drive is a ``virtual_drive.VirtualDrive`` (a ``canopen.LocalNode`` plus what a PD4-C does
+with its objects: the CiA 402 state machine driven by the controlword, PDOs packed and unpacked
+from the mapping the host wrote, torque applied only in OPERATION ENABLED, limited to 0x6072 and
+rate-limited by 0x6087). ``VirtualRagnar`` owns the four drives, the plant, the frame faults and
+the clock, and hands each drive its frames.
 
 Timing (``mode="lockstep"``, deterministic). Let SYNC k be the k-th SYNC seen, k = 0, 1, ...,
 and t_k = k * period_s. On SYNC k the emulator, in this order:
@@ -39,40 +39,17 @@ acted. TPDOs that are event-driven respect their inhibit time (sub-index 3, 100 
 
 from __future__ import annotations
 
-import struct
 import threading
 import time
-from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, NamedTuple, Protocol
+from dataclasses import dataclass
+from typing import Callable, Iterable, Protocol
 
 import can
 import canopen
 import numpy as np
-from canopen.objectdictionary import datatypes as od_types
-from canopen.sdo import SdoAbortedError
 
-from hil.cia402 import (
-    CW_DISABLE_VOLTAGE,
-    CW_QUICK_STOP,
-    FAULT,
-    FAULT_REACTION_ACTIVE,
-    MODE_PROFILE_TORQUE,
-    OPERATION_ENABLED,
-    SWITCH_ON_DISABLED,
-    cia402_next,
-    statusword_of,
-)
-from hil.objects import (
-    PDO_DISABLED,
-    PDO_MAPPABLE,
-    RPDO_COM,
-    RPDO_MAP,
-    TPDO_COM,
-    TPDO_MAP,
-    build_object_dictionary,
-    variable,
-)
-from hil.units import DriveUnits, arm_rad_s_to_velocity_raw, arm_rad_to_counts, int32_wrap, permille_to_arm_torque
+from hil.units import DriveUnits, arm_rad_s_to_velocity_raw, arm_rad_to_counts, permille_to_arm_torque
+from hil.virtual_drive import HostLoss, VirtualDrive
 
 
 class ArmPlant(Protocol):
@@ -110,6 +87,7 @@ class VirtualConfig:
             raise ValueError(f"the Ragnar has four distinct drives, got node ids {self.node_ids}")
         if self.period_s <= 0 or self.realtime_tick_s <= 0:
             raise ValueError("period_s and realtime_tick_s must be positive")
+
 
 
 # ---- frame classification and fault rules ---------------------------------------------------
@@ -165,84 +143,6 @@ class FrameFault:
             and (self.kind is None or kind.startswith(self.kind))
             and (self.node_id is None or self.node_id == node_id)
         )
-
-
-# ---- emulated drive -------------------------------------------------------------------------
-
-_PDO_COM = {base + n: (kind, n) for kind, base in (("tpdo", TPDO_COM), ("rpdo", RPDO_COM)) for n in range(4)}
-_PDO_MAP = {base + n: (kind, n) for kind, base in (("tpdo", TPDO_MAP), ("rpdo", RPDO_MAP)) for n in range(4)}
-ABORT_VALUE_RANGE = 0x0609_0030
-ABORT_CANNOT_MAP = 0x0604_0041
-ABORT_PDO_LENGTH = 0x0604_0042
-ABORT_DEVICE_STATE = 0x0800_0022
-
-
-class _PdoConfig(NamedTuple):
-    valid: bool
-    cob_id: int
-    transmission_type: int
-    inhibit_100us: int
-    event_timer_ms: int
-    entries: tuple[tuple[int, int, int], ...]  # (index, subindex, bits)
-    fmt: struct.Struct
-
-
-_STRUCT_CODE = {od_types.INTEGER8: "b", od_types.UNSIGNED8: "B", od_types.INTEGER16: "h",
-                od_types.UNSIGNED16: "H", od_types.INTEGER32: "i", od_types.UNSIGNED32: "I"}
-
-
-@dataclass
-class _TpdoState:
-    last_data: bytes | None = None
-    last_time: float = -np.inf
-    sync_count: int = 0
-
-
-class HostLoss(NamedTuple):
-    """A consumer-heartbeat expiry: the producer's last heartbeat, when the consumer time ran
-    out after it, and when the drive took its 0x6007 reaction (clock seconds)."""
-
-    last_seen_s: float
-    expired_s: float
-    acted_s: float
-    state_before: str
-    state_after: str
-
-
-@dataclass
-class _Drive:
-    node: canopen.LocalNode
-    index: int
-    state: str = SWITCH_ON_DISABLED
-    controlword: int = 0
-    target_permille: int = 0
-    applied_permille: float = 0.0
-    counts: int = 0
-    velocity_raw: int = 0
-    frozen: bool = False
-    fault_code: int = 0
-    fault_active: bool = False  # the fault condition is still there: a reset does not clear it
-    ignored_controlwords: frozenset[int] | None = frozenset()  # None: all
-    heartbeat_stopped: bool = False
-    tpdo: list[_TpdoState] = field(default_factory=lambda: [_TpdoState() for _ in range(4)])
-    rpdo_cob_ids: dict[int, int] = field(default_factory=dict)  # cob id -> rpdo number 0..3
-    pdo_cache: dict[tuple[str, int], Any] = field(default_factory=dict)  # _PdoConfig, and the TPDO plan
-    max_torque_permille: int = 0  # 0x6072
-    torque_slope_permille_per_s: int = 0  # 0x6087
-    mode: int = 0  # 0x6060
-    consumer_producer: int = 0  # 0x1016:01 bits 23..16: the node whose heartbeat is consumed (0: none)
-    consumer_timeout_s: float = 0.0  # 0x1016:01 bits 15..0
-    abort_option: int = 1  # 0x6007
-    producer_seen_s: float | None = None  # last heartbeat of the consumed producer; None: not monitoring
-    host_losses: list[HostLoss] = field(default_factory=list)
-
-    @property
-    def node_id(self) -> int:
-        return self.node.id
-
-    @property
-    def statusword(self) -> int:
-        return statusword_of(self.state)
 
 
 class _PeriodicTask:
@@ -311,15 +211,10 @@ class VirtualRagnar:
         self.plant_error: str | None = None
         self.errors: list[str] = []  # exceptions raised while handling a frame (an emulator bug)
         self.network = _VirtualNetwork(bus, self)
-        self.drives: list[_Drive] = []
+        self.drives: list[VirtualDrive] = []
         for i, node_id in enumerate(config.node_ids):
-            node = canopen.LocalNode(node_id, build_object_dictionary(node_id))
-            self.network.add_node(node)
-            drv = _Drive(node=node, index=i)
-            node.add_read_callback(lambda index, subindex, od, drv=drv: self._on_read(drv, index, subindex))
-            node.add_write_callback(
-                lambda index, subindex, od, data, drv=drv: self._on_write(drv, index, subindex, data)
-            )
+            drv = VirtualDrive(node_id, i, self._lock, self._now, self._outgoing)
+            self.network.add_node(drv.node)
             self.drives.append(drv)
         self.network.subscribe(0x080, self._on_sync)
         self.network.subscribe(0x000, self._on_nmt)
@@ -335,7 +230,7 @@ class VirtualRagnar:
         self._clock_thread.start()
         with self._lock:
             for drv in self.drives:
-                self._boot(drv)
+                drv.boot()
         return self
 
     def stop(self) -> None:
@@ -356,7 +251,7 @@ class VirtualRagnar:
 
     # ---- observation --------------------------------------------------------------------
 
-    def _drive(self, node_id: int) -> _Drive:
+    def _drive(self, node_id: int) -> VirtualDrive:
         for drv in self.drives:
             if drv.node_id == node_id:
                 return drv
@@ -427,16 +322,10 @@ class VirtualRagnar:
                   at_cycle: int | None = None) -> None:
         """Put a drive into FAULT (torque off, EMCY sent). ``persistent``: a reset does not clear it."""
         drv = self._drive(node_id)
-        self._at(at_cycle, lambda: self._enter_fault(drv, error_code, persistent))
+        self._at(at_cycle, lambda: drv.enter_fault(error_code, persistent))
 
     def stop_heartbeat(self, node_id: int, at_cycle: int | None = None) -> None:
-        drv = self._drive(node_id)
-
-        def action() -> None:
-            drv.heartbeat_stopped = True
-            drv.node.nmt.stop_heartbeat()
-
-        self._at(at_cycle, action)
+        self._at(at_cycle, self._drive(node_id).stop_heartbeat)
 
     def freeze_encoder(self, node_id: int, frozen: bool = True, at_cycle: int | None = None) -> None:
         """Hold the drive's position actual at its last value (velocity reads 0)."""
@@ -490,7 +379,7 @@ class VirtualRagnar:
                             self._sample()  # what the next SYNC reports: the plant as of now
                         self._release_delayed(now)
                         for drv in self.drives:
-                            self._event_tpdos(drv)
+                            drv.event_tpdos()
                 except Exception as exc:  # e.g. a bus send error: keep the clock running, keep the error
                     self.errors.append(f"clock thread: {exc!r}")
                 due = [task.next_due for task in self._tasks]
@@ -545,7 +434,7 @@ class VirtualRagnar:
         for drv in self.drives:
             number = drv.rpdo_cob_ids.get(can_id)
             if number is not None:
-                self._on_rpdo(drv, number, data)
+                drv.on_rpdo(number, data)
 
     def _release_delayed(self, now: float) -> None:
         due = sorted((item for item in self._delayed if item[0] <= now), key=lambda item: item[0])
@@ -562,26 +451,13 @@ class VirtualRagnar:
         now = self._clock()
         self._check_consumers(now)  # a heartbeat that comes too late does not undo the expiry
         for drv in self.drives:
-            if drv.consumer_producer == producer and drv.consumer_timeout_s > 0:
-                drv.producer_seen_s = now
+            drv.on_heartbeat(producer, now)
 
     def _check_consumers(self, now: float) -> None:
         for drv in self.drives:
-            seen = drv.producer_seen_s
-            if seen is None or now - seen <= drv.consumer_timeout_s:
-                continue
-            drv.producer_seen_s = None  # monitoring starts again with the next heartbeat
-            before = drv.state
-            after = {1: FAULT,
-                     2: cia402_next(before, CW_DISABLE_VOLTAGE, drv.controlword, False),
-                     3: cia402_next(before, CW_QUICK_STOP, drv.controlword, False)}.get(drv.abort_option, before)
-            drv.host_losses.append(HostLoss(seen, seen + drv.consumer_timeout_s, now, before, after))
-            if after == FAULT:
-                drv.fault_code, drv.fault_active = 0x8130, False
-            self._set_state(drv, after)  # sets the state before sending: a bus without the host may refuse frames
-            drv.node.emcy.send(0x8130, 0x11)  # heartbeat error; error register: generic + communication
+            drv.check_consumer(now)
 
-    # ---- SYNC, NMT, RPDO ----------------------------------------------------------------
+    # ---- SYNC, NMT ----------------------------------------------------------------------
 
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
         with self._lock:
@@ -602,21 +478,7 @@ class VirtualRagnar:
             if self.config.mode == "lockstep" or actions:
                 self._sample()  # in real time the clock thread samples after every tick
             for drv in self.drives:
-                if drv.node.nmt.state != "OPERATIONAL":
-                    continue
-                sync_plan, _ = self._tpdo_plan(drv)
-                for n, tt in sync_plan:
-                    st = drv.tpdo[n]
-                    if tt == 0:
-                        data_now = self._pack(drv, n)
-                        if data_now != st.last_data:
-                            self._send_tpdo(drv, n, data_now)
-                        continue
-                    st.sync_count += 1
-                    if st.sync_count >= tt:
-                        st.sync_count = 0
-                        self._send_tpdo(drv, n, self._pack(drv, n))
-                self._event_tpdos(drv)
+                drv.on_sync()
 
     def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
         if len(data) < 2:
@@ -627,246 +489,18 @@ class VirtualRagnar:
                 if target not in (0, drv.node_id):
                     continue
                 if command in (0x81, 0x82):
-                    self._reset(drv, application=command == 0x81)
+                    drv.reset(application=command == 0x81)
                 elif command == 0x01:
-                    for st in drv.tpdo:
-                        st.last_data, st.sync_count = None, 0
-                    self._event_tpdos(drv)
+                    drv.on_nmt_start()
 
-    def _boot(self, drv: _Drive) -> None:
-        drv.node.nmt.send_command(0x81)  # initialising: boot-up frame
-        drv.node.nmt.send_command(0x80)  # pre-operational; heartbeat from 0x1017
-        if drv.heartbeat_stopped:
-            drv.node.nmt.stop_heartbeat()
-
-    def _reset(self, drv: _Drive, application: bool) -> None:
-        drv.node.nmt.stop_heartbeat()
-        drv.consumer_producer, drv.consumer_timeout_s, drv.producer_seen_s = 0, 0.0, None  # 0x1016 is reset
-        if application:
-            drv.abort_option = 1
-            drv.node.data_store.clear()
-            drv.state, drv.controlword, drv.target_permille, drv.applied_permille = SWITCH_ON_DISABLED, 0, 0, 0.0
-            drv.max_torque_permille = drv.torque_slope_permille_per_s = drv.mode = 0
-        else:
-            for index in [i for i in drv.node.data_store if 0x1000 <= i <= 0x1FFF]:
-                del drv.node.data_store[index]
-        drv.pdo_cache.clear()
-        drv.tpdo = [_TpdoState() for _ in range(4)]
-        self._refresh_rpdo_subscriptions(drv)
-        self._boot(drv)
-
-    def _on_rpdo(self, drv: _Drive, number: int, data: bytes) -> None:
-        """Apply a received PDO, mapped objects in map order; only in NMT operational."""
-        if drv.node.nmt.state != "OPERATIONAL":
-            return
-        config = self._pdo(drv, "rpdo", number)
-        if len(data) < config.fmt.size:
-            drv.node.emcy.send(0x8210, 0x10)  # PDO not processed due to length error
-            return
-        for (index, _, _), value in zip(config.entries, config.fmt.unpack_from(data)):
-            self._apply(drv, index, value)
-
-    # ---- object access ------------------------------------------------------------------
-
-    _LIVE = (0x6041, 0x6064, 0x606C, 0x6077, 0x6060, 0x6061, 0x6040, 0x6071)
-
-    def _on_read(self, drv: _Drive, index: int, subindex: int):
-        with self._lock:
-            if index in self._LIVE:
-                return self._live(drv, index)
-            if index == 0x603F:
-                return drv.fault_code
-            if index == 0x1001:
-                return 0x01 if drv.state in (FAULT, FAULT_REACTION_ACTIVE) else 0x00
-            return None
-
-    def _stored(self, drv: _Drive, index: int, subindex: int) -> int:
-        obj = variable(drv.node.object_dictionary, index, subindex)
-        raw = drv.node.data_store.get(index, {}).get(subindex)
-        return obj.decode_raw(raw) if raw is not None else obj.default
-
-    def _apply(self, drv: _Drive, index: int, value: int) -> None:
-        """What the drive does with a new value of a PDO-writable object."""
-        if index == 0x6040:
-            previous = drv.controlword
-            drv.controlword = value
-            ignored = drv.ignored_controlwords is None or value in drv.ignored_controlwords
-            if ignored or (value == previous and drv.state != FAULT):
-                return  # the same level again: no new transition
-            new_state = cia402_next(drv.state, value, previous, drv.fault_active)
-            if drv.state == FAULT and new_state != FAULT:
-                drv.fault_code = 0
-                drv.node.emcy.reset()
-            self._set_state(drv, new_state)
-        elif index == 0x6071:
-            drv.target_permille = int(value)
-        elif index == 0x6060:
-            if value not in (0, MODE_PROFILE_TORQUE):
-                raise SdoAbortedError(ABORT_VALUE_RANGE)
-            drv.mode = int(value)
-
-    def _on_write(self, drv: _Drive, index: int, subindex: int, data: bytes) -> None:
-        with self._lock:
-            obj = variable(drv.node.object_dictionary, index, subindex)
-            value = obj.decode_raw(bytes(data))
-            if index in (0x6040, 0x6071, 0x6060):
-                self._apply(drv, index, value)
-            elif index == 0x6072:
-                drv.max_torque_permille = int(value)
-            elif index == 0x6087:
-                drv.torque_slope_permille_per_s = int(value)
-            elif index == 0x1016 and subindex == 1:
-                drv.consumer_producer, drv.consumer_timeout_s = (value >> 16) & 0x7F, (value & 0xFFFF) / 1000
-                drv.producer_seen_s = None
-            elif index == 0x6007:
-                drv.abort_option = int(value)
-            elif index == 0x1017 and drv.heartbeat_stopped:
-                drv.node.nmt.stop_heartbeat()
-            elif index in _PDO_COM or index in _PDO_MAP:
-                self._check_pdo_write(drv, index, subindex, value)
-
-    def _check_pdo_write(self, drv: _Drive, index: int, subindex: int, value: int) -> None:
-        if index in _PDO_COM:
-            kind, n = _PDO_COM[index]
-            if subindex == 1:
-                was_valid = not self._stored(drv, index, 1) & PDO_DISABLED
-                now_valid = not value & PDO_DISABLED
-                if was_valid and now_valid and value != self._stored(drv, index, 1):
-                    raise SdoAbortedError(ABORT_VALUE_RANGE)  # CiA 301: disable before changing the COB-ID
-                drv.pdo_cache.clear()
-                drv.node.data_store.setdefault(index, {})[1] = struct.pack("<I", value)
-                self._refresh_rpdo_subscriptions(drv)
-            return
-        kind, n = _PDO_MAP[index]
-        com = (TPDO_COM if kind == "tpdo" else RPDO_COM) + n
-        if not self._stored(drv, com, 1) & PDO_DISABLED:
-            raise SdoAbortedError(ABORT_DEVICE_STATE)  # mapping of a valid PDO cannot change
-        if subindex == 0:
-            if value > 8:
-                raise SdoAbortedError(ABORT_PDO_LENGTH)
-            entries = [self._stored(drv, index, sub) for sub in range(1, value + 1)]
-            total = 0
-            for entry in entries:
-                obj_index, obj_bits = entry >> 16, entry & 0xFF
-                if obj_index not in PDO_MAPPABLE or len(drv.node.object_dictionary[obj_index]) != obj_bits:
-                    raise SdoAbortedError(ABORT_CANNOT_MAP)
-                total += obj_bits
-            if total > 64:
-                raise SdoAbortedError(ABORT_PDO_LENGTH)
-        elif self._stored(drv, index, 0) != 0:
-            raise SdoAbortedError(ABORT_DEVICE_STATE)  # CiA 301: set sub-index 0 to 0 first
-        drv.pdo_cache.clear()
-
-    def _refresh_rpdo_subscriptions(self, drv: _Drive) -> None:
-        drv.rpdo_cob_ids = {}
-        for n in range(4):
-            config = self._pdo(drv, "rpdo", n)
-            if config.valid:
-                drv.rpdo_cob_ids[config.cob_id] = n
-
-    def _pdo(self, drv: _Drive, kind: str, n: int) -> _PdoConfig:
-        """A PDO's communication and mapping parameters, cached until the next PDO write."""
-        key = (kind, n)
-        config = drv.pdo_cache.get(key)
-        if config is None:
-            com = (TPDO_COM if kind == "tpdo" else RPDO_COM) + n
-            base = (TPDO_MAP if kind == "tpdo" else RPDO_MAP) + n
-            cob = int(self._stored(drv, com, 1))
-            entries = tuple(
-                (e >> 16, (e >> 8) & 0xFF, e & 0xFF)
-                for e in (int(self._stored(drv, base, sub)) for sub in range(1, int(self._stored(drv, base, 0)) + 1))
-            )
-            codes = "".join(_STRUCT_CODE[drv.node.object_dictionary[index].data_type] for index, _, _ in entries)
-            config = _PdoConfig(
-                valid=not cob & PDO_DISABLED, cob_id=cob & 0x7FF,
-                transmission_type=int(self._stored(drv, com, 2)), inhibit_100us=int(self._stored(drv, com, 3)),
-                event_timer_ms=int(self._stored(drv, com, 5)),
-                entries=entries, fmt=struct.Struct("<" + codes),
-            )
-            drv.pdo_cache[key] = config
-        return config
-
-    def _tpdo_transmission(self, drv: _Drive, n: int) -> int | None:
-        config = self._pdo(drv, "tpdo", n)
-        return config.transmission_type if config.valid else None
-
-    def _live(self, drv: _Drive, index: int) -> int:
-        if index == 0x6041:
-            return drv.statusword
-        if index == 0x6064:
-            return drv.counts
-        if index == 0x606C:
-            return drv.velocity_raw
-        if index == 0x6077:
-            return int(round(drv.applied_permille))
-        if index == 0x6061 or index == 0x6060:
-            return drv.mode
-        if index == 0x6040:
-            return drv.controlword
-        if index == 0x6071:
-            return drv.target_permille
-        raise KeyError(f"0x{index:04X} is not PDO-mappable here")
-
-    def _pack(self, drv: _Drive, n: int) -> bytes:
-        config = self._pdo(drv, "tpdo", n)
-        return config.fmt.pack(*(self._live(drv, index) for index, _, _ in config.entries))
-
-    def _send_tpdo(self, drv: _Drive, n: int, data: bytes) -> None:
-        st = drv.tpdo[n]
-        st.last_data, st.last_time = data, self._now()
-        self._outgoing(self._pdo(drv, "tpdo", n).cob_id, data)
-
-    def _tpdo_plan(self, drv: _Drive) -> tuple[tuple[tuple[int, int], ...], tuple[int, ...]]:
-        """The valid TPDOs as ((n, transmission type) of the SYNC ones, n of the event-driven
-        ones), cached with the PDO parameters."""
-        plan = drv.pdo_cache.get(("plan", 0))
-        if plan is None:
-            types = [(n, self._tpdo_transmission(drv, n)) for n in range(4)]
-            plan = drv.pdo_cache[("plan", 0)] = (
-                tuple((n, tt) for n, tt in types if tt is not None and tt <= 240),
-                tuple(n for n, tt in types if tt in (254, 255)))
-        return plan
-
-    def _event_tpdos(self, drv: _Drive) -> None:
-        """Event-driven TPDOs (254/255): sent on a change of their data or when the event timer expires."""
-        if drv.node.nmt.state != "OPERATIONAL":
-            return
-        for n in self._tpdo_plan(drv)[1]:
-            data = self._pack(drv, n)
-            st = drv.tpdo[n]
-            config = self._pdo(drv, "tpdo", n)
-            since = self._now() - st.last_time
-            expired = config.event_timer_ms > 0 and since >= config.event_timer_ms / 1000.0
-            inhibited = since < config.inhibit_100us * 1e-4
-            if (data != st.last_data or expired) and not inhibited:
-                self._send_tpdo(drv, n, data)
-
-    # ---- drive physics ------------------------------------------------------------------
-
-    def _set_state(self, drv: _Drive, state: str) -> None:
-        drv.state = state
-        if state != OPERATION_ENABLED:
-            drv.applied_permille = 0.0
-        self._event_tpdos(drv)
-
-    def _enter_fault(self, drv: _Drive, error_code: int, persistent: bool) -> None:
-        drv.fault_code, drv.fault_active = error_code, persistent
-        drv.node.emcy.send(error_code, 0x01)
-        self._set_state(drv, FAULT)
+    # ---- plant --------------------------------------------------------------------------
 
     def _advance(self, duration_s: float) -> None:
         if duration_s <= 0:
             return
         tau_permille = np.zeros(len(self.drives))
         for drv in self.drives:
-            if drv.state == OPERATION_ENABLED:
-                limit = drv.max_torque_permille
-                target = min(max(drv.target_permille, -limit), limit)
-                max_step = drv.torque_slope_permille_per_s * duration_s
-                drv.applied_permille = min(max(target, drv.applied_permille - max_step), drv.applied_permille + max_step)
-            else:
-                drv.applied_permille = 0.0
-            tau_permille[drv.index] = drv.applied_permille
+            tau_permille[drv.index] = drv.ramp_torque(duration_s)
         if self.plant_error is not None:
             return  # the plant failed: the robot stands still, every drive is in FAULT
         try:
@@ -879,7 +513,7 @@ class VirtualRagnar:
         if self.plant_error is None:
             self.plant_error = reason
             for drv in self.drives:
-                self._enter_fault(drv, 0xFF00, persistent=True)
+                drv.enter_fault(0xFF00, persistent=True)
 
     def _sample(self) -> None:
         units = self.config.units
@@ -890,8 +524,4 @@ class VirtualRagnar:
             self._plant_failed(f"plant state unusable at cycle {self._cycle}: {exc}")
             return
         for drv in self.drives:
-            if drv.frozen:
-                drv.velocity_raw = 0
-                continue
-            drv.counts = int(int32_wrap(counts[drv.index]))
-            drv.velocity_raw = int(velocity[drv.index])
+            drv.sample(counts[drv.index], velocity[drv.index])
