@@ -125,7 +125,7 @@ def _check_args(args: argparse.Namespace) -> None:
         raise Refused(f"--node-ids must be four distinct ids in 1..127, got {args.node_ids}")
 
 
-def _load(args: argparse.Namespace):
+def load_inputs(args: argparse.Namespace):
     """(params, gains file, params source), checked against the run; Refused says why not."""
     import ragnar_jax as rj
     from ragnar_jax.io import load_gains, load_params, params_digest
@@ -157,7 +157,8 @@ def _load(args: argparse.Namespace):
 LOCKSTEP_DRIVE_TIMES = dict(sdo_timeout_s=2.0, state_timeout_s=4.0, shutdown_timeout_s=2.0, consumer_heartbeat_ms=5000)
 
 
-def _configs(args: argparse.Namespace, params, gf):
+def runner_config(args: argparse.Namespace, params, gf):
+    """The run's ``RunnerConfig`` (drive, safety and loop settings) from the arguments and the gains file."""
     from hil.drive import DriveSettings
     from hil.loop import ConfigError, RunnerConfig
     from hil.safety import SafetyConfig, WorkspaceBox
@@ -256,8 +257,8 @@ def _run(args: argparse.Namespace) -> int:
     from hil.loop import Runner
     from hil.model import make_controller
 
-    params, gf, source = _load(args)
-    config = _configs(args, params, gf)
+    params, gf, source = load_inputs(args)
+    config = runner_config(args, params, gf)
     period_s = config.period_s
     start_pose = np.asarray(args.start_pose if args.start_pose is not None else rj.HOME_POSE, dtype=np.float64)
     if args.start_pose is not None or args.virtual:

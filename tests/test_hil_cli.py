@@ -22,7 +22,7 @@ from ragnar_jax.controller import Gains
 from ragnar_jax.io import GainsFile, gains_file_to_dict, params_digest, save_gains
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_hil_support import frames, last_rpdo, read_log, rpdo_torques  # noqa: E402
+from hil_rig import frames, last_rpdo, read_log, rpdo_torques  # noqa: E402
 
 from hil.cli import main  # noqa: E402
 
@@ -204,14 +204,14 @@ def test_sigint_ends_with_drives_disabled_and_the_log_complete(tmp_path, gains_2
 
 
 def test_busy_wait_makes_the_loop_spin_the_whole_period(gains_2ms):
-    from hil.cli import _configs, _load, build_parser
+    from hil.cli import build_parser, load_inputs, runner_config
 
     base = ["--gains", str(gains_2ms), "--virtual", "--realtime", "--period-ms", "2"]
     configs = []
     for extra in ([], ["--busy-wait"]):
         args = build_parser().parse_args(base + extra)
-        params, gf, _ = _load(args)
-        configs.append(_configs(args, params, gf))
+        params, gf, _ = load_inputs(args)
+        configs.append(runner_config(args, params, gf))
     assert configs[0].spin_s < 2e-3 <= configs[1].spin_s
     assert configs[1].paced
 

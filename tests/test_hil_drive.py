@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_hil_support import Rig, drive_settings, frames  # noqa: E402
+from hil_rig import Rig, drive_settings, frames  # noqa: E402
 
 from hil.drive import (  # noqa: E402
     DriveError,

@@ -12,7 +12,7 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_hil_support import (  # noqa: E402
+from hil_rig import (  # noqa: E402
     HOST_SENT,
     DecoupledArms,
     PdGains,

@@ -17,7 +17,7 @@ from ragnar_jax.metrics import overshoot
 from ragnar_jax.simulate import simulate, step_scenario
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_hil_support import assert_log_complete, drive_settings, last_rpdo, read_log, rpdo_torques  # noqa: E402
+from hil_rig import assert_log_complete, drive_settings, last_rpdo, read_log, rpdo_torques  # noqa: E402
 
 from hil.loop import Runner, RunnerConfig  # noqa: E402
 from hil.model import (AmbiguousStartPose, EstimateLost, PlantLeftReachableSet, RagnarPlant,  # noqa: E402

@@ -11,7 +11,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 
 import ragnar_jax as rj  # noqa: E402
-from test_hil_support import drive_settings  # noqa: E402
+from hil_rig import drive_settings  # noqa: E402
 from hil.pipebus import PipeBus, VirtualRagnarProcess  # noqa: E402
 from hil.virtual import VirtualConfig  # noqa: E402
 
@@ -62,7 +62,7 @@ def _host(conn, duration_s):
     """A host in its own process: the Runner on its end of the pipe, until killed."""
     from hil.loop import Runner, RunnerConfig
     from hil.safety import SafetyConfig
-    from test_hil_support import make_pd
+    from hil_rig import make_pd
 
     settings = drive_settings(consumer_heartbeat_ms=100, host_heartbeat_ms=20)
     config = RunnerConfig(paced=False, tpdo_timeout_s=0.5, drive=settings,
@@ -77,7 +77,7 @@ def test_a_killed_host_leaves_every_drive_quick_stopped():
     import signal
     import time
 
-    from test_hil_support import DecoupledArms
+    from hil_rig import DecoupledArms
     from hil.virtual import VirtualRagnar
 
     ctx = mp.get_context("spawn")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
-from test_hil_support import DecoupledArms, Rig, drive_settings, frames  # noqa: E402
+from hil_rig import THETA0, DecoupledArms, Rig, drive_settings, frames  # noqa: E402
 
 from hil.drive import DriveGroup, DriveSdoError  # noqa: E402
 from hil.units import DriveUnits, arm_rad_to_counts, permille_to_arm_torque  # noqa: E402
@@ -369,3 +369,10 @@ def test_tpdo_inhibit_time_holds_back_a_statusword_change():
     faulted = [k for k, snap in enumerate(snaps, start=2) if snap.statusword[1] & 0x0008]
     assert faulted[0] == 10  # the fault at 3 ms reached the host with the 10 ms TPDO after the last
 
+
+def test_test_double_keeps_a_constant_torque_motion_exact():
+    """The double integrates J w' = tau exactly enough: with no damping, w(t) = tau t / J."""
+    arms = DecoupledArms(damping=0.0)
+    arms.step(np.array([0.1, -0.2, 0.0, 0.05]), 0.1)
+    np.testing.assert_allclose(arms.theta_dot(), np.array([0.1, -0.2, 0.0, 0.05]) * 0.1 / 0.05, rtol=1e-12)
+    np.testing.assert_allclose(arms.theta() - THETA0, np.array([0.1, -0.2, 0.0, 0.05]) * 0.1**2 / 0.1, rtol=3e-3)

@@ -196,11 +196,3 @@ def assert_log_complete(log_messages, sniffed):
     missing = Counter(bus_drive) - Counter(log_rx)
     assert not Counter(log_rx) - Counter(bus_drive), "log holds received frames nobody sent"
     assert all(0x701 <= cob <= 0x77F for cob, _ in missing.elements()), f"missing from the log: {missing}"
-
-
-def test_test_double_keeps_a_constant_torque_motion_exact():
-    """The double integrates J w' = tau exactly enough: with no damping, w(t) = tau t / J."""
-    arms = DecoupledArms(damping=0.0)
-    arms.step(np.array([0.1, -0.2, 0.0, 0.05]), 0.1)
-    np.testing.assert_allclose(arms.theta_dot(), np.array([0.1, -0.2, 0.0, 0.05]) * 0.1 / 0.05, rtol=1e-12)
-    np.testing.assert_allclose(arms.theta() - THETA0, np.array([0.1, -0.2, 0.0, 0.05]) * 0.1**2 / 0.1, rtol=3e-3)
