@@ -33,19 +33,10 @@ import numpy as np
 
 LOG_SUFFIXES = (".asc", ".blf", ".log")
 DEFAULT_WRENCH = (0.2, 0.0, 0.0, 0.0)
-AXES = ("x", "y", "z", "phi")
 
 
 class Refused(Exception):
     """The run cannot start; nothing has been sent. Exit code 2."""
-
-
-def setup_jax() -> None:
-    """ragnar_jax.runtime.setup (float64, compilation cache) with synchronous CPU dispatch,
-    which cuts the per-cycle latency of the controller call. Must run before JAX starts."""
-    from ragnar_jax.runtime import setup
-
-    setup(sync_dispatch=True)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -223,6 +214,7 @@ def _compare(params, gf, controller, start_pose, wrench, k_wrench: int, period_s
     """Overshoot per loaded axis from the HIL signal log and from the offline simulate."""
     from ragnar_jax.metrics import overshoot
     from ragnar_jax.simulate import simulate, step_scenario
+    from ragnar_jax.types import AXES
 
     signals = np.load(signals_path)
     pose = signals["pose"][:cycles]
@@ -250,7 +242,10 @@ def _compare(params, gf, controller, start_pose, wrench, k_wrench: int, period_s
 
 def _run(args: argparse.Namespace) -> int:
     _check_args(args)
-    setup_jax()
+    # float64, the compilation cache, and synchronous CPU dispatch (the controller's latency)
+    from ragnar_jax.runtime import setup
+
+    setup(sync_dispatch=True)
     import ragnar_jax as rj
     from ragnar_jax.controller import ControllerConfig
 

@@ -78,7 +78,7 @@ def pin_to_cpu(cpu: int) -> str:
 
 
 def setup_process(switch_interval_s: float = 0.0) -> None:
-    """JAX as ``ragnar hil`` sets it (``hil.cli.setup_jax``), and, if given, a shorter GIL switch
+    """JAX as ``ragnar hil`` sets it (``ragnar_jax.runtime.setup(sync_dispatch=True)``), and, if given, a shorter GIL switch
     interval: a thread woken by a frame gets the interpreter sooner from one that is computing.
     Call after ``pin_to_cpu`` and before JAX starts."""
     from ragnar_jax.runtime import setup

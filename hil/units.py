@@ -17,6 +17,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ragnar_jax.sampled import arm_nm_per_permille, counts_per_arm_rad
+
 INT16_MIN, INT16_MAX = -(2**15), 2**15 - 1
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 
@@ -32,10 +34,10 @@ class DriveUnits(NamedTuple):
     velocity_unit_rpm: float = 1.0
 
     def counts_per_arm_rad(self) -> float:
-        return self.counts_per_rev * self.belt_ratio / (2.0 * math.pi)
+        return counts_per_arm_rad(self.counts_per_rev, self.belt_ratio)
 
     def arm_nm_per_permille(self) -> float:
-        return self.rated_torque_nm * self.belt_ratio / 1000.0
+        return arm_nm_per_permille(self.rated_torque_nm, self.belt_ratio)
 
 
 def _offsets(units: DriveUnits, n: int) -> np.ndarray:

@@ -23,7 +23,7 @@ from hil.virtual import VirtualConfig, VirtualRagnar
 
 # Timeouts that only detect a failure are generous, so a loaded machine cannot fail a healthy run;
 # the host-loss time is long for the same reason (the tests of host loss set their own).
-ROBUST = dict(sdo_timeout_s=0.5, state_timeout_s=1.0, shutdown_timeout_s=0.5, consumer_heartbeat_ms=5000)
+ROBUST = dict(sdo_timeout_s=1.0, state_timeout_s=2.0, shutdown_timeout_s=1.0, consumer_heartbeat_ms=5000)
 
 
 def drive_settings(**kw) -> DriveSettings:

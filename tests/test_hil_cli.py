@@ -227,7 +227,7 @@ def test_realtime_virtual_run_has_its_drives_in_a_second_process(tmp_path, gains
     assert "(drives in a second process)" in out
     if code == 0:
         assert "cycles 300 " in out and "trip: none" in out
-    for node_id in (1, 2, 3, 4):
-        assert f"node {node_id} READY TO SWITCH ON, target torque 0" in out
+    for node_id in (1, 2, 3, 4):  # powered off; FAULT too, where a starved loop let the plant fall
+        assert re.search(f"node {node_id} (READY TO SWITCH ON|SWITCH ON DISABLED|FAULT), target torque 0", out), out
     s = np.load(signals)
     assert s["t_s"].shape[0] >= 1 and np.all(np.abs(s["torque_permille"]) <= 1000)

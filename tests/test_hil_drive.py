@@ -127,7 +127,7 @@ def test_drive_that_never_confirms_names_node_step_and_statusword():
         states = [rig.robot.state(n) for n in (1, 2, 3, 4)]
     message = str(err.value)
     assert message.startswith("node 3: ready to switch on (controlword 0x06): expected statusword & 0x6F == 0x21")
-    assert "within 1 s, last statusword 0x0240 (SWITCH ON DISABLED)" in message
+    assert "within 2 s, last statusword 0x0240 (SWITCH ON DISABLED)" in message
     assert err.value.node_id == 3 and err.value.last_statusword == 0x0240
     assert set(states) <= POWER_OFF and report.all_power_off
 
@@ -155,7 +155,7 @@ def test_sdo_abort_and_missing_response_name_node_and_object():
         with pytest.raises(DriveSdoError, match=r"node 2: write modes of operation 0x6060:00 = 7 \(0x7\): SDO abort 0x06090030"):
             group.sdo_write(1, 0x6060, 0, 7, "modes of operation")
         rig.robot.drop_frames(kind="sdo_response", node_id=3)
-        with pytest.raises(DriveSdoError, match=r"node 3: read statusword 0x6041:00: no valid SDO response within 0.5 s.*is node 3 powered"):
+        with pytest.raises(DriveSdoError, match=r"node 3: read statusword 0x6041:00: no valid SDO response within 1 s.*is node 3 powered"):
             group.bring_up()
         report = group.shutdown()  # never raises; says what it could not confirm
         group.close()

@@ -64,7 +64,7 @@ def _host(conn, duration_s):
     from hil.safety import SafetyConfig
     from hil_rig import make_pd
 
-    settings = drive_settings(consumer_heartbeat_ms=100, host_heartbeat_ms=20)
+    settings = drive_settings(consumer_heartbeat_ms=1000, host_heartbeat_ms=20)  # a loaded machine may stall the host
     config = RunnerConfig(paced=False, tpdo_timeout_s=0.5, drive=settings,
                           safety=SafetyConfig(max_missed_tpdo_cycles=10**6, heartbeat_timeout_s=60.0))
     init_state, control_step = make_pd()
@@ -73,7 +73,7 @@ def _host(conn, duration_s):
 
 def test_a_killed_host_leaves_every_drive_quick_stopped():
     """kill -9 of the host mid-run: nothing is sent any more, and each virtual drive, missing the
-    host's heartbeat for its consumer time (0x1016, 100 ms), quick-stops by itself (0x6007 = 3)."""
+    host's heartbeat for its consumer time (0x1016, here 1 s), quick-stops by itself (0x6007 = 3)."""
     import signal
     import time
 
@@ -111,5 +111,5 @@ def test_a_killed_host_leaves_every_drive_quick_stopped():
         assert len(loss) == 1, loss
         last_seen, expired, acted, before, after = loss[0]
         assert (before, after) == ("OPERATION ENABLED", "SWITCH ON DISABLED")
-        assert last_seen <= t_kill and expired - last_seen == pytest.approx(0.1)  # the configured time
+        assert last_seen <= t_kill and expired - last_seen == pytest.approx(1.0)  # the configured time
         assert acted >= expired  # never before the consumer time has passed

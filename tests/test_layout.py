@@ -8,9 +8,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("ragnar_jax", "design", "hil")
-# hil/ and its tests are left out of the private-name rule until the hil split of issue 13
-# (point 2, the hil engineer's part) is done; the circle and direction rules cover them.
-PRIVATE_RULE_EXEMPT = ("hil/", "tests/test_hil_")
 
 
 def _module_name(path: Path) -> str:
@@ -69,8 +66,6 @@ def test_no_private_names_cross_modules():
     sources, modules, _ = _graph()
     bad = []
     for path, module, tree in sources:
-        if _rel(path).startswith(PRIVATE_RULE_EXEMPT):
-            continue
         for target, names, line in _imports(path, module, tree):
             if target == module or not target.startswith(PACKAGES):
                 continue
