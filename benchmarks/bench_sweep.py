@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 import ragnar_jax as rj  # noqa: E402
-from ragnar_jax import kernels  # noqa: E402
+from ragnar_jax import soa_model  # noqa: E402
 from ragnar_jax.controller import ControllerConfig, Gains, control_update, home_masses, init_state  # noqa: E402
 from ragnar_jax.simulate import Scenario, simulate  # noqa: E402
 from ragnar_jax.sweep import sweep  # noqa: E402
@@ -55,7 +55,7 @@ def flops_per_config_step(params, gains, n=256):
 
     Counted on loop-free functions: XLA's cost analysis counts a loop body once.
     """
-    ar = kernels.arms(params)
+    ar = soa_model.arms(params)
     z = jnp.tile(jnp.array([0.0, 0.0, -0.45, 0.0])[:, None], (1, n))
     theta = jnp.asarray(rj.inverse_kinematics(params, z.T).theta.T)
     kp = jnp.broadcast_to(jnp.asarray(gains.kp)[:, None], (4, n))
@@ -69,11 +69,11 @@ def flops_per_config_step(params, gains, n=256):
                               theta, z, 2e-3)
 
     def accel(z):
-        return kernels.acceleration(params, ar, tuple(z), tuple(jnp.zeros_like(z)),
+        return soa_model.acceleration(params, ar, tuple(z), tuple(jnp.zeros_like(z)),
                                     jnp.zeros((4, n)), (0.0, 0.0, 0.0, 0.0))
 
     def fk_step(z, theta):
-        return kernels.fk_newton(params, ar, jnp.cos(theta), jnp.sin(theta), tuple(z), 1)
+        return soa_model.fk_newton(params, ar, jnp.cos(theta), jnp.sin(theta), tuple(z), 1)
 
     cost = lambda f, *a: jax.jit(f).lower(*a).compile().cost_analysis()["flops"] / n  # noqa
     c_ctrl = cost(ctrl, z, theta)  # includes one Newton step

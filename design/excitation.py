@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ragnar_jax import kernels, sampled
+from ragnar_jax import sampled, soa_model
 from ragnar_jax.controller import ControllerConfig, control_update, home_masses, init_state
 from ragnar_jax.integrate import plant_step
 from ragnar_jax.kinematics import inverse_kinematics, singularity_measures
@@ -110,14 +110,14 @@ def check_reference(params: RobotParams, spec: ExcitationSpec) -> np.ndarray:
 
 
 def _closed_loop(plant, cparams, kp, zeta, config, ref, start, period, quantise):
-    ar_p, ar_c = kernels.arms(plant), kernels.arms(cparams)
+    ar_p, ar_c = soa_model.arms(plant), soa_model.arms(cparams)
     drive = plant.drive
     step = sampled.arm_nm_per_permille(drive.rated_torque, drive.belt_ratio)
     m_home = home_masses(cparams)[:, None]
     col = lambda v: jnp.asarray(v)[:, None]  # noqa: E731
 
     def measure(z):
-        theta = kernels.joint_angles(kernels.kinematics(plant, ar_p, z))
+        theta = soa_model.joint_angles(soa_model.kinematics(plant, ar_p, z))
         return sampled.encoder_theta(drive, theta, quantise)
 
     z0 = col(start)
@@ -134,7 +134,7 @@ def _closed_loop(plant, cparams, kp, zeta, config, ref, start, period, quantise)
         permille = jnp.clip(permille, -drive.max_torque_permille, drive.max_torque_permille)
         z1, zd1, disc = plant_step(plant, ar_p, tuple(z), tuple(zd), permille * step,
                                    (0.0, 0.0, 0.0, 0.0), period)
-        z1, zd1 = kernels.stack_rows(z1), kernels.stack_rows(zd1)
+        z1, zd1 = soa_model.stack_rows(z1), soa_model.stack_rows(zd1)
         ok = out.fk_ok[0] & (disc[0] >= 0)
         return (z1, zd1, ctrl), (theta[:, 0], out.tau[:, 0], permille[:, 0], ctrl.pose[:, 0],
                                  z[:, 0], ok)

@@ -8,7 +8,7 @@ residual is measured minus predicted arm torque,
 
     tau - J^T (M(z) z_ddot + h(z, z_dot) + g(z)) - f(theta_dot),
 
-evaluated on the differentiable kernels (`ragnar_jax.identification.arm_torques`). Why this and
+evaluated on the differentiable structure-of-arrays model (`ragnar_jax.identification.arm_torques`). Why this and
 not simulation error over windows: the robot is fully actuated, so every logged sample gives
 four equations without integrating anything; the residual is linear in every mass, inertia
 and friction coefficient (the nonlinearity left is the reparametrisation that keeps them

@@ -6,7 +6,7 @@ The controller is injected, optax-style, as two pure functions:
 - ``init_state(theta0_rad) -> ctrl_state``, called once with the measured arm angles (4,) rad;
 - ``control_step(ctrl_state, theta_rad, t_s) -> (ctrl_state, tau_arm)``, theta (4,) rad,
   t_s = k * period_s (nominal time of cycle k), tau_arm (4,) N·m.
-tau_arm may also be (4, 1), the kernels' layout with one batch column. The pose estimate is read
+tau_arm may also be (4, 1), the structure-of-arrays layout with one batch column. The pose estimate is read
 from the state by ``pose_of`` (default ``pose_from_state``: a ``z_hat`` or ``pose`` field or key,
 (4,) or (4, 1) [x, y, z, phi]); it goes to the signal log and the workspace check.
 
@@ -68,7 +68,7 @@ PoseOf = Callable[[Any], "np.ndarray | None"]
 
 
 def _as_vector4(x: Any) -> np.ndarray:
-    """(4,) float64 from (4,) or the kernels' (4, B) layout with B = 1; other shapes unchanged."""
+    """(4,) float64 from (4,) or the structure-of-arrays (4, B) layout with B = 1; other shapes unchanged."""
     x = np.asarray(x, dtype=np.float64)
     return x[:, 0] if x.shape == (4, 1) else x
 

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ragnar_jax as rj
-from ragnar_jax import kernels
+from ragnar_jax import soa_model
 from ragnar_jax.controller import ControllerConfig, ControllerState, Gains, control_update, home_masses
 from ragnar_jax.controller import init_state as controller_init_state
 from ragnar_jax.integrate import plant_step
@@ -59,10 +59,10 @@ def _col(x) -> jax.Array:
     return jnp.asarray(np.asarray(x, dtype=np.float64).reshape(4, 1))
 
 
-def _joint_state(params: RobotParams, ar: kernels.Arms, z, zd):
+def _joint_state(params: RobotParams, ar: soa_model.Arms, z, zd):
     """theta (4,) by IK and theta_dot (4,) from J_a z_dot = J_b theta_dot, z and zd 4 x (1,)."""
-    kin = kernels.kinematics(params, ar, z)
-    theta = kernels.joint_angles(kin)[:, 0]
+    kin = soa_model.kinematics(params, ar, z)
+    theta = soa_model.joint_angles(kin)[:, 0]
     theta_dot = jnp.stack([
         (kin.rod[0][i] * zd[0] + kin.rod[1][i] * zd[1] + kin.rod[2][i] * zd[2] + kin.ja_phi[i] * zd[3])
         / kin.jb[i] for i in range(4)])[:, 0]
@@ -73,7 +73,7 @@ def _substep(params: RobotParams, z, zd, tau, wrench, h):
     """One RK4 step of h s. z, zd, tau, wrench (4, 1). Returns (z, zd, packed (17,)): the new pose,
     pose rate, theta, theta_dot (4 each) and 1.0 if the step is valid (it stayed in the
     reachable set and finite), for one transfer to the host."""
-    ar = kernels.arms(params)
+    ar = soa_model.arms(params)
     z1, zd1, disc = plant_step(params, ar, tuple(z), tuple(zd), tau, tuple(wrench), h)
     z1, zd1 = jnp.stack(z1), jnp.stack(zd1)
     theta, theta_dot = _joint_state(params, ar, z1, zd1)
@@ -83,7 +83,7 @@ def _substep(params: RobotParams, z, zd, tau, wrench, h):
 
 def _at_rest(params: RobotParams, z, zd):
     """The packed (17,) layout of ``_substep`` for a state that does not move."""
-    theta, theta_dot = _joint_state(params, kernels.arms(params), z, zd)
+    theta, theta_dot = _joint_state(params, soa_model.arms(params), z, zd)
     return jnp.concatenate([z[:, 0], zd[:, 0], theta, theta_dot, jnp.ones(1, z.dtype)])
 
 
@@ -187,7 +187,7 @@ class RagnarPlant:
 class HilControllerState(NamedTuple):
     """What the HIL controller carries from cycle to cycle.
 
-    ctrl: ragnar_jax's ControllerState in the kernels' layout (4, 1), on the device;
+    ctrl: ragnar_jax's ControllerState in the structure-of-arrays layout (4, 1), on the device;
     pose (4,): host copy of the estimate [x, y, z, phi] (``hil.loop.pose_from_state`` reads it);
     fk_residual_m: the estimate's FK residual; reference (4, 1): the pose held, on the device.
     """
@@ -289,7 +289,7 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
         raise ValueError(f"period_s must be positive, got {period_s}")
     params = rj.validate_params(params)
     pj = jax.tree_util.tree_map(jnp.asarray, params)
-    ar = kernels.arms(pj)
+    ar = soa_model.arms(pj)
     kp, zeta = _col(gains.kp), _col(gains.zeta)
     mass_home = home_masses(pj)[:, None]
     law, period = gains.damping_law, float(period_s)
@@ -301,7 +301,7 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
         theta0 = np.asarray(theta0, dtype=np.float64).reshape(4)
         if fixed_reference is not None:
             c, s = np.cos(theta0)[:, None], np.sin(theta0)[:, None]
-            pose, residual = kernels.fk_newton(pj, ar, jnp.asarray(c), jnp.asarray(s),
+            pose, residual = soa_model.fk_newton(pj, ar, jnp.asarray(c), jnp.asarray(s),
                                                tuple(_col(fixed_reference)), config.fk_iterations + 5)
             pose, residual = np.asarray(jnp.stack(pose))[:, 0], float(residual[0])
             if not residual < config.fk_tolerance:

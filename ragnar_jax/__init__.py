@@ -2,7 +2,7 @@
 
 Modules, each importing only modules before it in this list: `types` (data: parameter
 pytrees, AXES), `params` (defaults, checks), `batching` (input checks, batch layouts),
-`linalg4` (unrolled 4x4 algebra), `kernels` (the structure-of-arrays model: IK, Jacobians,
+`unrolled4x4` (unrolled 4x4 algebra), `soa_model` (the structure-of-arrays model: IK, Jacobians,
 M h g, FK Newton), `kinematics` (IK, FK, Jacobians for any batch shape), `dynamics`,
 `integrate` (RK4), `sampled` (encoders, torque commands, delay lines), `controller`,
 `simulate` (the closed loop), `sweep` (chunked, sharded); beside them `metrics`, `workspace`,

@@ -1,6 +1,6 @@
 """Batching: input checks at the Python boundary and the lift from one batch layout to another.
 
-Model cores act on one configuration (`kinematics`) or on a flat batch (`kernels`, whose
+Model cores act on one configuration (`kinematics`) or on a flat batch (`soa_model`, whose
 structure-of-arrays layout is four (N,) arrays). Public functions take any leading batch
 shape `(..., 4)`; the helpers here check such inputs, flatten them to (N, 4), call the core
 and restore the leading shape.
@@ -58,5 +58,5 @@ def per_configuration(core):
 
 
 def soa(x):
-    """(N, 4) -> tuple of 4 (N,) arrays, the structure-of-arrays layout of `kernels`."""
+    """(N, 4) -> tuple of 4 (N,) arrays, the structure-of-arrays layout of `soa_model`."""
     return tuple(x[:, k] for k in range(4))

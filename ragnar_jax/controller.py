@@ -5,7 +5,7 @@
 A pure function of its state: `ControllerState` holds everything the report's MATLAB
 `persistent` variables held (the last estimate, which also warm-starts FK, and the previous
 sample for the velocity estimate), and `simulate` carries it through `lax.scan`. Arrays are
-in the kernels' layout, (4, B) per joint or axis.
+in the structure-of-arrays layout, (4, B) per joint or axis.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kernels, linalg4
+from . import soa_model, unrolled4x4
 from .batching import is_traced
-from .linalg4 import solve4_entries
+from .unrolled4x4 import solve4_entries
 from .params import HOME_POSE
 from .types import Array, RobotParams
 
@@ -113,9 +113,9 @@ class ControllerState(NamedTuple):
 
 def home_masses(params: RobotParams):
     """diag(M_z) at the home pose (4,), the masses of the `mass` damping law."""
-    ar = kernels.arms(params)
+    ar = soa_model.arms(params)
     z = jnp.asarray(HOME_POSE, dtype=jnp.asarray(params.inertia.gravity).dtype)[:, None]
-    tm = kernels.terms(params, ar, z, jnp.zeros_like(z))
+    tm = soa_model.terms(params, ar, z, jnp.zeros_like(z))
     return jnp.stack([tm.mass[(k, k)][0] for k in range(4)])
 
 
@@ -149,7 +149,7 @@ def modal_damping_entries(mass: dict, kp, zeta):
     mass {(i, j): (B,)} upper entries of M_z; kp 4 entries (B,) or scalars; zeta (B,) or a
     scalar. Returns K_v as entries kv[i][j], NaN where M_z is not positive definite.
     """
-    low, inv_d, pivots = linalg4.cholesky_entries(mass)
+    low, inv_d, pivots = unrolled4x4.cholesky_entries(mass)
     low.update({(i, i): 1.0 / inv_d[i] for i in range(4)})  # L[i][j] = low[(i, j)], i >= j
     # L^-1, lower triangular, by forward substitution
     linv = {}
@@ -167,7 +167,7 @@ def modal_damping_entries(mass: dict, kp, zeta):
             a[i][j] = a[j][i] = sum(linv[(i, k)] * kp[k] * linv[(j, k)] for k in range(i + 1))
             a_inv[i][j] = a_inv[j][i] = sum(low[(k, i)] * low[(k, j)] / kp[k] for k in range(j, 4))
     det_a = (kp[0] * kp[1]) * (kp[2] * kp[3]) / ((pivots[0] * pivots[1]) * (pivots[2] * pivots[3]))
-    s = linalg4.sqrtm_spd_entries(a, a_inv, det_a)
+    s = unrolled4x4.sqrtm_spd_entries(a, a_inv, det_a)
     ls = [[sum(low[(i, k)] * s[k][j] for k in range(i + 1)) for j in range(4)] for i in range(4)]  # L S
     pd = (jnp.minimum(pivots[0], pivots[1]) > 0) & (jnp.minimum(pivots[2], pivots[3]) > 0)
     kv = [[None] * 4 for _ in range(4)]
@@ -196,7 +196,7 @@ class ControlOutput(NamedTuple):
     fk_ok: Array  # (B,) bool
 
 
-def control_update(params: RobotParams, ar: kernels.Arms, law: str, kp, zeta, mass_home,
+def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, mass_home,
                    config: ControllerConfig, state: ControllerState, theta, reference,
                    period: float):
     """One control cycle: FK of the measured theta (4, B), velocity estimate, control law.
@@ -206,25 +206,25 @@ def control_update(params: RobotParams, ar: kernels.Arms, law: str, kp, zeta, ma
     reference (4, B) pose; period in s.
     Returns (new ControllerState, ControlOutput).
     """
-    cos_t, sin_t = kernels.cos_sin(params, theta)
-    pose, residual = kernels.fk_newton(params, ar, cos_t, sin_t, tuple(state.pose),
+    cos_t, sin_t = soa_model.cos_sin(params, theta)
+    pose, residual = soa_model.fk_newton(params, ar, cos_t, sin_t, tuple(state.pose),
                                        config.fk_iterations)
-    pose = kernels.stack_rows(pose)
+    pose = soa_model.stack_rows(pose)
     if config.velocity == "difference":
         vel = (pose - state.pose) / period
         kin = None
     else:
         theta_dot = (theta - state.theta) / period
-        kin = kernels.kinematics(params, ar, pose)
+        kin = soa_model.kinematics(params, ar, pose)
         rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]  # J_a z_dot = J_b theta_dot
         vel, _ = solve4_entries([[rows[k][i] for k in range(4)] for i in range(4)],
                                 [kin.jb[i] * theta_dot[i] for i in range(4)])
-        vel = kernels.stack_rows(vel)
+        vel = soa_model.stack_rows(vel)
     if config.cutoff_hz is not None:
         alpha = 1.0 - np.exp(-2.0 * np.pi * config.cutoff_hz * period)
         vel = state.velocity + alpha * (vel - state.velocity)
 
-    tm = kernels.terms(params, ar, pose, vel)
+    tm = soa_model.terms(params, ar, pose, vel)
     kin = tm.kin
     err = reference - pose
     err = err.at[3].set(wrap(err[3]))
@@ -233,12 +233,12 @@ def control_update(params: RobotParams, ar: kernels.Arms, law: str, kp, zeta, ma
         damp = [-(kv[i][0] * vel[0] + kv[i][1] * vel[1] + kv[i][2] * vel[2] + kv[i][3] * vel[3])
                 for i in range(4)]
     else:
-        diag = kernels.stack_rows([tm.mass[(k, k)] for k in range(4)])
+        diag = soa_model.stack_rows([tm.mass[(k, k)] for k in range(4)])
         damp = -damping_gains(law, kp, zeta, mass_home, diag) * vel
     force = [tm.coriolis[k] + tm.gravity[k] + damp[k] + kp[k] * err[k] for k in range(4)]
     # tau = J^T f = J_b J_a^-T f
     rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]
     y, _ = solve4_entries([[rows[r][c] for c in range(4)] for r in range(4)], force)  # J_a^T
-    tau = kernels.stack_rows([kin.jb[i] * y[i] for i in range(4)])
+    tau = soa_model.stack_rows([kin.jb[i] * y[i] for i in range(4)])
     ok = (residual < config.fk_tolerance) & jnp.all(jnp.isfinite(tau), axis=0)
     return ControllerState(pose, vel, theta), ControlOutput(tau, residual, ok)

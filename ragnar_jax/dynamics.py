@@ -2,7 +2,7 @@
 
     M(z) z_ddot + h(z, z_dot) + g(z) = J^-T tau + w_ext
 
-Lean formulation (`kernels.terms`, the one `simulate` runs): every body is a point or an axis inertia whose
+Lean formulation (`soa_model.terms`, the one `simulate` runs): every body is a point or an axis inertia whose
 velocity is linear in z_dot, v_k = A_k(z) z_dot. Then M = sum m_k A_k^T A_k, and the
 Coriolis/centrifugal term is h = sum m_k A_k^T (dA_k/dt z_dot), where dA_k/dt z_dot is the
 body's acceleration at z_ddot = 0, written in closed form from the loop constraint. No
@@ -17,16 +17,16 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import kernels
+from . import soa_model
 from .batching import as_batch, flat_batch, per_configuration, soa
 from .kinematics import elbows_core, ik_core, rotate_x
 from .types import RobotParams
 
 
 def _lean(params, pose, pose_dot):
-    ar = kernels.arms(params)
-    tm = kernels.terms(params, ar, soa(pose), soa(pose_dot))
-    return kernels.mass_matrix(tm.mass), jnp.stack(tm.coriolis, -1), jnp.stack(tm.gravity, -1)
+    ar = soa_model.arms(params)
+    tm = soa_model.terms(params, ar, soa(pose), soa(pose_dot))
+    return soa_model.mass_matrix(tm.mass), jnp.stack(tm.coriolis, -1), jnp.stack(tm.gravity, -1)
 
 
 # ---------------------------------------------------------------- autodiff cross-check
@@ -95,7 +95,7 @@ def dynamics_terms_autodiff(params: RobotParams, pose, pose_dot):
 
 
 def _accel_flat(params, pose, pose_dot, tau, wrench):
-    acc, _ = kernels.acceleration(params, kernels.arms(params), soa(pose), soa(pose_dot),
+    acc, _ = soa_model.acceleration(params, soa_model.arms(params), soa(pose), soa(pose_dot),
                                   tau.T, soa(wrench))
     return jnp.stack(acc, -1)
 

@@ -7,7 +7,7 @@ The inverse dynamics of MODEL.md section 4 solved for the arm torques,
 is linear in every mass, inertia and friction coefficient (for a fixed friction rate), which
 is what makes them identifiable from logged motion and torque. The parameters that an
 identification may fit are named once, in `PARAMETERS`; `with_values` writes a vector of
-them into a RobotParams, so the same differentiable kernels that `simulate` runs give the
+them into a RobotParams, so the same differentiable structure-of-arrays model that `simulate` runs give the
 residual and its Jacobian. `design.identify` runs the fit and writes the result.
 """
 
@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kernels
-from .linalg4 import solve4_entries
+from . import soa_model
+from .unrolled4x4 import solve4_entries
 from .types import Array, RobotParams
 
 
@@ -122,10 +122,10 @@ def arm_torques(params: RobotParams, pose, pose_dot, pose_ddot, friction: bool =
     """Arm torques (N, 4) N m that produce pose_ddot at (pose, pose_dot), each (N, 4), with no
     external wrench: J_b J_a^-T (M z_ddot + h + g) + friction(theta_dot). The inverse of
     `dynamics.forward_dynamics`."""
-    ar = kernels.arms(params)
+    ar = soa_model.arms(params)
     z = tuple(pose[:, k] for k in range(4))
     zd = tuple(pose_dot[:, k] for k in range(4))
-    tm = kernels.terms(params, ar, z, zd)
+    tm = soa_model.terms(params, ar, z, zd)
     m = tm.mass
     full = lambda i, j: m[(min(i, j), max(i, j))]  # noqa: E731
     force = [sum(full(k, j) * pose_ddot[:, j] for j in range(4)) + tm.coriolis[k]
@@ -135,7 +135,7 @@ def arm_torques(params: RobotParams, pose, pose_dot, pose_ddot, friction: bool =
     y, _ = solve4_entries([[rows[r][c] for c in range(4)] for r in range(4)], force)  # J_a^T
     tau = [kin.jb[i] * y[i] for i in range(4)]
     if friction:
-        fr = kernels.friction(params, tm.theta_dot)
+        fr = soa_model.friction(params, tm.theta_dot)
         tau = [t + f for t, f in zip(tau, fr)]
     return jnp.stack(tau, axis=-1)
 
@@ -160,11 +160,11 @@ def torque_residual(params: RobotParams, names, values, data: MotionData):
 # ---------------------------------------------------------------- poses of a log
 
 def _track(params, theta, start, iterations):
-    ar = kernels.arms(params)
+    ar = soa_model.arms(params)
 
     def step(guess, th):
         cos_t, sin_t = jnp.cos(th)[:, None], jnp.sin(th)[:, None]
-        z, res = kernels.fk_newton(params, ar, list(cos_t), list(sin_t),
+        z, res = soa_model.fk_newton(params, ar, list(cos_t), list(sin_t),
                                    tuple(g[None] for g in guess), iterations)
         z = jnp.stack([zk[0] for zk in z])
         return z, (z, res[0])

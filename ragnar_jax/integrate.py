@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kernels
+from . import soa_model
 from .batching import as_batch, flat_batch, is_traced, soa
 from .types import Array, RobotParams
 
@@ -52,16 +52,16 @@ def rk4(deriv, x, dt, unroll: bool = False):
     return _TM(lambda p, s: p + s, x, acc), aux
 
 
-def plant_step(params: RobotParams, ar: kernels.Arms, z, zd, tau, wrench, dt,
+def plant_step(params: RobotParams, ar: soa_model.Arms, z, zd, tau, wrench, dt,
                friction: bool = True):
-    """RK4 of the plant in the kernels' layout: z, zd 4 x (B,), tau (4, B), wrench 4 x (B,).
+    """RK4 of the plant in the structure-of-arrays layout: z, zd 4 x (B,), tau (4, B), wrench 4 x (B,).
 
     friction=False leaves the joint friction out (static; for plants without it, see
     `has_friction`). Returns (z, zd, min discriminant over the four stages (B,)): negative
     means a stage left the reachable set (a singularity), so the step is not valid.
     """
     def deriv(x):
-        acc, disc = kernels.acceleration(params, ar, x[0], x[1], tau, wrench, friction)
+        acc, disc = soa_model.acceleration(params, ar, x[0], x[1], tau, wrench, friction)
         return (x[1], acc), disc
 
     (z, zd), discs = rk4(deriv, (tuple(z), tuple(zd)), dt)
@@ -78,7 +78,7 @@ def has_friction(params: RobotParams) -> bool:
 
 
 def _rk4_flat(params, pose, pose_dot, tau, wrench, dt):
-    z, zd, disc = plant_step(params, kernels.arms(params), soa(pose), soa(pose_dot), tau.T,
+    z, zd, disc = plant_step(params, soa_model.arms(params), soa(pose), soa(pose_dot), tau.T,
                              soa(wrench), dt)
     return jnp.stack(z, -1), jnp.stack(zd, -1), disc
 

@@ -3,7 +3,7 @@
 Pose `[x, y, z, phi]` (m, rad), joint angles `theta` (4,) rad. The functions named for the
 job (`inverse_kinematics`, `task_jacobian`, ...) take any leading batch shape `(...)`; the
 `*_core` and `ik_full` stages act on one configuration and are what `dynamics` and
-`workspace` build on. The closed-form IK itself is `kernels.arm_ik`, shared with the
+`workspace` build on. The closed-form IK itself is `soa_model.arm_ik`, shared with the
 structure-of-arrays model.
 """
 
@@ -15,9 +15,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kernels
+from . import soa_model
 from .batching import as_batch, per_configuration
-from .linalg4 import inv4
+from .unrolled4x4 import inv4
 from .types import Array, Geometry, RobotParams
 
 
@@ -69,14 +69,14 @@ def _attachments(geom: Geometry, pose):
 
 
 def _ik_arms(geom: Geometry, pose):
-    """`kernels.arm_ik` for the four arms at one pose: (tan(theta/2), cos, sin, D, (I, J, K)),
+    """`soa_model.arm_ik` for the four arms at one pose: (tan(theta/2), cos, sin, D, (I, J, K)),
     each (4,), and C (4, 3)."""
     u1, u2 = arm_axes(geom)
     c, _, _ = _attachments(geom, pose)
     d = c - geom.base
     cols = lambda m: (m[:, 0], m[:, 1], m[:, 2])  # noqa: E731
     tiny = jnp.finfo(jnp.result_type(d)).tiny
-    return kernels.arm_ik(cols(d), cols(u1), cols(u2), geom.proximal_length,
+    return soa_model.arm_ik(cols(d), cols(u1), cols(u2), geom.proximal_length,
                           geom.distal_length, geom.branch, tiny), c
 
 
@@ -135,8 +135,8 @@ def constraint_core(geom: Geometry, theta, pose):
 def fk_core(params: RobotParams, theta, guess, iterations: int):
     """Damped Newton z <- z - s (2 J_a)^-1 g with a static iteration count (MODEL.md section 3),
     for one configuration: theta (4,), guess (4,) -> (pose (4,), residual m). The iteration is
-    `kernels.fk_newton`, the one the controller runs."""
-    z, residual = kernels.fk_newton(params, kernels.arms(params), jnp.cos(theta),
+    `soa_model.fk_newton`, the one the controller runs."""
+    z, residual = soa_model.fk_newton(params, soa_model.arms(params), jnp.cos(theta),
                                     jnp.sin(theta), tuple(guess[k] for k in range(4)), iterations)
     return jnp.stack(z), residual
 

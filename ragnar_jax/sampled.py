@@ -1,6 +1,6 @@
 """Sampled-data pieces (MODEL.md section 6): encoders, torque commands, delay lines.
 
-Arrays are in the kernels' layout: one row per joint, (4, B).
+Arrays are in the structure-of-arrays layout: one row per joint, (4, B).
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kernels, sampled
+from . import soa_model, sampled
 from .batching import as_batch, is_traced
 from .controller import ControllerConfig, Gains, control_update, home_masses, init_state
 from .integrate import has_friction, plant_step
@@ -188,8 +188,8 @@ class _Carry(NamedTuple):
 
 
 def _measure(params, ar, z, quantise):
-    kin = kernels.kinematics(params, ar, z)
-    return sampled.encoder_theta(params.drive, kernels.joint_angles(kin), quantise)
+    kin = soa_model.kinematics(params, ar, z)
+    return sampled.encoder_theta(params.drive, soa_model.joint_angles(kin), quantise)
 
 
 def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
@@ -210,7 +210,7 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
     law = gains.damping_law
     plant = params._replace(inertia=params.inertia._replace(
         effector_mass=params.inertia.effector_mass + jnp.asarray(scn.payload, dtype)))
-    ar_p, ar_c = kernels.arms(params), kernels.arms(cparams)
+    ar_p, ar_c = soa_model.arms(params), soa_model.arms(cparams)
     m_home = home_masses(cparams)[:, None]
     margin = jnp.asarray([scn.margin_m] * 3 + [scn.margin_rad], dtype)[:, None]
     lo = params.workspace.lower[:, None] - margin
@@ -225,7 +225,7 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
     # the controller has been running at rest at the start pose before t = 0: its state and
     # the delay lines hold that rest (the actuation line takes the first command, see below)
     theta0 = _measure(params, ar_p, start, scn.quantise)
-    pose0, _ = kernels.fk_newton(cparams, ar_c, jnp.cos(theta0), jnp.sin(theta0), tuple(start),
+    pose0, _ = soa_model.fk_newton(cparams, ar_c, jnp.cos(theta0), jnp.sin(theta0), tuple(start),
                                  config.fk_iterations + 5)
     ctrl0 = init_state(cparams, jnp.stack(pose0), theta0)
     zero4 = jnp.zeros_like(start)
@@ -263,7 +263,7 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
             t_j = t_now + j.astype(dtype) * dt
             w = jnp.where(t_j >= t_wrench - 1e-9 * dt, wrench, 0.0)
             z1, zd1, disc = plant_step(plant, ar_p, z, zd, tau, w, dt, friction)
-            z1, zd1 = kernels.stack_rows(z1), kernels.stack_rows(zd1)
+            z1, zd1 = soa_model.stack_rows(z1), soa_model.stack_rows(zd1)
             finite = jnp.all(jnp.isfinite(z1), axis=0) & jnp.all(jnp.isfinite(zd1), axis=0)
             inside = jnp.all((z1 >= lo) & (z1 <= hi), axis=0)
             code = jnp.where(~finite, int(Status.NONFINITE),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import ragnar_jax as rj
-from ragnar_jax import kernels
+from ragnar_jax import soa_model
 from ragnar_jax.dynamics import dynamics_terms, dynamics_terms_autodiff, energy, forward_dynamics
 from ragnar_jax.integrate import PlantState, rk4_step
 
@@ -103,7 +103,7 @@ def test_forward_dynamics_batched_equals_loop(params, poses):
 
 
 def test_friction_opposes_motion(params):
-    from ragnar_jax.kernels import friction
+    from ragnar_jax.soa_model import friction
     from ragnar_jax.params import with_report_friction
 
     p = with_report_friction(params)
@@ -116,12 +116,12 @@ def test_friction_opposes_motion(params):
 
 def test_each_sine_and_cosine_is_computed_once_per_evaluation(params):
     """XLA on the CPU fused cos(phi), sin(phi) and the arms' fixed cos / sin into every loop
-    that reads them (a third of the dynamics' time); `kernels.cos_sin` keeps one of each."""
+    that reads them (a third of the dynamics' time); `soa_model.cos_sin` keeps one of each."""
     n = 64
 
     def accel(params, z, zd):
-        ar = kernels.arms(params)
-        return kernels.acceleration(params, ar, tuple(z), tuple(zd), jnp.zeros((4, n)),
+        ar = soa_model.arms(params)
+        return soa_model.acceleration(params, ar, tuple(z), tuple(zd), jnp.zeros((4, n)),
                                     (0.0,) * 4, with_friction=False)[0]
 
     z = np.tile(HOME[:, None], (1, n))

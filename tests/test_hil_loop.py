@@ -369,7 +369,7 @@ def test_paced_run_on_the_realtime_robot(tmp_path, spin_s):
     assert "bus time model 0.743 ms nominal, 0.895 ms worst case" in report.summary()
 
 
-def test_controller_in_the_kernels_layout(tmp_path):
+def test_controller_in_the_structure_of_arrays_layout(tmp_path):
     """A (4, 1) torque and a NamedTuple state with a (4, 1) ``pose`` work as (4,)."""
     from typing import NamedTuple
 

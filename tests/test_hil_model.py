@@ -11,7 +11,7 @@ import pytest
 import ragnar_jax as rj
 from ragnar_jax.controller import ControllerConfig, Gains, control_update, home_masses
 from ragnar_jax.controller import init_state as controller_init_state
-from ragnar_jax import kernels
+from ragnar_jax import soa_model
 from ragnar_jax.integrate import PlantState, rk4_step
 from ragnar_jax.metrics import overshoot
 from ragnar_jax.simulate import simulate, step_scenario
@@ -93,7 +93,7 @@ def test_controller_is_control_update_and_holds_the_robot(params):
     np.testing.assert_allclose(state.pose, OFF_HOME, atol=1e-10)
     state, tau = control_step(state, theta, 0.0)
     assert tau.shape == (4,) and isinstance(tau, np.ndarray)
-    ar = kernels.arms(params)
+    ar = soa_model.arms(params)
     col = lambda x: np.asarray(x, dtype=np.float64).reshape(4, 1)  # noqa: E731
     ref_state = controller_init_state(params, col(OFF_HOME), col(theta))
     _, out = control_update(params, ar, "scheduled", col(TUNED.kp), col(TUNED.zeta), home_masses(params)[:, None],

@@ -37,7 +37,7 @@ def _imports(path: Path, module: str, tree: ast.AST):
                 target = node.module
             names = [a.name for a in node.names]
             yield target, names, node.lineno
-            for name in names:  # `from . import kernels` imports the module ragnar_jax.kernels
+            for name in names:  # `from . import soa_model` imports the module ragnar_jax.soa_model
                 yield f"{target}.{name}", [], node.lineno
 
 

@@ -1,4 +1,4 @@
-"""Structure-of-arrays kernels: the model laid out for the vector units.
+"""Structure-of-arrays soa_model: the model laid out for the vector units.
 
 A batch of B configurations is a set of (B,) arrays: the pose `z = (x, y, z, phi)` is four
 of them, and per-arm quantities are Python lists over the four arms (`q[i]` is arm i), each
@@ -16,7 +16,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .linalg4 import cholesky_solve_entries, solve4_entries
+from .unrolled4x4 import cholesky_solve_entries, solve4_entries
 from .types import Array, RobotParams
 
 ARMS = range(4)

@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 
-from ragnar_jax.linalg4 import (as_entries, cholesky_entries, cholesky_solve4, from_entries, inv4, solve4,
+from ragnar_jax.unrolled4x4 import (as_entries, cholesky_entries, cholesky_solve4, from_entries, inv4, solve4,
                                 sqrtm_spd_entries)
 
 finite = st.floats(-10, 10, allow_nan=False)

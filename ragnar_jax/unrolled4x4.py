@@ -3,7 +3,7 @@
 XLA runs a batched LAPACK call per matrix; written out element by element, the same algebra
 fuses into a few vector loops over the batch. The `*_entries` functions take matrices as
 nested lists `a[i][j]` of equally shaped arrays (the structure-of-arrays layout of
-`kernels`); the others take (..., 4, 4) arrays.
+`soa_model`); the others take (..., 4, 4) arrays.
 """
 
 from __future__ import annotations
@@ -124,7 +124,7 @@ def sqrtm_spd_entries(a, a_inv, det, iterations: int = 8):
     Denman-Beavers iteration in product form with determinant scaling (Higham, Functions of
     Matrices, 2008, chapter 6), a fixed number of steps in a `lax.scan`: only 4x4 inverses and
     products written out element by element, so it fuses over the batch like the rest of
-    `kernels` (no LAPACK call), and its derivatives are smooth where eigenvalues
+    `soa_model` (no LAPACK call), and its derivatives are smooth where eigenvalues
     coincide (those of an eigendecomposition are not). The caller passes `a`'s inverse and
     determinant, which makes the first step exact: the cofactor inverses then only see
     matrices of condition about sqrt(cond(a)) / 4. Relative error (measured on random
