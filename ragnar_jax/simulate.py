@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import soa_model, sampled
+from . import sampled, soa_model
 from .batching import as_batch, is_traced
 from .controller import ControllerConfig, Gains, control_update, home_masses, init_state
 from .integrate import has_friction, plant_step
