@@ -20,10 +20,10 @@ demo: $(STAMP)
 	$(BIN)/ragnar hil --gains out/tune/gains.toml --virtual --period-ms 2 --duration 2
 
 # The model tests mostly wait for XLA, which compiles on one thread: two worker processes.
-# The HIL tests run after them, alone, because some run the loop in real time.
+# The HIL tests run after them, on two workers as well (their real-time runs assert only a safe end).
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --ignore-glob='tests/test_hil_*'
-	$(BIN)/python -m pytest -q tests/test_hil_*.py
+	$(BIN)/python -m pytest -q -n 2 tests/test_hil_*.py
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_dynamics.py

@@ -36,6 +36,14 @@ def setup(cache_dir: str | os.PathLike | None = None, cpu_devices: int | None = 
     jax.config.update("jax_enable_x64", True)
     if sync_dispatch:
         jax.config.update("jax_cpu_enable_async_dispatch", False)
+    use_compilation_cache(cache_dir)
+
+
+def use_compilation_cache(cache_dir: str | os.PathLike | None = None) -> None:
+    """JAX's persistent compilation cache in `cache_dir` (default `~/.cache/ragnar-jax/jax`, or
+    $RAGNAR_CACHE_DIR): a program compiled once loads from disk in later processes."""
+    import jax
+
     default = Path.home() / ".cache" / "ragnar-jax" / "jax"
     cache = Path(cache_dir or os.environ.get("RAGNAR_CACHE_DIR", default))
     try:

@@ -1,10 +1,14 @@
-"""The model runs in float64: enable it for the tests (the library never does on import)."""
+"""The model runs in float64: enable it for the tests (the library never does on import). The
+tests share the `ragnar` command's persistent compilation cache: compiling is most of their time."""
 
 import jax
 import numpy as np
 import pytest
 
+from ragnar_jax.runtime import use_compilation_cache
+
 jax.config.update("jax_enable_x64", True)
+use_compilation_cache()
 
 import ragnar_jax as rj  # noqa: E402
 from ragnar_jax.workspace import reachable_poses  # noqa: E402
