@@ -111,5 +111,8 @@ def test_a_killed_host_leaves_every_drive_quick_stopped():
         assert len(loss) == 1, loss
         last_seen, expired, acted, before, after = loss[0]
         assert (before, after) == ("OPERATION ENABLED", "SWITCH ON DISABLED")
-        assert last_seen <= t_kill and expired - last_seen == pytest.approx(1.0)  # the configured time
+        # The last heartbeat may still be in the pipe when the host dies; a frame the dead host sent
+        # is read within the guard, never one sent after the kill (there are none).
+        assert last_seen <= t_kill + 0.5
+        assert expired - last_seen == pytest.approx(1.0)  # the configured consumer time
         assert acted >= expired  # never before the consumer time has passed
