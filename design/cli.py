@@ -166,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
     tune.set_defaults(func=cmd_tune)
     swp = sub.add_parser("sweep", help="evaluate a gains file on the spec's held-out set")
-    swp.add_argument("--gains", required=True, help="gains file (schema ragnar-gains/1)")
+    swp.add_argument("--gains", required=True, help="gains file (schema ragnar-gains/2, or /1)")
     swp.add_argument("--spec", help="tuning spec TOML (default: the built-in spec)")
     swp.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
     swp.set_defaults(func=cmd_sweep)

@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ragnar hil", description="Run designed gains on the robot's drives, or on the virtual Ragnar.",
         epilog="exit codes: 0 a clean run, 1 a safety trip or an error (drives disabled), 2 refused before any "
                "frame was sent, 130 stopped by Ctrl-C / SIGINT / SIGTERM. See the README, section \"Running on the robot\".")
-    p.add_argument("--gains", required=True, help="gains file (schema ragnar-gains/1, from `ragnar tune`)")
+    p.add_argument("--gains", required=True, help="gains file (schema ragnar-gains/2 or /1, from `ragnar tune`)")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--virtual", action="store_true", help="run the virtual Ragnar instead of the drives")
     where.add_argument("--interface", help="python-can interface (socketcan, pcan, kvaser, ...); default: "

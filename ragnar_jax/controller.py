@@ -26,6 +26,10 @@ from .types import Array, RobotParams
 
 DAMPING_LAWS = ("report", "listing", "mass", "scheduled", "modal")
 VELOCITY_SOURCES = ("difference", "jacobian")
+# Where the law is evaluated (MODEL.md section 5.1), with z_p = z_hat + tau_c z_dot_hat:
+# "estimate" is the report's law at z_hat; "predicted_gravity" takes g_hat at z_p; "predicted"
+# the whole law (Jacobian, M, h, g and the pose error) at z_p. With tau_c = 0 all are the same.
+STRUCTURES = ("estimate", "predicted_gravity", "predicted")
 REPORT_KP = (12.0, 8.0, 4.0, 4.0)  # the report's hand-picked gains, N/m, N/m, N/m, N m/rad
 REPORT_ZETA = 0.8  # with the `report` law
 
@@ -84,14 +88,22 @@ class ControllerConfig:
         "jacobian" (J times the backward difference of the measured theta).
     cutoff_hz: first-order low-pass on the velocity estimate; None is off.
     fk_tolerance: FK residual (m) above which the estimate counts as lost.
+    structure: one of STRUCTURES, where the law is evaluated.
+    compensated_delay: tau_c (s), the measurement delay the prediction makes up for.
     """
 
     fk_iterations: int = 3
     velocity: str = "difference"
     cutoff_hz: float | None = None
     fk_tolerance: float = 1e-6
+    structure: str = "estimate"
+    compensated_delay: float = 0.0
 
     def __post_init__(self):
+        if self.structure not in STRUCTURES:
+            raise ValueError(f"structure must be one of {STRUCTURES}, got {self.structure!r}")
+        if not (np.isfinite(self.compensated_delay) and self.compensated_delay >= 0):
+            raise ValueError(f"compensated_delay must be a delay >= 0 s, got {self.compensated_delay}")
         if self.velocity not in VELOCITY_SOURCES:
             raise ValueError(f"velocity must be one of {VELOCITY_SOURCES}, got {self.velocity!r}")
         if int(self.fk_iterations) != self.fk_iterations or self.fk_iterations < 1:
@@ -199,7 +211,8 @@ class ControlOutput(NamedTuple):
 def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, mass_home,
                    config: ControllerConfig, state: ControllerState, theta, reference,
                    period: float):
-    """One control cycle: FK of the measured theta (4, B), velocity estimate, control law.
+    """One control cycle: FK of the measured theta (4, B), velocity estimate, control law
+    (at the estimate or the predicted pose, as `config.structure` says).
 
     `params` is the controller's own model (it may differ from the plant's); `law` one of
     DAMPING_LAWS; kp and zeta (4, B) or (4, 1); mass_home (4, 1) (see `home_masses`);
@@ -224,9 +237,14 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
         alpha = 1.0 - np.exp(-2.0 * np.pi * config.cutoff_hz * period)
         vel = state.velocity + alpha * (vel - state.velocity)
 
-    tm = soa_model.terms(params, ar, pose, vel)
+    predict = config.structure != "estimate" and config.compensated_delay > 0
+    at = pose + config.compensated_delay * vel if predict else pose
+    whole = predict and config.structure == "predicted"
+    tm = soa_model.terms(params, ar, at if whole else pose, vel)
     kin = tm.kin
-    err = reference - pose
+    gravity = (soa_model.gravity(params, soa_model.kinematics(params, ar, at))
+               if predict and not whole else tm.gravity)
+    err = reference - (at if whole else pose)
     err = err.at[3].set(wrap(err[3]))
     if law == "modal":
         kv = modal_damping_entries(tm.mass, [kp[k] for k in range(4)], zeta[0])
@@ -235,7 +253,7 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
     else:
         diag = soa_model.stack_rows([tm.mass[(k, k)] for k in range(4)])
         damp = -damping_gains(law, kp, zeta, mass_home, diag) * vel
-    force = [tm.coriolis[k] + tm.gravity[k] + damp[k] + kp[k] * err[k] for k in range(4)]
+    force = [tm.coriolis[k] + gravity[k] + damp[k] + kp[k] * err[k] for k in range(4)]
     # tau = J^T f = J_b J_a^-T f
     rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]
     y, _ = solve4_entries([[rows[r][c] for c in range(4)] for r in range(4)], force)  # J_a^T

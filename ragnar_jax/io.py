@@ -29,7 +29,7 @@ from typing import NamedTuple
 import numpy as np
 import tomli_w
 
-from .controller import Gains
+from .controller import ControllerConfig, Gains
 from .params import check_leaf, default_params, validate_params
 from .types import SECTIONS, SHAPES, RobotParams
 
@@ -114,14 +114,19 @@ def params_digest(params: RobotParams) -> str:
 
 # ---------------------------------------------------------------- gains files
 
-GAINS_SCHEMA = "ragnar-gains/1"
+GAINS_SCHEMA = "ragnar-gains/2"
+GAINS_SCHEMA_V1 = "ragnar-gains/1"  # still read: the `estimate` structure, no stated margins
 
 
 @dataclass(frozen=True)
 class GainsFile:
     """A designed set of gains with where it holds, where it came from and how it did.
 
-    validity: delays_s (tuple of s) and the workspace box (lower, upper (4,)) it was verified on.
+    controller: the ControllerConfig the runner executes ([controller]: structure,
+        compensated_delay_s, velocity source and low-pass, FK iterations).
+    validity: delays_s (tuple of s), the workspace box (lower, upper (4,)), the singularity
+        margins (serial, parallel measures) and the test load per axis (N, N, N, N m; None if
+        not stated) it was verified with.
     provenance: params_sha256, tool_version, created (ISO 8601), command.
     metrics: held-out overshoot figures (fractions; 0.01 = 1 percentage point), see `tune`.
     """
@@ -136,8 +141,13 @@ class GainsFile:
     created: str
     command: str
     metrics: dict = field(default_factory=dict)
+    controller: ControllerConfig = ControllerConfig()
+    serial_margin: float = 0.0
+    parallel_margin: float = 0.0
+    test_load: tuple | None = None
 
 
+# [metrics]: figures of the deployed chain (quantised), and of ideal sensors beside them
 _METRIC_KEYS = {
     "target_overshoot": (4,),
     "worst_abs_error": (),
@@ -145,7 +155,47 @@ _METRIC_KEYS = {
     "spread": (),
     "divergences": (),
     "peak_torque_over_limit": (),
+    "ideal_worst_abs_error": (),
+    "ideal_divergences": (),
+    "mismatch_worst_abs_error": (),
+    "smallest_load": (4,),
 }
+_COUNT_METRICS = ("divergences", "ideal_divergences")
+_CONTROLLER_KEYS = ("structure", "compensated_delay_s", "velocity", "velocity_cutoff_hz",
+                    "fk_iterations")
+_VALIDITY_KEYS = ("delays_s", "workspace_lower", "workspace_upper", "serial_margin",
+                  "parallel_margin", "test_load")
+
+
+def _controller_to_dict(c: ControllerConfig) -> dict:
+    out = {"structure": c.structure, "compensated_delay_s": float(c.compensated_delay),
+           "velocity": c.velocity, "fk_iterations": int(c.fk_iterations)}
+    if c.cutoff_hz is not None:  # absent: no low-pass
+        out["velocity_cutoff_hz"] = float(c.cutoff_hz)
+    return out
+
+
+def _controller_from_dict(table, source: str) -> ControllerConfig:
+    if not isinstance(table, dict):
+        raise ValueError(f"{source}: [controller] must be a table")
+    _check_keys(table, _CONTROLLER_KEYS, "[controller]", source)
+    structure = _string(_require(table, "structure", "[controller]", source), "controller.structure",
+                        source)
+    delay = float(check_leaf("controller.compensated_delay_s",
+                             _require(table, "compensated_delay_s", "[controller]", source), (),
+                             non_negative=True))
+    velocity = _string(table.get("velocity", "difference"), "controller.velocity", source)
+    cutoff = table.get("velocity_cutoff_hz")
+    if cutoff is not None:
+        cutoff = float(check_leaf("controller.velocity_cutoff_hz", cutoff, (), positive=True))
+    iters = table.get("fk_iterations", ControllerConfig.fk_iterations)
+    if not isinstance(iters, int) or isinstance(iters, bool) or iters < 1:
+        raise ValueError(f"{source}: controller.fk_iterations must be a positive integer, got {iters!r}")
+    try:
+        return ControllerConfig(fk_iterations=iters, velocity=velocity, cutoff_hz=cutoff,
+                                structure=structure, compensated_delay=delay)
+    except ValueError as err:
+        raise ValueError(f"{source}: controller: {err}") from None
 
 
 def _require(table: dict, key: str, where: str, source: str):
@@ -168,18 +218,24 @@ def _string(value, key: str, source: str) -> str:
 
 def gains_file_to_dict(gf: GainsFile) -> dict:
     g = gf.gains
+    validity = {"delays_s": [float(d) for d in gf.delays_s],
+                "workspace_lower": [float(v) for v in gf.workspace_lower],
+                "workspace_upper": [float(v) for v in gf.workspace_upper],
+                "serial_margin": float(gf.serial_margin),
+                "parallel_margin": float(gf.parallel_margin)}
+    if gf.test_load is not None:
+        validity["test_load"] = [float(v) for v in gf.test_load]
     return {
         "schema": GAINS_SCHEMA,
         "damping_law": g.damping_law,
         "kp": np.asarray(g.kp, dtype=np.float64).tolist(),
         "zeta": np.asarray(g.zeta, dtype=np.float64).tolist(),
         "control_period_s": float(gf.control_period_s),
-        "validity": {"delays_s": [float(d) for d in gf.delays_s],
-                     "workspace_lower": [float(v) for v in gf.workspace_lower],
-                     "workspace_upper": [float(v) for v in gf.workspace_upper]},
+        "controller": _controller_to_dict(gf.controller),
+        "validity": validity,
         "provenance": {"params_sha256": gf.params_sha256, "tool_version": gf.tool_version,
                        "created": gf.created, "command": gf.command},
-        "metrics": {k: (np.asarray(v).tolist() if k != "divergences" else int(v))
+        "metrics": {k: (np.asarray(v).tolist() if k not in _COUNT_METRICS else int(v))
                     for k, v in gf.metrics.items()},
     }
 
@@ -201,11 +257,15 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
     if schema is None:
         raise ValueError(f"{source}: not a gains file (no schema key; expected "
                          f"schema = {GAINS_SCHEMA!r})")
-    if schema != GAINS_SCHEMA:
-        raise ValueError(f"{source}: schema must be {GAINS_SCHEMA!r}, got {schema!r}")
+    if schema not in (GAINS_SCHEMA, GAINS_SCHEMA_V1):
+        raise ValueError(f"{source}: schema must be {GAINS_SCHEMA!r} (or the older "
+                         f"{GAINS_SCHEMA_V1!r}), got {schema!r}")
+    v1 = schema == GAINS_SCHEMA_V1
     top = ("schema", "damping_law", "kp", "zeta", "control_period_s", "validity", "provenance",
-           "metrics")
+           "metrics") + (() if v1 else ("controller",))
     _check_keys(data, top, "the top level", source)
+    controller = (ControllerConfig() if v1 else
+                  _controller_from_dict(_require(data, "controller", "the top level", source), source))
     law = _string(_require(data, "damping_law", "the top level", source), "damping_law", source)
     kp = check_leaf("kp", _require(data, "kp", "the top level", source), (4,), positive=True)
     zeta = check_leaf("zeta", _require(data, "zeta", "the top level", source), (4,),
@@ -220,7 +280,7 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
     validity = _require(data, "validity", "the top level", source)
     if not isinstance(validity, dict):
         raise ValueError(f"{source}: [validity] must be a table")
-    _check_keys(validity, ("delays_s", "workspace_lower", "workspace_upper"), "[validity]", source)
+    _check_keys(validity, _VALIDITY_KEYS[:3] if v1 else _VALIDITY_KEYS, "[validity]", source)
     delays = _require(validity, "delays_s", "[validity]", source)
     if not isinstance(delays, list) or not delays:
         raise ValueError(f"{source}: validity.delays_s must be a non-empty list of seconds, "
@@ -232,6 +292,13 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
                        _require(validity, "workspace_upper", "[validity]", source), (4,))
     if np.any(lower >= upper):
         raise ValueError(f"{source}: validity.workspace_lower must be below workspace_upper")
+    margins = []
+    for key in ("serial_margin", "parallel_margin"):
+        value = 0.0 if v1 else _require(validity, key, "[validity]", source)
+        margins.append(float(check_leaf(f"validity.{key}", value, (), non_negative=True)))
+    load = validity.get("test_load")
+    if load is not None:
+        load = tuple(check_leaf("validity.test_load", load, (4,), positive=True).tolist())
     prov = _require(data, "provenance", "the top level", source)
     if not isinstance(prov, dict):
         raise ValueError(f"{source}: [provenance] must be a table")
@@ -247,7 +314,7 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
     metrics = {}
     for key, value in metrics_in.items():
         arr = check_leaf(f"metrics.{key}", value, _METRIC_KEYS[key], non_negative=True)
-        metrics[key] = int(arr) if key == "divergences" else (arr if arr.ndim else float(arr))
+        metrics[key] = int(arr) if key in _COUNT_METRICS else (arr if arr.ndim else float(arr))
     return GainsFile(
         gains=gains, control_period_s=period, delays_s=tuple(float(d) for d in delays),
         workspace_lower=tuple(lower.tolist()), workspace_upper=tuple(upper.tolist()),
@@ -256,11 +323,13 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
                              "tool_version", source),
         created=_string(_require(prov, "created", "[provenance]", source), "created", source),
         command=_string(_require(prov, "command", "[provenance]", source), "command", source),
-        metrics=metrics)
+        metrics=metrics, controller=controller, serial_margin=margins[0],
+        parallel_margin=margins[1], test_load=load)
 
 
 def load_gains(path) -> GainsFile:
-    """Read and validate a gains file (schema ragnar-gains/1): ValueError naming the field."""
+    """Read and validate a gains file (schema ragnar-gains/2, or /1 as the `estimate` structure
+    without stated margins): ValueError naming the field."""
     return gains_file_from_dict(read_toml(path), source=str(path))
 
 

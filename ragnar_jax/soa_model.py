@@ -162,7 +162,7 @@ class Terms(NamedTuple):
 def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
     """M, h, g (MODEL.md section 4) of a batch, lean closed form (see `dynamics`)."""
     geo, inr = params.geometry, params.inertia
-    lp, grav = geo.proximal_length, inr.gravity
+    lp = geo.proximal_length
     md, mp = inr.distal_mass, inr.proximal_mass
     # one barrier per layer: the shared kinematics (and below, each arm's accelerations) are
     # meant to be computed once, not fused into every consumer (for the sines see `cos_sin`)
@@ -172,9 +172,8 @@ def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
     i_arm = inr.proximal_inertia + mp * lp * lp / 4.0
     q = 0.25 * md
     gg = i_arm + q * lp * lp
-    gcoef = 0.5 * grav * (mp + md)
     mass = {key: 0.0 for key in SYM}
-    cor, gvec = [0.0] * 4, [0.0] * 4
+    cor = [0.0] * 4
     gms, tds = [], []
     for i in ARMS:
         rod = tuple(kin.rod[k][i] for k in range(3))
@@ -207,14 +206,10 @@ def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
             mass[(a, b)] = mass[(a, b)] + entry
         acc_hd = acc[1] * hd[1] + acc[2] * hd[2]
         db_acc = dot3(db, acc)
-        gz = gcoef * db[2]
         for k in range(4):
             cor[k] = cor[k] + (i_arm * thdd + q * db_acc) * gm[k] + q * (acc[k] if k < 3 else acc_hd)
-            gvec[k] = gvec[k] + gz * gm[k]
-        gvec[3] = gvec[3] + 0.5 * md * grav * hd[2]
         gms.append(gm)
         tds.append(td)
-    gvec[2] = gvec[2] + 2.0 * md * grav  # 4 rods x 1/2 m_d g
 
     # sub-platforms at p + Rx h_1 and p + Rx h_3, the effector at p + Rx e
     c, sn = kin.cphi, kin.sphi
@@ -234,11 +229,40 @@ def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
         cor[1] = cor[1] + m * ay
         cor[2] = cor[2] + m * az
         cor[3] = cor[3] + m * (ay * vy + az * vz)  # zero for a rigid rotation, kept for clarity
-        gvec[2] = gvec[2] + m * grav
-        gvec[3] = gvec[3] + m * grav * vz
     mass[(3, 3)] = mass[(3, 3)] + inr.effector_inertia
     inv_jac = tuple([gms[i][k] for i in ARMS] for k in range(4))
-    return Terms(mass, tuple(cor), tuple(gvec), inv_jac, tds, kin.disc, kin)
+    return Terms(mass, tuple(cor), gravity(params, kin, gms), inv_jac, tds, kin.disc, kin)
+
+
+def gravity(params: RobotParams, kin: Kinematics, inv_jac_rows=None) -> tuple:
+    """g_z (4 x (B,)) at the pose of `kin`: R^T dV/dq_x (MODEL.md section 4).
+
+    inv_jac_rows: per arm the row dtheta_i/dz (as `terms` has them); computed from `kin` if None.
+    """
+    geo, inr = params.geometry, params.inertia
+    grav, md = inr.gravity, inr.distal_mass
+    gcoef = 0.5 * grav * (inr.proximal_mass + md)
+    gvec = [0.0] * 4
+    for i in ARMS:
+        if inv_jac_rows is None:
+            inv_jb = 1.0 / kin.jb[i]
+            gm = (kin.rod[0][i] * inv_jb, kin.rod[1][i] * inv_jb, kin.rod[2][i] * inv_jb,
+                  kin.ja_phi[i] * inv_jb)
+        else:
+            gm = inv_jac_rows[i]
+        gz = gcoef * kin.d_elbow[2][i]
+        for k in range(4):
+            gvec[k] = gvec[k] + gz * gm[k]
+        gvec[3] = gvec[3] + 0.5 * md * grav * kin.crank_d[2][i]
+    gvec[2] = gvec[2] + 2.0 * md * grav  # 4 rods x 1/2 m_d g
+    e = geo.tool
+    # d/dphi of the height of each body's centre: the y of Rx(phi) r
+    tool_y = e[1] * kin.cphi - e[2] * kin.sphi
+    for m, vz in ((inr.subplatform_mass[0], kin.crank_r[1][0]),
+                  (inr.subplatform_mass[1], kin.crank_r[1][2]), (inr.effector_mass, tool_y)):
+        gvec[2] = gvec[2] + m * grav
+        gvec[3] = gvec[3] + m * grav * vz
+    return tuple(gvec)
 
 
 def friction(params: RobotParams, theta_dot):

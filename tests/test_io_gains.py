@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from ragnar_jax.controller import Gains
+from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.io import GainsFile, gains_file_to_dict, load_gains, params_digest, save_gains
 
 import tomli_w
@@ -16,7 +16,11 @@ def sample(params):
         created="2026-12-13T15:00:00+00:00", command='ragnar tune --spec "my spec.toml"',
         metrics={"target_overshoot": np.full(4, 0.05), "worst_abs_error": 0.0123,
                  "mean_abs_error": 0.004, "spread": 0.02, "divergences": 0,
-                 "peak_torque_over_limit": 0.0})
+                 "peak_torque_over_limit": 0.0, "ideal_worst_abs_error": 0.01,
+                 "ideal_divergences": 0, "smallest_load": np.array([0.4, 0.4, 0.6, 0.02])},
+        controller=ControllerConfig(structure="predicted_gravity", compensated_delay=0.01,
+                                    cutoff_hz=80.0),
+        serial_margin=0.15, parallel_margin=0.06, test_load=(1.0, 1.0, 1.0, 0.02))
 
 
 def test_round_trip_is_exact(params, tmp_path):
@@ -26,7 +30,26 @@ def test_round_trip_is_exact(params, tmp_path):
     np.testing.assert_array_equal(back.gains.kp, gf.gains.kp)
     np.testing.assert_array_equal(back.gains.zeta, gf.gains.zeta)
     assert back.gains.damping_law == "modal"
+    assert back.controller == gf.controller
+    assert (back.serial_margin, back.parallel_margin, back.test_load) == (0.15, 0.06, gf.test_load)
     assert gains_file_to_dict(back) == gains_file_to_dict(gf)
+
+
+def test_a_version_1_file_loads_as_the_estimate_structure_without_margins(params, tmp_path):
+    data = gains_file_to_dict(sample(params))
+    data["schema"] = "ragnar-gains/1"
+    del data["controller"]
+    for key in ("serial_margin", "parallel_margin", "test_load"):
+        del data["validity"][key]
+    for key in ("ideal_worst_abs_error", "ideal_divergences", "smallest_load"):
+        del data["metrics"][key]
+    back = load_gains(_write(tmp_path, data))
+    assert back.controller == ControllerConfig()
+    assert (back.serial_margin, back.parallel_margin, back.test_load) == (0.0, 0.0, None)
+    np.testing.assert_array_equal(back.gains.kp, sample(params).gains.kp)
+    data["controller"] = {"structure": "estimate", "compensated_delay_s": 0.0}
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['controller'\] in the top level"):
+        load_gains(_write(tmp_path, data))  # /1 had no [controller]: a mixed file is refused
 
 
 def _write(tmp_path, data=None, text=None):
@@ -53,7 +76,14 @@ def _mutations(base):
         return d
 
     return [
-        (setv("ragnar-gains/2", "schema"), r"schema must be 'ragnar-gains/1'"),
+        (setv("ragnar-gains/3", "schema"), r"schema must be 'ragnar-gains/2'"),
+        (drop("controller"), r"missing key 'controller'"),
+        (setv("clairvoyant", "controller", "structure"), r"structure must be one of"),
+        (setv(-0.01, "controller", "compensated_delay_s"), r"compensated_delay_s: expected values >= 0"),
+        (setv(0.0, "controller", "velocity_cutoff_hz"), r"velocity_cutoff_hz: expected values > 0"),
+        (setv(2.5, "controller", "fk_iterations"), r"fk_iterations must be a positive integer"),
+        (drop("validity", "parallel_margin"), r"missing key 'parallel_margin' in \[validity\]"),
+        (setv([1.0, 1.0, 1.0], "validity", "test_load"), r"test_load: expected shape \(4,\)"),
         (drop("schema"), r"not a gains file"),
         (drop("kp"), r"missing key 'kp'"),
         (setv([1.0, float("nan"), 1.0, 1.0], "kp"), r"kp: expected finite"),
@@ -83,7 +113,7 @@ def test_malformed_files_are_rejected_naming_the_problem(params, tmp_path):
         load_gains(_write(tmp_path, text="\x00\x01binary\xff"))
     with pytest.raises(ValueError, match="not a gains file"):  # a robot parameter file
         load_gains(_write(tmp_path, text='[geometry]\ndistal_length = 0.6\n'))
-    with pytest.raises(ValueError, match="schema must be 'ragnar-gains/1'"):
+    with pytest.raises(ValueError, match="schema must be 'ragnar-gains/2'"):
         load_gains(_write(tmp_path, text='schema = "ragnar-params/1"\n'))
     with pytest.raises(ValueError, match="cannot read"):
         load_gains(tmp_path / "missing.toml")
