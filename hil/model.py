@@ -205,15 +205,18 @@ ControlStep = Callable[[HilControllerState, np.ndarray, float], tuple[HilControl
 _CYCLES: dict[tuple, Callable] = {}
 
 
-def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, config: ControllerConfig) -> Callable:
+def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, config: ControllerConfig,
+               compensated_delay_s: float = 0.0) -> Callable:
     """One control cycle jitted with the model and the gains folded in, once per robot, gains,
     period and configuration: (state, theta (4,), reference (4, 1)) -> (state, packed (10,)) =
     tau (4), pose estimate (4), FK residual, 1.0 if the estimate is good."""
-    key = (params_digest(params), tuple(np.asarray(kp).ravel()), tuple(np.asarray(zeta).ravel()), law, period, config)
+    key = (params_digest(params), tuple(np.asarray(kp).ravel()), tuple(np.asarray(zeta).ravel()), law, period, config,
+           float(compensated_delay_s))
     fn = _CYCLES.get(key)
     if fn is None:
         def cycle(state: ControllerState, theta, ref):
-            state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period)
+            state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period,
+                                        compensated_delay_s)
             flags = jnp.stack([out.fk_residual[0], out.fk_ok[0].astype(theta.dtype)])
             return state, jnp.concatenate([out.tau[:, 0], state.pose[:, 0], flags])
 
@@ -272,13 +275,15 @@ def start_pose(params: RobotParams, theta0: np.ndarray, guess=None, fk_iteration
 
 
 def make_controller(params: RobotParams, gains: Gains, period_s: float, reference=None,
-                    config: ControllerConfig = ControllerConfig(), start_guess=None) -> tuple[InitState, ControlStep]:
+                    config: ControllerConfig = ControllerConfig(), start_guess=None,
+                    compensated_delay_s: float = 0.0) -> tuple[InitState, ControlStep]:
     """ragnar_jax's impedance controller as ``(init_state, control_step)`` for ``hil.loop.Runner``.
 
     init_state(theta0 (4,) rad): the pose estimate by forward kinematics, warm-started from
     ``reference`` (4,) if given (as ``simulate`` starts), else ``start_pose`` (from
     ``start_guess``, or the cold start of a power on); the controller then holds ``reference``,
-    by default that start estimate.
+    by default that start estimate. ``config.structure`` and ``compensated_delay_s`` choose the
+    law's structure as the gains file says.
     control_step(state, theta (4,) rad, t_s) -> (state, tau (4,) N·m requested arm torque); t_s is
     unused (the reference is held). The cycle is jitted with every model constant and gain folded
     in, once per robot, gains, period and config (later controllers reuse it); the first call
@@ -295,7 +300,9 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
     law, period = gains.damping_law, float(period_s)
     fixed_reference = None if reference is None else np.asarray(reference, dtype=np.float64).reshape(4)
 
-    cycle_jit = _cycle_for(params, pj, ar, kp, zeta, mass_home, law, period, config)
+    if not (math.isfinite(compensated_delay_s) and compensated_delay_s >= 0):
+        raise ValueError(f"compensated_delay_s must be a delay >= 0 s, got {compensated_delay_s}")
+    cycle_jit = _cycle_for(params, pj, ar, kp, zeta, mass_home, law, period, config, compensated_delay_s)
 
     def init_state(theta0: np.ndarray) -> HilControllerState:
         theta0 = np.asarray(theta0, dtype=np.float64).reshape(4)

@@ -88,8 +88,8 @@ class ControllerConfig:
         "jacobian" (J times the backward difference of the measured theta).
     cutoff_hz: first-order low-pass on the velocity estimate; None is off.
     fk_tolerance: FK residual (m) above which the estimate counts as lost.
-    structure: one of STRUCTURES, where the law is evaluated.
-    compensated_delay: tau_c (s), the measurement delay the prediction makes up for.
+    structure: one of STRUCTURES, where the law is evaluated (the compensated delay itself is
+        an input of `control_update`: a simulation gives each scenario its own).
     """
 
     fk_iterations: int = 3
@@ -97,13 +97,10 @@ class ControllerConfig:
     cutoff_hz: float | None = None
     fk_tolerance: float = 1e-6
     structure: str = "estimate"
-    compensated_delay: float = 0.0
 
     def __post_init__(self):
         if self.structure not in STRUCTURES:
             raise ValueError(f"structure must be one of {STRUCTURES}, got {self.structure!r}")
-        if not (np.isfinite(self.compensated_delay) and self.compensated_delay >= 0):
-            raise ValueError(f"compensated_delay must be a delay >= 0 s, got {self.compensated_delay}")
         if self.velocity not in VELOCITY_SOURCES:
             raise ValueError(f"velocity must be one of {VELOCITY_SOURCES}, got {self.velocity!r}")
         if int(self.fk_iterations) != self.fk_iterations or self.fk_iterations < 1:
@@ -210,13 +207,14 @@ class ControlOutput(NamedTuple):
 
 def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, mass_home,
                    config: ControllerConfig, state: ControllerState, theta, reference,
-                   period: float):
+                   period: float, compensated_delay=0.0):
     """One control cycle: FK of the measured theta (4, B), velocity estimate, control law
     (at the estimate or the predicted pose, as `config.structure` says).
 
     `params` is the controller's own model (it may differ from the plant's); `law` one of
     DAMPING_LAWS; kp and zeta (4, B) or (4, 1); mass_home (4, 1) (see `home_masses`);
-    reference (4, B) pose; period in s.
+    reference (4, B) pose; period in s; compensated_delay tau_c (s), (B,) or a scalar, used by
+    the predicting structures.
     Returns (new ControllerState, ControlOutput).
     """
     cos_t, sin_t = soa_model.cos_sin(params, theta)
@@ -237,8 +235,8 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
         alpha = 1.0 - np.exp(-2.0 * np.pi * config.cutoff_hz * period)
         vel = state.velocity + alpha * (vel - state.velocity)
 
-    predict = config.structure != "estimate" and config.compensated_delay > 0
-    at = pose + config.compensated_delay * vel if predict else pose
+    predict = config.structure != "estimate"
+    at = pose + compensated_delay * vel if predict else pose
     whole = predict and config.structure == "predicted"
     tm = soa_model.terms(params, ar, at if whole else pose, vel)
     kin = tm.kin

@@ -122,8 +122,8 @@ GAINS_SCHEMA_V1 = "ragnar-gains/1"  # still read: the `estimate` structure, no s
 class GainsFile:
     """A designed set of gains with where it holds, where it came from and how it did.
 
-    controller: the ControllerConfig the runner executes ([controller]: structure,
-        compensated_delay_s, velocity source and low-pass, FK iterations).
+    controller: the ControllerConfig the runner executes ([controller]: structure, velocity
+        source and low-pass, FK iterations); compensated_delay_s: the delay it compensates.
     validity: delays_s (tuple of s), the workspace box (lower, upper (4,)), the singularity
         margins (serial, parallel measures) and the test load per axis (N, N, N, N m; None if
         not stated) it was verified with.
@@ -142,6 +142,7 @@ class GainsFile:
     command: str
     metrics: dict = field(default_factory=dict)
     controller: ControllerConfig = ControllerConfig()
+    compensated_delay_s: float = 0.0
     serial_margin: float = 0.0
     parallel_margin: float = 0.0
     test_load: tuple | None = None
@@ -167,15 +168,15 @@ _VALIDITY_KEYS = ("delays_s", "workspace_lower", "workspace_upper", "serial_marg
                   "parallel_margin", "test_load")
 
 
-def _controller_to_dict(c: ControllerConfig) -> dict:
-    out = {"structure": c.structure, "compensated_delay_s": float(c.compensated_delay),
+def _controller_to_dict(c: ControllerConfig, compensated_delay_s: float) -> dict:
+    out = {"structure": c.structure, "compensated_delay_s": float(compensated_delay_s),
            "velocity": c.velocity, "fk_iterations": int(c.fk_iterations)}
     if c.cutoff_hz is not None:  # absent: no low-pass
         out["velocity_cutoff_hz"] = float(c.cutoff_hz)
     return out
 
 
-def _controller_from_dict(table, source: str) -> ControllerConfig:
+def _controller_from_dict(table, source: str) -> tuple[ControllerConfig, float]:
     if not isinstance(table, dict):
         raise ValueError(f"{source}: [controller] must be a table")
     _check_keys(table, _CONTROLLER_KEYS, "[controller]", source)
@@ -193,7 +194,7 @@ def _controller_from_dict(table, source: str) -> ControllerConfig:
         raise ValueError(f"{source}: controller.fk_iterations must be a positive integer, got {iters!r}")
     try:
         return ControllerConfig(fk_iterations=iters, velocity=velocity, cutoff_hz=cutoff,
-                                structure=structure, compensated_delay=delay)
+                                structure=structure), delay
     except ValueError as err:
         raise ValueError(f"{source}: controller: {err}") from None
 
@@ -231,7 +232,7 @@ def gains_file_to_dict(gf: GainsFile) -> dict:
         "kp": np.asarray(g.kp, dtype=np.float64).tolist(),
         "zeta": np.asarray(g.zeta, dtype=np.float64).tolist(),
         "control_period_s": float(gf.control_period_s),
-        "controller": _controller_to_dict(gf.controller),
+        "controller": _controller_to_dict(gf.controller, gf.compensated_delay_s),
         "validity": validity,
         "provenance": {"params_sha256": gf.params_sha256, "tool_version": gf.tool_version,
                        "created": gf.created, "command": gf.command},
@@ -264,8 +265,9 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
     top = ("schema", "damping_law", "kp", "zeta", "control_period_s", "validity", "provenance",
            "metrics") + (() if v1 else ("controller",))
     _check_keys(data, top, "the top level", source)
-    controller = (ControllerConfig() if v1 else
-                  _controller_from_dict(_require(data, "controller", "the top level", source), source))
+    controller, compensated = ((ControllerConfig(), 0.0) if v1 else
+                               _controller_from_dict(_require(data, "controller", "the top level", source),
+                                                     source))
     law = _string(_require(data, "damping_law", "the top level", source), "damping_law", source)
     kp = check_leaf("kp", _require(data, "kp", "the top level", source), (4,), positive=True)
     zeta = check_leaf("zeta", _require(data, "zeta", "the top level", source), (4,),
@@ -323,7 +325,8 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
                              "tool_version", source),
         created=_string(_require(prov, "created", "[provenance]", source), "created", source),
         command=_string(_require(prov, "command", "[provenance]", source), "command", source),
-        metrics=metrics, controller=controller, serial_margin=margins[0],
+        metrics=metrics, controller=controller, compensated_delay_s=compensated,
+        serial_margin=margins[0],
         parallel_margin=margins[1], test_load=load)
 
 

@@ -46,7 +46,8 @@ class Scenario:
     Array fields (a leading batch axis is allowed, as `sweep` uses):
       start_pose (4,), reference (4,) pose m / rad; wrench (4,) [Fx, Fy, Fz, M_phi] N, N m,
       applied from wrench_time (s); measurement_delay and actuation_delay (s); payload (kg)
-      added to the plant's end effector only (the controller does not know it).
+      added to the plant's end effector only (the controller does not know it);
+      compensated_delay (s, None: 0) the delay a predicting controller structure makes up for.
     Static fields set the computation: dt and control_period (s, a whole multiple of dt),
     duration (s, a whole number of control periods), quantise (encoder counts and per-mille
     torque steps), max_delay (s, sizes the delay lines), record_every (control periods per
@@ -64,6 +65,7 @@ class Scenario:
     measurement_delay: Array
     actuation_delay: Array
     payload: Array
+    compensated_delay: Array | None = None
     dt: float = field(default=1e-3, metadata=_static)
     control_period: float = field(default=2e-3, metadata=_static)
     duration: float = field(default=2.0, metadata=_static)
@@ -110,9 +112,10 @@ class Scenario:
             raise ValueError(f"max_delay must be >= 0, got {self.max_delay}")
         for name in ("start_pose", "reference", "wrench"):
             as_batch(f"scenario.{name}", getattr(self, name), 4)
-        for name in ("wrench_time", "measurement_delay", "actuation_delay", "payload"):
+        for name in ("wrench_time", "measurement_delay", "actuation_delay", "payload",
+                     "compensated_delay"):
             value = getattr(self, name)
-            if is_traced(value):
+            if value is None or is_traced(value):
                 continue
             given = np.asarray(value)
             arr = given.astype(np.float64)
@@ -122,7 +125,7 @@ class Scenario:
                 raise ValueError(f"scenario.{name}: expected finite values, got {arr.tolist()}")
             if name != "wrench_time" and np.any(arr < 0):
                 raise ValueError(f"scenario.{name}: expected values >= 0, got {arr.tolist()}")
-            if name.endswith("delay") and np.any(arr > self.max_delay * (1 + 2 * rounding) + 1e-12):
+            if name in ("measurement_delay", "actuation_delay") and np.any(arr > self.max_delay * (1 + 2 * rounding) + 1e-12):
                 raise ValueError(f"scenario.{name} = {arr.max()} s exceeds max_delay = "
                                  f"{self.max_delay} s; raise max_delay (it sizes the delay line)")
         return self
@@ -130,7 +133,7 @@ class Scenario:
 
 def step_scenario(start_pose, wrench=(0.0, 0.0, 0.0, 0.0), *, reference=None,
                   wrench_time=0.0, measurement_delay=0.0, actuation_delay=0.0, payload=0.0,
-                  max_delay=None, **static) -> Scenario:
+                  compensated_delay=None, max_delay=None, **static) -> Scenario:
     """A wrench step at a held pose (the report's test journals); validated.
 
     max_delay defaults to the largest delay given; other keywords are Scenario's static fields.
@@ -142,6 +145,7 @@ def step_scenario(start_pose, wrench=(0.0, 0.0, 0.0, 0.0), *, reference=None,
         max_delay = float(max(np.max(measurement_delay), np.max(actuation_delay)))
     return Scenario(start_pose, reference, f(wrench) * np.ones_like(start_pose), f(wrench_time),
                     f(measurement_delay), f(actuation_delay), f(payload),
+                    None if compensated_delay is None else f(compensated_delay),
                     max_delay=max_delay, **static).check()
 
 
@@ -220,6 +224,8 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
     d_meas = jnp.asarray(scn.measurement_delay, dtype) / dt
     d_act = jnp.asarray(scn.actuation_delay, dtype) / dt
     t_wrench = jnp.asarray(scn.wrench_time, dtype)
+    tau_c = (jnp.zeros(batch, dtype) if scn.compensated_delay is None
+             else jnp.broadcast_to(jnp.asarray(scn.compensated_delay, dtype), (batch,)))
     drive = params.drive
 
     # the controller has been running at rest at the start pose before t = 0: its state and
@@ -241,7 +247,8 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
             theta_m = sampled.delay_read(c.meas, d_meas)
         else:
             theta_m = _measure(params, ar_p, c.z, scn.quantise)
-        ctrl, out = control_update(cparams, ar_c, law, kp, zeta, m_home, config, c.ctrl, theta_m, ref, period)
+        ctrl, out = control_update(cparams, ar_c, law, kp, zeta, m_home, config, c.ctrl, theta_m, ref,
+                                   period, tau_c)
         ok = c.status == 0
         status = jnp.where(ok & ~out.fk_ok, int(Status.ESTIMATE_LOST), c.status)
         t_now = c.k.astype(dtype) * period

@@ -53,7 +53,7 @@ def test_modal_sweep_runs_no_lapack_call(params):
     assert "lapack" not in text
 
 
-def _one_cycle(params, config, law="scheduled", vel=(0.05, -0.04, 0.03, 0.2)):
+def _one_cycle(params, config, law="scheduled", vel=(0.05, -0.04, 0.03, 0.2), tau_c=0.0):
     """One control_update at a pose with a known previous estimate, so the velocity is `vel`."""
     from ragnar_jax import soa_model
     from ragnar_jax.controller import control_update, home_masses, init_state
@@ -67,7 +67,7 @@ def _one_cycle(params, config, law="scheduled", vel=(0.05, -0.04, 0.03, 0.2)):
     kp, zeta = jnp.full((4, 1), 10.0).at[3].set(0.3), jnp.full((4, 1), 0.7)
     ref = jnp.asarray(pose + 0.01)
     _, out = control_update(params, ar, law, kp, zeta, home_masses(params)[:, None], config, state,
-                            jnp.asarray(theta), ref, period)
+                            jnp.asarray(theta), ref, period, tau_c)
     return np.asarray(out.tau[:, 0])
 
 
@@ -75,7 +75,7 @@ def _one_cycle(params, config, law="scheduled", vel=(0.05, -0.04, 0.03, 0.2)):
 def test_each_structure_is_the_report_law_when_the_compensated_delay_is_zero(params, structure):
     today = _one_cycle(params, ControllerConfig())
     assert np.array_equal(_one_cycle(params, ControllerConfig(structure=structure)), today)
-    moved = _one_cycle(params, ControllerConfig(structure=structure, compensated_delay=0.01))
+    moved = _one_cycle(params, ControllerConfig(structure=structure), tau_c=0.01)
     assert np.max(np.abs(moved - today)) > 1e-4  # a delay does change the law
 
 
@@ -88,8 +88,7 @@ def test_predicted_gravity_is_gravity_at_the_predicted_pose(params):
     pose = np.array([0.05, -0.04, -0.42, 0.1])
     tau_c = 0.01
     today = _one_cycle(params, ControllerConfig(), vel=vel)
-    moved = _one_cycle(params, ControllerConfig(structure="predicted_gravity", compensated_delay=tau_c),
-                       vel=vel)
+    moved = _one_cycle(params, ControllerConfig(structure="predicted_gravity"), vel=vel, tau_c=tau_c)
     g = lambda z: np.asarray(dynamics_terms(params, z, np.zeros(4))[2])  # noqa: E731
     jac = np.asarray(task_jacobian(params, pose)[0])
     # tau = J^T f with z_dot = J theta_dot: the change of the task force maps through J^T

@@ -18,8 +18,8 @@ def sample(params):
                  "mean_abs_error": 0.004, "spread": 0.02, "divergences": 0,
                  "peak_torque_over_limit": 0.0, "ideal_worst_abs_error": 0.01,
                  "ideal_divergences": 0, "smallest_load": np.array([0.4, 0.4, 0.6, 0.02])},
-        controller=ControllerConfig(structure="predicted_gravity", compensated_delay=0.01,
-                                    cutoff_hz=80.0),
+        controller=ControllerConfig(structure="predicted_gravity", cutoff_hz=80.0),
+        compensated_delay_s=0.01,
         serial_margin=0.15, parallel_margin=0.06, test_load=(1.0, 1.0, 1.0, 0.02))
 
 
@@ -30,7 +30,7 @@ def test_round_trip_is_exact(params, tmp_path):
     np.testing.assert_array_equal(back.gains.kp, gf.gains.kp)
     np.testing.assert_array_equal(back.gains.zeta, gf.gains.zeta)
     assert back.gains.damping_law == "modal"
-    assert back.controller == gf.controller
+    assert (back.controller, back.compensated_delay_s) == (gf.controller, 0.01)
     assert (back.serial_margin, back.parallel_margin, back.test_load) == (0.15, 0.06, gf.test_load)
     assert gains_file_to_dict(back) == gains_file_to_dict(gf)
 
@@ -44,7 +44,7 @@ def test_a_version_1_file_loads_as_the_estimate_structure_without_margins(params
     for key in ("ideal_worst_abs_error", "ideal_divergences", "smallest_load"):
         del data["metrics"][key]
     back = load_gains(_write(tmp_path, data))
-    assert back.controller == ControllerConfig()
+    assert (back.controller, back.compensated_delay_s) == (ControllerConfig(), 0.0)
     assert (back.serial_margin, back.parallel_margin, back.test_load) == (0.0, 0.0, None)
     np.testing.assert_array_equal(back.gains.kp, sample(params).gains.kp)
     data["controller"] = {"structure": "estimate", "compensated_delay_s": 0.0}
