@@ -24,7 +24,8 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import ragnar_jax as rj  # noqa: E402
-from design.excitation import ExcitationSpec, simulate_log  # noqa: E402
+from design.excitation import simulate_log  # noqa: E402
+from ragnar_jax.excitation import ExcitationSpec  # noqa: E402
 from design.identify import IdentifyOptions, identify, prepare, predicted_torques, run_identify  # noqa: E402,E501
 from ragnar_jax import identification as idn  # noqa: E402
 from ragnar_jax.io import load_params, load_signals, save_signals  # noqa: E402

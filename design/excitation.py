@@ -1,24 +1,15 @@
-"""Excitation for identification: a safe multi-sine reference and a virtual run of it.
-
-`reference(spec, t)` is a sum of sines per task axis around a centre pose, faded in and out
-so it starts and ends at rest. Every axis has its own frequencies (no two axes share one),
-so the motion is rich enough to separate the masses, inertias and per-arm friction of
-`ragnar_jax.identification`. `check_reference` refuses a reference that leaves the workspace
-box or comes near a singularity (MODEL.md 5.1: the parallel measure reaches 0 on a band near
-x = 0.03-0.07 m at z = -0.45 m; the default centre sits at x = -0.06 m, clear of it).
+"""A virtual run of the excitation (`ragnar_jax.excitation`: the spec, the safe multi-sine
+reference and what the controller is sent), and prescribed motions for tests.
 
 `simulate_log` runs the reference on a virtual robot: the impedance controller of
 `ragnar_jax.controller` (with its own model, the prior) on quantised encoders, per-mille
 torque commands, and an RK4 plant (with the plant's own, hidden parameters). It returns the
 arrays of a HIL signal log (`hil.loop.SignalLog`), so `ragnar identify` reads a virtual run
 and a real one alike; the torque stays inside `torque_margin` of the drive limit or the run
-is refused. A later `ragnar hil --excite` can run the same `reference` on the drives.
+is refused. `ragnar hil --excite` sends the drives the same commanded reference.
 """
 
 from __future__ import annotations
-
-import dataclasses
-from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
@@ -26,87 +17,10 @@ import numpy as np
 
 from ragnar_jax import sampled, soa_model
 from ragnar_jax.controller import ControllerConfig, control_update, home_masses, init_state
+from ragnar_jax.excitation import ExcitationSpec, commanded_reference, reference
 from ragnar_jax.integrate import plant_step
 from ragnar_jax.kinematics import inverse_kinematics, singularity_measures
 from ragnar_jax.types import RobotParams
-
-
-@dataclass(frozen=True)
-class ExcitationSpec:
-    """A multi-sine excitation. Poses are [x, y, z, phi] (m, m, m, rad).
-
-    amplitude: peak deviation from `centre` per axis (the sum of its sines is scaled to it);
-    base_hz: frequency grid step; the sines of axis a sit at base_hz * (a + 1 + 4 k),
-    k = 0..sines-1, with seeded random phases; fade_s: raised-cosine fade in and out.
-    Control: period_s (the HIL cycle, 1 ms by default), kp (N/m, N m/rad) and zeta of the
-    `mass` damping law, stiff enough to follow the reference; velocity_cutoff_hz low-passes
-    the controller's velocity estimate (the raw difference of encoder counts is coarse).
-    """
-
-    centre: tuple = (-0.06, 0.0, -0.42, 0.0)
-    amplitude: tuple = (0.04, 0.07, 0.06, 0.15)
-    base_hz: float = 0.1
-    sines: int = 4
-    duration_s: float = 20.0
-    fade_s: float = 1.0
-    seed: int = 0
-    period_s: float = 1e-3
-    kp: tuple = (400.0, 400.0, 400.0, 4.0)
-    zeta: float = 0.7
-    velocity_cutoff_hz: float = 40.0
-    torque_margin: float = 0.8  # largest |command| as a share of the drive limit
-    serial_margin: float = 0.1
-    parallel_margin: float = 0.05
-
-    def replace(self, **kw) -> "ExcitationSpec":
-        return dataclasses.replace(self, **kw)
-
-    def times(self) -> np.ndarray:
-        n = int(round(self.duration_s / self.period_s))
-        return np.arange(n) * self.period_s
-
-
-def _fade(spec: ExcitationSpec, t):
-    up = np.clip(t / spec.fade_s, 0.0, 1.0)
-    down = np.clip((spec.duration_s - spec.period_s - t) / spec.fade_s, 0.0, 1.0)
-    return 0.5 * (1 - np.cos(np.pi * up)) * 0.5 * (1 - np.cos(np.pi * down))
-
-
-def reference(spec: ExcitationSpec, t) -> np.ndarray:
-    """Reference poses (N, 4) at times t (N,) s."""
-    t = np.asarray(t, dtype=np.float64)
-    rng = np.random.default_rng(spec.seed)
-    grid = np.arange(0.0, spec.duration_s, 1e-2)
-    out = np.tile(np.asarray(spec.centre, dtype=np.float64), (t.size, 1))
-    for a in range(4):
-        freqs = spec.base_hz * (a + 1 + 4 * np.arange(spec.sines))
-        phases = rng.uniform(0, 2 * np.pi, spec.sines)
-        weights = 1.0 / np.sqrt(freqs / freqs[0])  # less displacement at higher frequency
-        wave = lambda tt: np.sin(2 * np.pi * freqs * tt[:, None] + phases) @ weights  # noqa
-        peak = np.max(np.abs(wave(grid)))
-        out[:, a] += spec.amplitude[a] * wave(t) / peak * _fade(spec, t)
-    return out
-
-
-def check_reference(params: RobotParams, spec: ExcitationSpec) -> np.ndarray:
-    """The reference on the control grid (N, 4), or ValueError if it is unsafe: outside the
-    workspace box, unreachable, or nearer a singularity than the spec's margins."""
-    ref = reference(spec, spec.times())
-    lo, hi = np.asarray(params.workspace.lower), np.asarray(params.workspace.upper)
-    if np.any(ref < lo) or np.any(ref > hi):
-        bad = np.argwhere((ref < lo) | (ref > hi))[0]
-        raise ValueError(f"excitation leaves the workspace box on axis {'xyzp'[bad[1]]} at "
-                         f"t = {spec.times()[bad[0]]:.3f} s: pose {ref[bad[0]].tolist()}")
-    coarse = ref[:: max(1, int(round(0.01 / spec.period_s)))]
-    if not bool(np.all(np.asarray(inverse_kinematics(params, coarse).reachable))):
-        raise ValueError("excitation reaches an unreachable pose; reduce the amplitude")
-    serial, parallel = (np.asarray(m) for m in singularity_measures(params, coarse))
-    if serial.min() < spec.serial_margin or parallel.min() < spec.parallel_margin:
-        k = int(np.argmin(np.minimum(serial / spec.serial_margin, parallel / spec.parallel_margin)))
-        raise ValueError(f"excitation comes near a singularity at pose {coarse[k].tolist()} "
-                         f"(serial {serial[k]:.3f}, parallel {parallel[k]:.3f}; margins "
-                         f"{spec.serial_margin}, {spec.parallel_margin})")
-    return ref
 
 
 def _closed_loop(plant, cparams, kp, zeta, config, ref, start, period, quantise):
@@ -153,13 +67,8 @@ def simulate_log(plant: RobotParams, controller_params: RobotParams, spec: Excit
     (`ragnar_jax.io.save_signals` writes them); also `true_pose` (N, 4) in arrays, which a
     real log lacks. ValueError if the reference is unsafe, the run failed, or the torque
     went past the spec's margin."""
-    ref = check_reference(controller_params, spec)
-    # the controller holds no velocity reference (it damps toward rest); leading the pose
-    # reference by K_v / K_p times its rate makes K_p e + K_v (0 - z_dot) the tracking law
-    # K_p (r - z) + K_v (r_dot - z_dot) of the `mass` law exactly
+    ref, ref_cmd = commanded_reference(controller_params, spec)
     kp = np.asarray(spec.kp, dtype=np.float64)
-    kv = 2.0 * spec.zeta * np.sqrt(kp * np.asarray(home_masses(controller_params)))
-    ref_cmd = ref + kv / kp * np.gradient(ref, spec.period_s, axis=0)
     config = ControllerConfig(fk_iterations=3, cutoff_hz=spec.velocity_cutoff_hz)
     theta, tau, permille, est, true_pose, ok = (np.asarray(a) for a in _closed_loop_jit(
         plant, controller_params, jnp.asarray(kp), jnp.full(4, spec.zeta), config,

@@ -5,7 +5,8 @@ pytrees, AXES), `params` (defaults, checks), `batching` (input checks, batch lay
 `unrolled4x4` (unrolled 4x4 algebra), `soa_model` (the structure-of-arrays model: IK, Jacobians,
 M h g, FK Newton), `kinematics` (IK, FK, Jacobians for any batch shape), `dynamics`,
 `integrate` (RK4), `sampled` (encoders, torque commands, delay lines), `controller`,
-`simulate` (the closed loop), `sweep` (chunked, sharded); beside them `metrics`, `workspace`,
+`simulate` (the closed loop), `sweep` (chunked, sharded), `excitation` (the identification
+reference); beside them `metrics`, `workspace`, `identification`,
 `io` (the only module that touches files) and `runtime` (JAX settings for entry points).
 Nothing here imports `design` or `hil`.
 

@@ -30,6 +30,7 @@ import numpy as np
 import tomli_w
 
 from .controller import ControllerConfig, Gains
+from .excitation import ExcitationSpec
 from .params import check_leaf, default_params, validate_params
 from .types import SECTIONS, SHAPES, RobotParams
 
@@ -90,6 +91,19 @@ def read_toml(path) -> dict:
         return tomllib.loads(text.decode("utf-8"))
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
         raise ValueError(f"{path}: not a valid TOML file ({err})") from None
+
+
+EXCITATION_SCHEMA = "ragnar-excite/1"
+
+
+def load_excitation(path) -> ExcitationSpec:
+    """An excitation spec file: `schema = "ragnar-excite/1"` and any fields of
+    `ragnar_jax.excitation.ExcitationSpec` (the rest keep their defaults)."""
+    data = read_toml(path)
+    schema = data.pop("schema", None)
+    if schema != EXCITATION_SCHEMA:
+        raise ValueError(f"{path}: schema must be {EXCITATION_SCHEMA!r}, got {schema!r}")
+    return ExcitationSpec.from_dict(data, source=str(path))
 
 
 def load_params(path) -> RobotParams:

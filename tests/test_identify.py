@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from design.excitation import ExcitationSpec, hold_arm_poses, prescribed_log, simulate_log
+from design.excitation import hold_arm_poses, prescribed_log, simulate_log
+from ragnar_jax.excitation import ExcitationSpec
 from design.identify import IdentifyOptions, identify, run_identify
 from ragnar_jax import identification as idn
 from ragnar_jax.dynamics import forward_dynamics
