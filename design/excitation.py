@@ -36,7 +36,10 @@ def _closed_loop(plant, cparams, kp, zeta, config, ref, start, period, quantise)
 
     z0 = col(start)
     theta0 = measure(z0)
-    ctrl0 = init_state(cparams, z0, theta0)
+    # the controller starts from the FK of the measured angles, as `ragnar hil` does
+    pose0, _ = soa_model.fk_newton(cparams, ar_c, jnp.cos(theta0), jnp.sin(theta0), tuple(z0),
+                                   config.fk_iterations + 5)
+    ctrl0 = init_state(cparams, jnp.stack(pose0), theta0)
 
     def cycle(carry, r):
         z, zd, ctrl = carry

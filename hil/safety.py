@@ -7,6 +7,8 @@ the run with zero torque, quick stop and disable (see ``loop``).
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -36,8 +38,9 @@ class SafetyConfig:
     max_missed_tpdo_cycles: int = 3  # consecutive cycles without a drive's TPDO1
     heartbeat_timeout_s: float = 0.35
     max_arm_speed_rad_s: float = 30.0  # an encoder step beyond this speed is a jump
-    # A stuck encoder: a drive's position unchanged for stuck_cycles fresh samples in a row while
-    # each of the other three arms moved, together at least stuck_others_counts.
+    # A stuck encoder: a drive's position on one count for at least stuck_cycles fresh samples and
+    # longer than a reversal allows after its motion before, while each of the other three arms
+    # moved, together at least stuck_others_counts (see StuckEncoderMonitor).
     stuck_cycles: int = 3
     stuck_others_counts: int = 12
     workspace: WorkspaceBox | None = None
@@ -183,40 +186,83 @@ class EncoderJumpMonitor:
         return None
 
 
+def reversal_dwell_cycles(entry_counts: int, entry_cycles: int) -> float:
+    """The longest a real arm can stay on one count after moving ``entry_counts`` counts over the
+    ``entry_cycles`` cycles before: decelerating at a constant rate a (counts/cycle^2) from v, it
+    stops within the count (v^2 / 2a < 1) and comes back in 2 v / a cycles. The counts give the
+    distance to within one count, so the slowest entry consistent with them is assumed."""
+    m = float(entry_cycles)
+    speed = (entry_counts - 1) / m  # counts per cycle, averaged over the entry
+    if speed <= 0:
+        return math.inf
+    # the average speed is v_end + a m / 2, and a >= v_end^2 / 2: the slowest end speed allowed
+    v_end = 2.0 * (math.sqrt(1.0 + m * speed) - 1.0) / m
+    return 2.0 * v_end / (2.0 * (speed - v_end) / m)
+
+
 @dataclass
 class StuckEncoderMonitor:
-    """A position that stays put while the others say the robot moves.
+    """A position that stops on one count while the others say the robot moves.
 
     With four encoders for four degrees of freedom the kinematics alone cannot tell a frozen
-    encoder from a motion along that arm's level set, but the robot cannot move fast along it
-    for long: over ``window`` fresh samples in a row, arm i unchanged to the count while each
-    of the other three arms moved, by ``others_counts`` counts or more together, trips, naming
-    the node.
+    encoder from a motion along that arm's level set, nor from an arm reversing (it dwells on a
+    count while the others move). Arm i trips, naming the node, when it stays on one count for
+    longer than ``margin`` times the longest dwell a reversal allows after its entry motion
+    (``reversal_dwell_cycles`` over the ``entry_cycles`` before), and at least ``window``
+    cycles, while each of the other three arms moved, ``others_counts`` or more together.
+    A fast arm that stops dead is caught in a few cycles; a slow one late or not at all.
     """
 
     node_ids: tuple[int, ...]
     window: int
     others_counts: int
-    history: list[np.ndarray] = field(default_factory=list)  # the last window + 1 fresh samples
+    entry_cycles: int = 2
+    margin: float = 1.5
+    recent: list[np.ndarray] = field(default_factory=list)  # the last entry_cycles + 1 fresh samples
+    still: np.ndarray | None = None  # per arm: cycles on its present count
+    entry: np.ndarray | None = None  # per arm: counts moved over the entry_cycles before that count
+    others: np.ndarray | None = None  # per arm: counts the others moved since
+    others_moved: np.ndarray | None = None  # per arm: which arms moved since (4, 4)
 
     def check(self, counts: np.ndarray, fresh: np.ndarray) -> str | None:
-        if not np.all(fresh):  # a missing TPDO is the TPDO monitor's; restart the window
-            self.history.clear()
+        if not np.all(fresh):  # a missing TPDO is the TPDO monitor's; start afresh
+            self.recent.clear()
+            self.still = None
             return None
-        self.history.append(np.asarray(counts, np.int64).copy())
-        if len(self.history) > self.window + 1:
-            self.history.pop(0)
-        if len(self.history) < self.window + 1:
+        counts = np.asarray(counts, np.int64).copy()
+        n = counts.size
+        if self.still is None or not self.recent:
+            self.recent = [counts]
+            self.still = np.zeros(n, np.int64)
+            self.entry = np.zeros(n, np.int64)  # arriving unseen: no entry motion, no trip
+            self.others = np.zeros(n, np.int64)
+            self.others_moved = np.zeros((n, n), bool)
             return None
-        steps = np.abs(np.stack([int32_diff(b, a) for a, b in zip(self.history[:-1], self.history[1:])]))
-        moved = steps.sum(axis=0)
-        if np.count_nonzero(moved == 0) != 1:  # at rest, or not one encoder alone
+        step = np.abs(int32_diff(counts, self.recent[-1]))
+        moved = step != 0
+        back = self.recent[max(0, len(self.recent) - self.entry_cycles)]
+        for i in range(n):
+            if moved[i]:
+                self.still[i] = 0
+                self.entry[i] = abs(int(int32_diff(counts, back)[i])) if len(self.recent) >= self.entry_cycles else 0
+                self.others[i] = 0
+                self.others_moved[i] = False
+            else:
+                self.still[i] += 1
+                self.others[i] += int(step.sum())
+                self.others_moved[i] |= moved
+        self.recent.append(counts)
+        del self.recent[:-(self.entry_cycles + 1)]
+        long_still = np.flatnonzero(self.still >= self.window)
+        if long_still.size != 1:  # at rest, or not one encoder alone
             return None
-        for i in np.flatnonzero(moved == 0):
-            others = int(moved.sum())
-            if others >= self.others_counts:
-                return (f"node {self.node_ids[i]}: encoder stuck: position unchanged for {self.window} cycles "
-                        f"while the other arms moved {others} counts (limit {self.others_counts})")
+        i = int(long_still[0])
+        limit = max(float(self.window), self.margin * reversal_dwell_cycles(int(self.entry[i]), self.entry_cycles))
+        all_others = bool(np.all(np.delete(self.others_moved[i], i)))
+        if self.still[i] > limit and all_others and self.others[i] >= self.others_counts:
+            return (f"node {self.node_ids[i]}: encoder stuck: position unchanged for {int(self.still[i])} cycles "
+                    f"after moving {int(self.entry[i])} counts in {self.entry_cycles} (a reversal dwells at most "
+                    f"{limit:.1f}), while the other arms moved {int(self.others[i])} counts")
         return None
 
 

@@ -202,19 +202,21 @@ def _lockstep_run(params, tmp_path, pose, setup, n_cycles, init_state, control_s
 
 
 def test_a_frozen_encoder_trips_within_a_few_cycles_naming_the_node(params, tmp_path):
-    """A 1 N x step, node 2's position frozen at cycle 100 while the robot moves: the stuck-encoder
-    check trips by cycle 103 (before, the estimate ran off until it left the workspace box)."""
+    """A 3 N x step, node 2's position frozen at cycle 100 while its arm moves at 3-4 counts a
+    cycle: the stuck-encoder check trips within a few cycles (without it the
+    estimate runs off until it leaves the workspace box); the same motion unfrozen runs clean."""
     def setup(frozen):
         def apply(robot):
-            robot.set_wrench(np.array([1.0, 0.0, 0.0, 0.0]), at_cycle=50)
+            robot.set_wrench(np.array([3.0, 0.0, 0.0, 0.0]), at_cycle=50)
             if frozen:
                 robot.freeze_encoder(2, at_cycle=100)
         return apply
 
-    controller = make_controller(params, TUNED, PERIOD, reference=HOME)
+    stiff = Gains(np.array([30.0, 20.0, 10.0, 0.1]), np.full(4, 0.69), "scheduled")
+    controller = make_controller(params, stiff, PERIOD, reference=HOME)
     report, states, _ = _lockstep_run(params, tmp_path, HOME, setup(True), 400, *controller)
-    assert report.trip.startswith("node 2: encoder stuck: position unchanged for 3 cycles"), report.trip
-    assert 100 <= report.cycles <= 103 and set(states) == {"READY TO SWITCH ON"}
+    assert report.trip.startswith("node 2: encoder stuck: position unchanged for"), report.trip
+    assert 100 <= report.cycles <= 106 and set(states) == {"READY TO SWITCH ON"}, (report.cycles, report.trip)
     healthy, states, _ = _lockstep_run(params, tmp_path, HOME, setup(False), 400, *controller)
     assert healthy.clean and healthy.cycles == 400, healthy.summary()  # the same motion, no false trip
 

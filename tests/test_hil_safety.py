@@ -108,29 +108,48 @@ def test_encoder_jump_allows_for_missed_samples():
     assert mon.check(np.array([0, 351, 0, 0]), np.ones(4, bool)) is not None
 
 
+def test_reversal_dwell_bound():
+    from hil.safety import reversal_dwell_cycles
+
+    assert reversal_dwell_cycles(1, 2) == np.inf  # one count in two cycles: could be nearly at rest
+    assert reversal_dwell_cycles(4, 2) == pytest.approx(4.0)  # 1.5 counts/cycle: stops within 4 cycles
+    bounds = [reversal_dwell_cycles(c, 2) for c in range(2, 12)]
+    assert all(a > b for a, b in zip(bounds, bounds[1:]))  # faster arrivals dwell shorter
+
+
 def test_stuck_encoder_trips_only_while_the_others_move():
     mon = StuckEncoderMonitor(NODES, window=3, others_counts=12)
     fresh = np.ones(4, bool)
     still = np.array([100, 200, 300, 400])
+    move = np.array([2, 3, -2, 2])  # counts per cycle, every arm
     for _ in range(10):  # a robot at rest: every encoder still, nothing trips
         assert mon.check(still, fresh) is None
     mon = StuckEncoderMonitor(NODES, window=3, others_counts=12)
-    assert mon.check(still, fresh) is None
-    for k in (1, 2):  # node 2 frozen while the others move 2 counts per cycle each (6 per cycle)
-        assert mon.check(still + np.array([2, 0, -2, 2]) * k, fresh) is None
-    assert mon.check(still + np.array([2, 0, -2, 2]) * 3, fresh) == (
-        "node 2: encoder stuck: position unchanged for 3 cycles while the other arms moved 18 counts (limit 12)")
+    for k in range(3):  # all four move
+        assert mon.check(still + move * k, fresh) is None
+    frozen = still + move * 2  # node 2 stops dead at cycle 2 (after 6 counts in 2 cycles); the others go on
+    others = np.array([2, 0, -2, 2])
+    for k in range(1, 5):  # a reversal after that entry dwells at most 2.76 cycles: 4.1 with the margin
+        assert mon.check(frozen + others * k, fresh) is None
+    assert mon.check(frozen + others * 5, fresh) == (
+        "node 2: encoder stuck: position unchanged for 5 cycles after moving 6 counts in 2 (a reversal dwells at "
+        "most 4.1), while the other arms moved 30 counts")
+    turn = StuckEncoderMonitor(NODES, window=3, others_counts=12)
+    arm2 = [200, 203, 205, 206, 206, 206, 206, 206, 205, 203]  # node 2 slows to a stop and turns back
+    for k, c in enumerate(arm2):  # a reversal, however fast the others move: no trip
+        assert turn.check(np.array([100 + 5 * k, c, 300 - 5 * k, 400 + 5 * k]), fresh) is None
     slow = StuckEncoderMonitor(NODES, window=3, others_counts=12)
-    for k in range(8):  # the others creep (3 counts per cycle together): a legitimate slow motion
-        assert slow.check(still + np.array([1, 0, -1, 1]) * k, fresh) is None
+    for k in range(12):  # node 2 arrives slowly (1 count in 2 cycles) and stands while the others race
+        assert slow.check(still + np.array([5 * k, min(k, 3) // 2, -5 * k, 5 * k]), fresh) is None
     one = StuckEncoderMonitor(NODES, window=3, others_counts=12)
     for k in range(8):  # one arm moving alone (three still): not one encoder stuck
         assert one.check(still + np.array([9, 0, 0, 0]) * k, fresh) is None
     gap = StuckEncoderMonitor(NODES, window=3, others_counts=12)
     for k in range(3):
-        assert gap.check(still + np.array([2, 0, -2, 2]) * k, fresh) is None
-    assert gap.check(still, np.array([True, True, False, True])) is None  # a missing TPDO restarts the window
-    assert gap.check(still + np.array([2, 0, -2, 2]) * 4, fresh) is None
+        assert gap.check(still + move * k, fresh) is None
+    assert gap.check(still, np.array([True, True, False, True])) is None  # a missing TPDO starts afresh
+    for k in range(1, 8):  # node 2 then stands: it was not seen arriving, so no entry motion, no trip
+        assert gap.check(frozen + others * k, fresh) is None
 
 
 def test_jump_limit_from_arm_speed():

@@ -1,0 +1,51 @@
+"""An identification excitation on the drives: the commanded reference of
+``ragnar_jax.excitation`` streamed to the impedance controller, one sample per cycle.
+
+``excitation_controller`` wraps ``hil.model.make_controller`` with the spec's stiff gains (the
+``mass`` damping law, its velocity low-pass): ``init_state`` refuses to start unless the robot
+stands at the spec's centre (where the reference starts), and ``control_step`` sets cycle k's
+reference to the commanded sample k (the last one, the centre, after the end).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ragnar_jax.controller import ControllerConfig, Gains
+from ragnar_jax.excitation import ExcitationSpec, commanded_reference
+from ragnar_jax.types import RobotParams
+
+from hil.model import EstimateLost, make_controller
+
+START_TOLERANCE = (0.005, 0.005, 0.005, 0.02)  # m, m, m, rad: how far from the centre a run may start
+
+
+def excitation_gains(spec: ExcitationSpec) -> Gains:
+    """The spec's gains: kp, one zeta on every axis, the `mass` damping law."""
+    return Gains(np.asarray(spec.kp, dtype=np.float64), np.full(4, float(spec.zeta)), "mass")
+
+
+def excitation_controller(params: RobotParams, spec: ExcitationSpec, fk_iterations: int = 3):
+    """``(init_state, control_step, reference (N, 4))`` for ``hil.loop.Runner``; ValueError if the
+    reference is unsafe for `params` (outside the box, unreachable, near a singularity)."""
+    _, commanded = commanded_reference(params, spec)
+    config = ControllerConfig(fk_iterations=fk_iterations, cutoff_hz=spec.velocity_cutoff_hz)
+    centre = np.asarray(spec.centre, dtype=np.float64)
+    init_inner, step_inner = make_controller(params, excitation_gains(spec), spec.period_s,
+                                             reference=centre, config=config)
+    rows = [np.asarray(r, dtype=np.float64).reshape(4, 1) for r in commanded]
+
+    def init_state(theta0):
+        state = init_inner(theta0)
+        off = np.abs(state.pose - centre)
+        if np.any(off > START_TOLERANCE):
+            raise EstimateLost(f"the excitation starts at its centre {centre.tolist()}, the robot is at "
+                               f"{np.round(state.pose, 4).tolist()} (allowed {list(START_TOLERANCE)} m/rad); "
+                               "move it to the centre first")
+        return state
+
+    def control_step(state, theta, t_s):
+        k = min(int(round(t_s / spec.period_s)), len(rows) - 1)
+        return step_inner(state._replace(reference=rows[k]), theta, t_s)
+
+    return init_state, control_step, commanded
