@@ -5,8 +5,9 @@ With this plate geometry det(J_a) changes sign on one surface that cuts the work
 parallel (type II) singularity that no path from one side to the other avoids. A pose's *side* is
 the sign of det(J_a); its *signed parallel measure* is that sign times the parallel measure of
 `kinematics.singularity_measures`. A path is *clear* when every pose on it is reachable, on one
-side, and keeps both measures at or above the margins. `plan_path` returns the straight line when
-it is clear, else a line bent through one via point found by a small search, else refuses.
+side, and keeps both measures at or above the margins, inside the workspace box. `plan_path`
+returns the straight line when it is clear, else a line bent through one via point found by a
+small search, else refuses.
 """
 
 from __future__ import annotations
@@ -157,12 +158,15 @@ def check_path(params: RobotParams, waypoints, margins: Margins = Margins(),
     if w.ndim != 2 or w.shape[0] < 2:
         raise ValueError(f"waypoints: expected shape (n, 4) with n >= 2, got {w.shape}")
     m = check_margins(margins)
+    outside = outside_box(params, w)
     poses = polyline(w, segment_samples(w, spacing))
     r = chunked_regions(params, poses, m)
     ok, mins, minp, ks, kp, crosses, clear = summarise(np, r.reachable, r.serial, r.parallel,
                                                        r.side, m.serial, m.parallel)
     reason = None
-    if not ok:
+    if outside is not None:
+        clear, reason = False, outside
+    elif not ok:
         reason = "the path leaves the reachable workspace"
     elif crosses:
         reason = (f"the path crosses the parallel-singular surface (det J_a changes sign; least "
@@ -177,11 +181,25 @@ def check_path(params: RobotParams, waypoints, margins: Margins = Margins(),
                      poses[ks], poses[kp], len(poses), reason)
 
 
+def outside_box(params: RobotParams, waypoints: np.ndarray) -> str | None:
+    """Which waypoint (n, 4) lies outside the workspace box, or None. The box is convex, so a
+    polyline whose waypoints are inside stays inside (where `simulate` watches for divergence)."""
+    lo, hi = np.asarray(params.workspace.lower), np.asarray(params.workspace.upper)
+    out = np.flatnonzero(np.any((waypoints < lo) | (waypoints > hi), axis=1))
+    if len(out) == 0:
+        return None
+    return (f"waypoint {int(out[0])} {np.round(waypoints[out[0]], 4).tolist()} lies outside the "
+            f"workspace box [{lo.tolist()}, {hi.tolist()}]")
+
+
 def endpoint_problem(params: RobotParams, name: str, pose, margins: Margins) -> str | None:
     """Why a path cannot start or end at `pose` (unreachable or under a margin), or None."""
     msg = explain_unreachable(params, pose)
     if msg is not None:
         return f"{name}: {msg}"
+    msg = outside_box(params, np.asarray(pose)[None])
+    if msg is not None:
+        return f"{name}: " + msg.replace("waypoint 0 ", "")
     r = pose_regions(params, pose, margins)
     if float(r.parallel) < margins.parallel or float(r.serial) < margins.serial:
         return (f"{name} {np.asarray(pose).tolist()} is itself too close to a singularity: serial "
@@ -250,7 +268,10 @@ def plan_path(params: RobotParams, start, goal, margins: Margins = Margins(),
     if first.clear:
         return straight
     vias = via_candidates(start, goal)
+    lo, hi = np.asarray(params.workspace.lower), np.asarray(params.workspace.upper)
     slack = np.asarray(_search(params, start, goal, vias, m.serial, m.parallel))
+    # the path stays in the box (masked, not filtered: one compiled search for every call)
+    slack = np.where(np.all((vias >= lo) & (vias <= hi), axis=1), slack, -np.inf)
     lengths = np.array([path_length(np.stack([start, v, goal])) for v in vias])
     order = [k for k in np.argsort(lengths) if slack[k] > 0]
     for k in order[:20]:  # the shortest coarse-clear candidates, each checked densely
@@ -263,3 +284,27 @@ def plan_path(params: RobotParams, start, goal, margins: Margins = Margins(),
         f"({first.reason}) and none of {len(vias)} paths bent through one via point keeps the "
         f"margins (serial {m.serial}, parallel {m.parallel}; best shortfall {-best:.3f}); "
         f"lower the margins or move the endpoints")
+
+
+class RegionMap(NamedTuple):
+    """An x-z slice of the workspace box at fixed y and phi, for drawing the regions."""
+
+    x: np.ndarray  # (nx,) m
+    z: np.ndarray  # (nz,) m
+    signed_parallel: np.ndarray  # (nz, nx), 0 where unreachable
+    label: np.ndarray  # (nz, nx) POSITIVE, NEGATIVE, NEAR_SINGULAR or UNREACHABLE
+
+
+def region_map(params: RobotParams, y: float = 0.0, phi: float = 0.0,
+               margins: Margins = Margins(), shape: tuple[int, int] = (51, 61)) -> RegionMap:
+    """Labels and signed parallel measure on an (nz, nx) grid over the box's x and z at (y, phi):
+    the two regions, the near-singular band between them (under the margins) and the unreachable
+    corners."""
+    if not (np.isfinite(y) and np.isfinite(phi)):
+        raise ValueError(f"region_map: y and phi must be finite, got y={y}, phi={phi}")
+    lo, hi = np.asarray(params.workspace.lower), np.asarray(params.workspace.upper)
+    xs, zs = np.linspace(lo[0], hi[0], shape[1]), np.linspace(lo[2], hi[2], shape[0])
+    gx, gz = np.meshgrid(xs, zs)
+    poses = np.stack([gx, np.full_like(gx, y), gz, np.full_like(gx, phi)], -1).reshape(-1, 4)
+    r = chunked_regions(params, poses, check_margins(margins))
+    return RegionMap(xs, zs, r.signed_parallel.reshape(gx.shape), r.label.reshape(gx.shape))

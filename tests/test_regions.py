@@ -46,6 +46,19 @@ def test_labels(params):
     assert rg.pose_regions(params, np.zeros((2, 3, 4)) + PICK).label.shape == (2, 3)
 
 
+def test_region_map(params):
+    """The x-z slice at y = phi = 0: positive on the -x side, negative on the +x side, a
+    near-singular band between them that crosses every reachable row."""
+    m = rg.region_map(params, shape=(11, 31))
+    assert m.label.shape == (11, 31) and m.x[0] == -0.15 and m.z[-1] == -0.30
+    for row, sp in zip(m.label, m.signed_parallel):
+        seen = row != rg.UNREACHABLE
+        assert sp[seen][0] > 0 > sp[seen][-1]  # each reachable row runs from + to -
+        assert rg.NEAR_SINGULAR in row[seen]
+    assert rg.NEGATIVE in m.label and rg.POSITIVE in m.label
+    np.testing.assert_array_equal(np.sign(m.signed_parallel)[m.label == rg.POSITIVE], 1.0)
+
+
 def test_benchmark_cycle_is_clear(params):
     """The issue's benchmark cycle (25 mm approach) stays inside the positive region with the
     default margins; its least parallel measure is at the place pose."""
@@ -155,3 +168,7 @@ def test_bad_input(params):
         rg.plan_path(params, PICK, [0.04, 0.0, -0.45, 0.0])
     with pytest.raises(ValueError, match=r"waypoints: expected shape \(n, 4\) with n >= 2"):
         rg.check_path(params, [PICK])
+    with pytest.raises(ValueError, match=r"goal: .*outside the workspace box"):
+        rg.plan_path(params, PICK, [-0.13, 0.10, -0.56, 0.0])
+    c = rg.check_path(params, [PICK, [-0.13, -0.10, -0.29, 0.0]])
+    assert not c.clear and "waypoint 1 [-0.13, -0.1, -0.29, 0.0] lies outside the workspace box" in c.reason
