@@ -148,6 +148,25 @@ def time_optimal(delta, limits: Limits):
     return zero(tj), zero(ta), zero(tv)
 
 
+class Peaks(NamedTuple):
+    """Largest |velocity|, |acceleration|, |jerk| of every segment per axis, each (..., S, 4)."""
+
+    velocity: Array
+    acceleration: Array
+    jerk: Array
+
+
+def segment_peaks(motion: Motion) -> Peaks:
+    """Closed-form peaks of a Motion (V = J t_jerk (t_jerk + t_acc), A = J t_jerk, J, scaled by
+    each axis' displacement): the limits as smooth functions of the durations, for an
+    optimiser's constraints. Traceable."""
+    big_j = peak_jerk(motion.t_jerk, motion.t_acc, motion.t_cruise)[..., None]
+    tj, ta = motion.t_jerk[..., None], motion.t_acc[..., None]
+    w = jnp.asarray(motion.waypoints)
+    size = jnp.abs(w[..., 1:, :] - w[..., :-1, :])
+    return Peaks(size * big_j * tj * (tj + ta), size * big_j * tj, size * big_j)
+
+
 # ---------------------------------------------------------------- evaluation
 
 def motion_duration(motion: Motion):

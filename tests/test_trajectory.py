@@ -108,6 +108,21 @@ def test_limit_binds():
     np.testing.assert_allclose(ref.pose[:, 1], ref.pose[:, 0] / 6.0, atol=1e-15)
 
 
+def test_segment_peaks():
+    """The closed-form peaks equal the sampled maxima of each segment, and stay in the limits."""
+    motion = tr.through(np.array([[0.0, 0, -0.4, 0], [0.3, 0.05, -0.4, 0.1], [0.29, 0.0, -0.45, 0.0]]),
+                        LIM)
+    peaks = tr.segment_peaks(motion)
+    starts = np.asarray(tr.segment_starts(motion))
+    for k in range(2):
+        ref = _eval(motion, starts[k] + (starts[k + 1] - starts[k]) * np.linspace(1e-9, 1 - 1e-9, 4001))
+        for got, sampled in zip(peaks, (ref.velocity, ref.acceleration, ref.jerk)):
+            np.testing.assert_allclose(got[k], np.max(np.abs(sampled), axis=0), rtol=1e-5, atol=1e-12)
+        for got, lim in zip(peaks, LIM):
+            assert np.all(got[k] <= lim * (1 + 1e-12))
+        assert np.max(peaks.jerk[k] / LIM.jerk) == pytest.approx(1.0)  # time-optimal: j binds
+
+
 def test_gradient_in_durations():
     """d(pose at a time)/d(durations) by autodiff equals a central difference."""
     cycle = tr.pick_and_place([-0.13, -0.10, -0.45, 0.0], [-0.02, 0.10, -0.45, 0.0])
