@@ -133,7 +133,7 @@ def plan_is_clear_or_refused(params, a, b):
     return True
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=25, deadline=None, derandomize=True)  # the same examples every run
 @given(WAYPOINT, WAYPOINT)
 def test_plan_is_clear_or_refused(params, a, b):
     plan_is_clear_or_refused(params, a, b)

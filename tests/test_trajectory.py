@@ -58,7 +58,7 @@ WAYPOINT = st.tuples(st.floats(-0.15, 0.15), st.floats(-0.15, 0.15), st.floats(-
 N_TIMES = 4001
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=30, deadline=None, derandomize=True)  # the same examples every run
 @given(st.lists(WAYPOINT, min_size=4, max_size=4), st.floats(0.2, 5.0), st.floats(0.2, 5.0),
        st.floats(0.2, 5.0), st.lists(st.floats(0.0, 0.05), min_size=3, max_size=3))
 def test_continuous_and_within_limits(points, sv, sa, sj, dwell):
