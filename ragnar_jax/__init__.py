@@ -6,7 +6,8 @@ pytrees, AXES), `params` (defaults, checks), `batching` (input checks, batch lay
 M h g, FK Newton), `kinematics` (IK, FK, Jacobians for any batch shape), `dynamics`,
 `integrate` (RK4), `sampled` (encoders, torque commands, delay lines), `controller`,
 `simulate` (the closed loop), `sweep` (chunked, sharded), `excitation` (the identification
-reference); beside them `metrics`, `workspace`, `identification`,
+reference); beside them `metrics`, `workspace`, `identification`, `trajectory` (jerk-limited
+moves), `feedforward`, `regions` (singularity-free regions and paths), `contact`,
 `io` (the only module that touches files) and `runtime` (JAX settings for entry points).
 Nothing here imports `design` or `hil`.
 
