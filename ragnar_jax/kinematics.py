@@ -242,13 +242,19 @@ def task_jacobian(params: RobotParams, pose):
     return _jacobian(params, as_batch("pose", pose, 4))
 
 
-def singularity_core(geom: Geometry, pose):
-    _, cos_t, sin_t, _, _ = ik_core(geom, pose)
-    ja, jb, _, _, _ = jacobian_blocks(geom, pose, cos_t, sin_t)
+def singularity_from_blocks(geom: Geometry, ja, jb):
+    """(serial, parallel) from J_a (4, 4) and diag J_b (4,) at one pose: the measures'
+    definition, shared by `singularity_measures` and the HIL cycle (which has the blocks)."""
     serial = jnp.min(jnp.abs(jb)) / (geom.proximal_length * geom.distal_length)
     cols = ja / jnp.sqrt(jnp.sum(ja * ja, axis=0, keepdims=True))
     sv = jnp.linalg.svd(cols, compute_uv=False)
     return serial, sv[-1] / sv[0]
+
+
+def singularity_core(geom: Geometry, pose):
+    _, cos_t, sin_t, _, _ = ik_core(geom, pose)
+    ja, jb, _, _, _ = jacobian_blocks(geom, pose, cos_t, sin_t)
+    return singularity_from_blocks(geom, ja, jb)
 
 
 @jax.jit
