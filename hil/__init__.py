@@ -15,7 +15,7 @@ from hil.bustime import BusTime, bus_time, frame_bits, pdo_cycle, sdo_cycle
 from hil.cia402 import describe_statusword, state_of
 from hil.drive import DriveError, DriveFaultError, DriveGroup, DriveSdoError, DriveSettings, DriveStateError
 from hil.feedback import Feedback, Snapshot
-from hil.loop import ConfigError, Runner, RunnerConfig, RunReport, pose_from_state
+from hil.loop import ConfigError, Runner, RunnerConfig, RunReport, StartRefused, pose_from_state, singularity_from_state
 from hil.objects import build_object_dictionary
 from hil.safety import SafetyConfig, WorkspaceBox
 from hil.units import DriveUnits
@@ -40,6 +40,7 @@ __all__ = [
     "RunnerConfig",
     "SafetyConfig",
     "Snapshot",
+    "StartRefused",
     "VirtualConfig",
     "VirtualDrive",
     "VirtualRagnar",
@@ -51,5 +52,6 @@ __all__ = [
     "pdo_cycle",
     "pose_from_state",
     "sdo_cycle",
+    "singularity_from_state",
     "state_of",
 ]

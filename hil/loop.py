@@ -8,10 +8,13 @@ The controller is injected, optax-style, as two pure functions:
   t_s = k * period_s (nominal time of cycle k), tau_arm (4,) N·m.
 tau_arm may also be (4, 1), the structure-of-arrays layout with one batch column. The pose estimate is read
 from the state by ``pose_of`` (default ``pose_from_state``: a ``z_hat`` or ``pose`` field or key,
-(4,) or (4, 1) [x, y, z, phi]); it goes to the signal log and the workspace check.
+(4,) or (4, 1) [x, y, z, phi]); it goes to the signal log and the workspace check. Its
+singularity measures are read by ``singularity_of`` (default ``singularity_from_state``: a
+``singularity`` field or key, (serial, parallel)) for the margins check.
 
-Before any drive is enabled, control_step is called once with theta0 (result discarded) so a
-jitted controller is compiled. Time is read from the injected ``clock`` (``SystemClock``: the
+Before any drive is enabled, control_step is called once with theta0 so a jitted controller is
+compiled; its state is the start pose's, and the run stops before enabling (``StartRefused``)
+when that pose is already below the singularity margins. Time is read from the injected ``clock`` (``SystemClock``: the
 monotonic clock; tests step a fake one). Each cycle k:
 1. (paced) wait for t0 + k * period_s; watchdog on the time since the last cycle;
 2. send SYNC and, when due, the host's heartbeat (the loop itself: a stalled host sends neither,
@@ -22,7 +25,9 @@ monotonic clock; tests step a fake one). Each cycle k:
    competes with the cycle; frames that came while it slept are handled at the cycle start;
 4. safety checks on the feedback (EMCY, statusword, missing TPDOs, encoder jump, heartbeat);
 5. control_step, torque clamp (units), pose check;
-6. send the 4 RPDOs (zero torque in a dry run); log the cycle; write the frames logged so far.
+6. send the 4 RPDOs (zero torque in a dry run); the delay (SYNC to those RPDOs: how old the
+   encoder sample is when its torque goes out) to the delay check (paced runs); log the cycle;
+   write the frames logged so far.
 A late cycle, one that started more than ``late_after_s`` behind its schedule (a stall shorter
 than the watchdog) or whose TPDOs were not all in by the deadline, still runs every check and
 the controller (its memory follows every sample), but sends again the last torque that passed
@@ -43,7 +48,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -98,8 +103,19 @@ def pose_from_state(ctrl_state: Any) -> np.ndarray | None:
     return None
 
 
+def singularity_from_state(ctrl_state: Any) -> np.ndarray | None:
+    """The (serial, parallel) singularity measures at the estimate: field or key
+    ``singularity`` (hil.model's HilControllerState), else None."""
+    value = ctrl_state.get("singularity") if isinstance(ctrl_state, dict) else getattr(ctrl_state, "singularity", None)
+    return None if value is None else np.asarray(value, dtype=np.float64).reshape(2)
+
+
 class ConfigError(ValueError):
     """The run configuration cannot work; nothing was sent."""
+
+
+class StartRefused(RuntimeError):
+    """The drives were brought up but not enabled: the start pose fails a check."""
 
 
 @dataclass(frozen=True)
@@ -172,6 +188,13 @@ class RunReport:
     late_cycles: int = 0  # started late or a TPDO late: the last safe torque was held
     compute_p99_s: float = float("nan")
     compute_max_s: float = float("nan")
+    # SYNC to the RPDOs with the torque: the age of the encoder sample when its torque goes out
+    delay_median_s: float = float("nan")
+    delay_p99_s: float = float("nan")
+    delay_max_s: float = float("nan")
+    compensated_delay_s: float | None = None
+    delay_range_s: tuple[float, float] | None = None
+    warnings: list[str] = field(default_factory=list)
     trip: str | None = None
     error: str | None = None
     shutdown: ShutdownReport | None = None
@@ -194,10 +217,16 @@ class RunReport:
             f"missed deadlines {self.missed_deadlines}, cycles with a late TPDO {self.late_tpdo_cycles}, "
             f"late cycles (last torque held) {self.late_cycles}",
             f"compute p99 {ms * self.compute_p99_s:.3f} ms, max {ms * self.compute_max_s:.3f} ms",
+            f"delay (SYNC to torque RPDO) median {ms * self.delay_median_s:.3f} ms, p99 {ms * self.delay_p99_s:.3f} "
+            f"ms, max {ms * self.delay_max_s:.3f} ms"
+            + ("" if self.compensated_delay_s is None else f"; compensated {ms * self.compensated_delay_s:g} ms")
+            + ("" if self.delay_range_s is None else
+               f"; verified [{ms * self.delay_range_s[0]:g}, {ms * self.delay_range_s[1]:g}] ms"),
         ]
         if self.bus_time is not None:
             lines.append(f"bus time model {ms * self.bus_time.nominal_s:.3f} ms nominal, "
                          f"{ms * self.bus_time.worst_s:.3f} ms worst case per cycle")
+        lines.extend(f"warning: {w}" for w in self.warnings)
         lines.append(f"trip: {self.trip or 'none'}" + (f"; error: {self.error}" if self.error else ""))
         if self.checks_off:
             lines.append(f"checks off: {', '.join(self.checks_off)}")
@@ -249,6 +278,7 @@ class SignalLog:
             "cycle_period_s": z(),
             "tpdo_wait_s": z(),
             "compute_s": z(),
+            "delay_s": z(),
             "counts": z(n_drives, dtype=np.int64, fill=0),
             "velocity_raw": z(n_drives, dtype=np.int64, fill=0),
             "theta": z(n_drives),
@@ -257,6 +287,7 @@ class SignalLog:
             "statusword": z(n_drives, dtype=np.int64, fill=0),
             "tpdo_fresh": z(n_drives, dtype=bool, fill=False),
             "pose": z(4),
+            "singularity": z(2),
             "late": z(dtype=bool, fill=False),
         }
 
@@ -334,10 +365,12 @@ class Runner:
     virtual). The bus belongs to the caller and stays open."""
 
     def __init__(self, bus: can.BusABC, config: RunnerConfig, control_step: ControlStep, init_state: InitState,
-                 pose_of: PoseOf = pose_from_state, clock: SystemClock | None = None):
+                 pose_of: PoseOf = pose_from_state, clock: SystemClock | None = None,
+                 singularity_of: PoseOf = singularity_from_state):
         self.bus_time = config.check()
         self.bus, self.config = bus, config
         self.control_step, self.init_state, self.pose_of = control_step, init_state, pose_of
+        self.singularity_of = singularity_of
         self.clock = SystemClock() if clock is None else clock
 
     def run(self, duration_s: float) -> RunReport:
@@ -349,7 +382,8 @@ class Runner:
         n_cycles = int(round(duration_s / cfg.period_s))
         if n_cycles < 1:
             raise ConfigError(f"duration {duration_s} s is shorter than one period {cfg.period_s} s")
-        report = RunReport(bus_time=self.bus_time)
+        report = RunReport(bus_time=self.bus_time, compensated_delay_s=cfg.safety.compensated_delay_s,
+                           delay_range_s=cfg.safety.delay_range_s)
         frame_log = FrameLog(cfg.can_log) if cfg.can_log is not None else None
         signals = SignalLog(n_cycles, len(cfg.node_ids))
         drives = DriveGroup(self.bus, cfg.node_ids, cfg.drive, on_frame=frame_log.record if frame_log else None,
@@ -364,12 +398,18 @@ class Runner:
             drives.bring_up()
             theta0 = counts_to_arm_rad(drives.read_positions_counts(), cfg.units)
             ctrl_state = self.init_state(theta0)
-            np.asarray(self.control_step(ctrl_state, theta0, 0.0)[1])  # compile before enabling
             safety = Safety(cfg.safety, cfg.node_ids, cfg.period_s, cfg.units,
                             SWITCHED_ON if cfg.dry_run else OPERATION_ENABLED, cfg.paced,
                             heartbeat=cfg.drive.heartbeat_ms > 0,
                             statusword_max_age_s=_statusword_max_age_s(cfg))
-            report.checks_off = safety.checks_off
+            report.checks_off, report.warnings = safety.checks_off, safety.warnings
+            at_start, tau0 = self.control_step(ctrl_state, theta0, 0.0)  # compiles it before enabling
+            np.asarray(tau0)
+            pose0 = self.pose_of(at_start)
+            reason = safety.check_singularity(self.singularity_of(at_start), pose0)
+            if reason is not None:
+                raise StartRefused(f"not enabling: at the start pose the {reason}; move the robot away from the "
+                                   "singularity, or use gains verified with smaller margins")
             if cfg.disable_gc:  # before enabling: a collection must not delay the host's heartbeat
                 gc.collect()
                 gc.disable()
@@ -471,9 +511,10 @@ class Runner:
             tau = _as_vector4(tau)
             row["compute_s"] = clock.now() - t0
             pose = self.pose_of(ctrl_state)
-            row["tau_cmd_nm"], row["pose"] = tau if tau.shape == (4,) else None, pose
+            singularity = self.singularity_of(ctrl_state)
+            row["tau_cmd_nm"], row["pose"], row["singularity"] = tau if tau.shape == (4,) else None, pose, singularity
             permille, reason = clamp_torque(tau, limit, cfg.units)
-            reason = reason or safety.check_pose(pose)
+            reason = reason or safety.check_pose(pose, singularity)
             if reason is not None:
                 report.trip = reason
                 signals.record(**row)
@@ -483,16 +524,22 @@ class Runner:
             else:
                 held = np.zeros(4, np.int64) if cfg.dry_run else permille
             drives.send_torques(held)
-            row["torque_permille"] = held
-            if cfg.paced and clock.now() > t_sync + period:
+            t_sent = clock.now()
+            row["torque_permille"], row["delay_s"] = held, t_sent - t_sync
+            if cfg.paced and t_sent > t_sync + period:
                 report.missed_deadlines += 1
             signals.record(**row)
             report.cycles = k + 1
+            reason = safety.check_delay(t_sent - t_sync, k)
+            if reason is not None:  # this cycle's torque went out: the shutdown follows at once
+                report.trip = reason
+                break
             if frame_log is not None:
                 frame_log.flush()
             t_next += period
             if cfg.paced and clock.now() > t_next + period:
                 t_next = clock.now()  # more than a period behind: restart the schedule, no burst
+        safety.finish()
 
     @staticmethod
     def _statistics(signals: SignalLog, report: RunReport, period_s: float) -> None:
@@ -509,3 +556,9 @@ class Runner:
         if compute.size:
             report.compute_p99_s = float(np.percentile(compute, 99))
             report.compute_max_s = float(compute.max())
+        delay = signals.arrays["delay_s"][:n]
+        delay = delay[np.isfinite(delay)]
+        if delay.size:
+            report.delay_median_s = float(np.median(delay))
+            report.delay_p99_s = float(np.percentile(delay, 99))
+            report.delay_max_s = float(delay.max())

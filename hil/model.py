@@ -30,7 +30,7 @@ from ragnar_jax.controller import ControllerConfig, ControllerState, Gains, cont
 from ragnar_jax.controller import init_state as controller_init_state
 from ragnar_jax.integrate import plant_step
 from ragnar_jax.io import params_digest
-from ragnar_jax.kinematics import explain_unreachable
+from ragnar_jax.kinematics import explain_unreachable, singularity_from_blocks
 from ragnar_jax.types import RobotParams
 
 
@@ -189,13 +189,16 @@ class HilControllerState(NamedTuple):
 
     ctrl: ragnar_jax's ControllerState in the structure-of-arrays layout (4, 1), on the device;
     pose (4,): host copy of the estimate [x, y, z, phi] (``hil.loop.pose_from_state`` reads it);
-    fk_residual_m: the estimate's FK residual; reference (4, 1): the pose held, on the device.
+    fk_residual_m: the estimate's FK residual; reference (4, 1): the pose held, on the device;
+    singularity (2,): the (serial, parallel) measures at the estimate, as
+    ``ragnar_jax.singularity_measures`` defines them (``hil.loop.singularity_from_state``).
     """
 
     ctrl: ControllerState
     pose: np.ndarray
     fk_residual_m: float
     reference: jax.Array
+    singularity: np.ndarray
 
 
 InitState = Callable[[np.ndarray], HilControllerState]
@@ -205,11 +208,22 @@ ControlStep = Callable[[HilControllerState, np.ndarray, float], tuple[HilControl
 _CYCLES: dict[tuple, Callable] = {}
 
 
+def estimate_singularity(params: RobotParams, ar: soa_model.Arms, pose):
+    """(serial, parallel) (2,) at the estimate pose (4, 1), from the structure-of-arrays
+    Jacobian blocks (the controller's own kinematics there: XLA computes them once)."""
+    kin = soa_model.kinematics(params, ar, pose)
+    rows = (kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi)
+    ja = jnp.stack([jnp.stack([rows[k][i][0] for k in range(4)]) for i in range(4)])  # J_a[i, k]
+    jb = jnp.stack([kin.jb[i][0] for i in range(4)])
+    return jnp.stack(singularity_from_blocks(params.geometry, ja, jb))
+
+
 def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, config: ControllerConfig,
                compensated_delay_s: float = 0.0) -> Callable:
     """One control cycle jitted with the model and the gains folded in, once per robot, gains,
-    period and configuration: (state, theta (4,), reference (4, 1)) -> (state, packed (10,)) =
-    tau (4), pose estimate (4), FK residual, 1.0 if the estimate is good."""
+    period and configuration: (state, theta (4,), reference (4, 1)) -> (state, packed (12,)) =
+    tau (4), pose estimate (4), FK residual, 1.0 if the estimate is good, the serial and parallel
+    singularity measures at the estimate."""
     key = (params_digest(params), tuple(np.asarray(kp).ravel()), tuple(np.asarray(zeta).ravel()), law, period, config,
            float(compensated_delay_s))
     fn = _CYCLES.get(key)
@@ -218,7 +232,8 @@ def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, con
             state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period,
                                         compensated_delay_s)
             flags = jnp.stack([out.fk_residual[0], out.fk_ok[0].astype(theta.dtype)])
-            return state, jnp.concatenate([out.tau[:, 0], state.pose[:, 0], flags])
+            return state, jnp.concatenate([out.tau[:, 0], state.pose[:, 0], flags,
+                                           estimate_singularity(pj, ar, state.pose)])
 
         fn = _CYCLES[key] = jax.jit(cycle)
     return fn
@@ -318,7 +333,8 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
             pose, residual = start_pose(params, theta0, start_guess, config.fk_iterations + 5, config.fk_tolerance)
         reference = _col(pose if fixed_reference is None else fixed_reference)
         ctrl = controller_init_state(pj, _col(pose), _col(theta0))
-        return HilControllerState(ctrl, pose, residual, reference)
+        singularity = np.asarray(jnp.stack(rj.singularity_measures(pj, pose)), dtype=np.float64)
+        return HilControllerState(ctrl, pose, residual, reference, singularity)
 
     def control_step(state: HilControllerState, theta: np.ndarray, t_s: float):
         ctrl, packed = cycle_jit(state.ctrl, theta, state.reference)
@@ -327,6 +343,6 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
             raise EstimateLost(f"forward kinematics lost the pose at t = {t_s:.4f} s: residual {packed[8]:.3g} m "
                                f"(tolerance {config.fk_tolerance:g} m) for theta {np.round(theta, 5).tolist()} rad, "
                                f"or the torque {np.round(packed[:4], 4).tolist()} N·m is not finite")
-        return HilControllerState(ctrl, packed[4:8], float(packed[8]), state.reference), packed[:4]
+        return HilControllerState(ctrl, packed[4:8], float(packed[8]), state.reference, packed[10:12]), packed[:4]
 
     return init_state, control_step

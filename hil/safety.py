@@ -44,6 +44,17 @@ class SafetyConfig:
     stuck_cycles: int = 3
     stuck_others_counts: int = 12
     workspace: WorkspaceBox | None = None
+    # The gains file's singularity margins: the estimate's serial or parallel measure below its
+    # margin trips (0: that measure is not checked).
+    serial_margin: float = 0.0
+    parallel_margin: float = 0.0
+    # Paced runs: the delay the loop has (SYNC to the torque's RPDO). Its median over the last
+    # delay_window_cycles cycles outside delay_range_s (the verified delays, min and max) trips;
+    # more than delay_warn_s from compensated_delay_s is a warning. None: not checked.
+    delay_range_s: tuple[float, float] | None = None
+    compensated_delay_s: float | None = None
+    delay_window_cycles: int = 101
+    delay_warn_s: float = 0.005
 
     def __post_init__(self) -> None:
         if not 0 < self.torque_limit_permille <= 0x7FFF:
@@ -55,6 +66,20 @@ class SafetyConfig:
         if self.stuck_cycles < 2 or self.stuck_others_counts < 1:
             raise ValueError(f"stuck_cycles must be >= 2 and stuck_others_counts >= 1, got {self.stuck_cycles} and "
                              f"{self.stuck_others_counts}")
+        for name in ("serial_margin", "parallel_margin"):
+            value = getattr(self, name)
+            if not 0 <= value < 1:
+                raise ValueError(f"{name} must be a singularity measure in [0, 1) (0: not checked), got {value}")
+        if self.delay_range_s is not None:
+            lo, hi = self.delay_range_s
+            if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo <= hi):
+                raise ValueError(f"delay_range_s must be (min, max) delays with 0 <= min <= max, got {self.delay_range_s}")
+        if self.compensated_delay_s is not None and not (np.isfinite(self.compensated_delay_s)
+                                                         and self.compensated_delay_s >= 0):
+            raise ValueError(f"compensated_delay_s must be a delay >= 0 s, got {self.compensated_delay_s}")
+        if self.delay_window_cycles < 1 or not self.delay_warn_s > 0:
+            raise ValueError(f"delay_window_cycles must be >= 1 and delay_warn_s > 0, got {self.delay_window_cycles} "
+                             f"and {self.delay_warn_s}")
 
 
 # ---- pure checks ----------------------------------------------------------------------------
@@ -117,6 +142,21 @@ def check_workspace(pose: np.ndarray, box: WorkspaceBox) -> str | None:
     for name, value, lo, hi in zip(names, pose, box.lo, box.hi):
         if not lo <= value <= hi:
             return f"pose {name} = {value:.4f} outside the validated workspace [{lo:g}, {hi:g}]"
+    return None
+
+
+SINGULARITY_MEASURES = ("serial", "parallel")
+
+
+def check_singularity(measures, serial_margin: float, parallel_margin: float, pose=None) -> str | None:
+    """The estimate's (serial, parallel) singularity measures (2,) against the margins (0: off);
+    a measure below its margin, or not finite, trips, naming the measure, its value, the margin
+    and the pose."""
+    at = "" if pose is None else f" at pose {np.round(np.asarray(pose, dtype=np.float64), 4).tolist()}"
+    for name, value, margin in zip(SINGULARITY_MEASURES, measures, (serial_margin, parallel_margin)):
+        if margin > 0 and not value >= margin:
+            return (f"{name} singularity measure {float(value):.4f} below the gains file's margin {margin:g}{at} "
+                    "(the gains were verified only above it)")
     return None
 
 
@@ -266,6 +306,76 @@ class StuckEncoderMonitor:
         return None
 
 
+class DelayMonitor:
+    """The delay the loop has (s per cycle, SYNC to the torque's RPDO) against the verified range.
+
+    Over the last ``window`` cycles, more than half above the range's top (or below its bottom)
+    trips: the window's median is outside (for an odd window, exactly), so a few late cycles do
+    not. Counts are kept as the ring buffer turns, O(1) a cycle. The same statistic more than
+    ``warn_s`` from ``compensated_s`` appends one warning to ``warnings`` and runs on. A run
+    shorter than the window is judged by ``finish``, on the median of all its cycles, as warnings.
+    """
+
+    def __init__(self, delay_range_s: tuple[float, float] | None, compensated_s: float | None, window: int,
+                 warn_s: float, warnings: list[str] | None = None):
+        self.range_s, self.compensated_s, self.window = delay_range_s, compensated_s, int(window)
+        lo, hi = delay_range_s if delay_range_s is not None else (-np.inf, np.inf)
+        c = compensated_s if compensated_s is not None else np.nan
+        self.bounds = (lo, hi, c - warn_s, c + warn_s)  # below, above, warn below, warn above
+        self.ring = [np.nan] * self.window
+        self.counts = [0, 0, 0, 0]
+        self.seen = 0
+        self.warnings = [] if warnings is None else warnings
+        self.warned = False
+
+    def flags(self, d: float) -> tuple[bool, bool, bool, bool]:
+        lo, hi, wlo, whi = self.bounds
+        return d < lo, d > hi, d < wlo, d > whi
+
+    def median_s(self) -> float:
+        return float(np.nanmedian(self.ring))
+
+    def check(self, delay_s: float, cycle: int) -> str | None:
+        i = self.seen % self.window
+        old, self.ring[i] = self.ring[i], float(delay_s)
+        self.seen += 1
+        for j, (new, gone) in enumerate(zip(self.flags(delay_s), self.flags(old))):
+            self.counts[j] += new - gone
+        if self.seen < self.window:
+            return None
+        half = self.window // 2
+        low, high, warn_low, warn_high = (n > half for n in self.counts)
+        over = f"over the last {self.window} cycles"
+        if low or high:
+            return self.outside(self.median_s(), over, cycle)
+        if (warn_low or warn_high) and not self.warned:
+            self.warn(self.median_s(), over, cycle)
+        return None
+
+    def outside(self, median_s: float, over: str, cycle: int) -> str:
+        lo, hi = self.range_s
+        return (f"measured delay (SYNC to the torque's RPDO) median {1e3 * median_s:.2f} ms {over} is outside the "
+                f"gains file's verified delays [{1e3 * lo:g}, {1e3 * hi:g}] ms (cycle {cycle})")
+
+    def warn(self, median_s: float, over: str, cycle: int) -> None:
+        self.warned = True
+        self.warnings.append(f"measured delay median {1e3 * median_s:.2f} ms {over} differs from the compensated "
+                             f"delay {1e3 * self.compensated_s:g} ms by more than "
+                             f"{1e3 * (self.bounds[3] - self.compensated_s):g} ms (cycle {cycle})")
+
+    def finish(self) -> None:
+        """A run shorter than the window: its median over every cycle, as warnings only."""
+        if not 0 < self.seen < self.window:
+            return
+        median = self.median_s()
+        lo, hi, wlo, whi = self.bounds
+        over = f"over the run's {self.seen} cycles (shorter than the {self.window}-cycle window)"
+        if not lo <= median <= hi:
+            self.warnings.append(self.outside(median, over, self.seen - 1))
+        if (median < wlo or median > whi) and not self.warned:
+            self.warn(median, over, self.seen - 1)
+
+
 class Safety:
     """All per-cycle checks for one run. ``check_feedback`` before the controller, ``check_pose``
     after it. Each returns the first trip reason or None."""
@@ -283,9 +393,16 @@ class Safety:
         self.stuck = StuckEncoderMonitor(self.node_ids, config.stuck_cycles, config.stuck_others_counts)
         self.heartbeat = heartbeat
         self.statusword_max_age_s = statusword_max_age_s
+        singular = config.serial_margin > 0 or config.parallel_margin > 0
+        timed = paced and (config.delay_range_s is not None or config.compensated_delay_s is not None)
+        # unpaced (lockstep) cycles wait on an emulator whose plant time stands still: no physical delay
+        self.warnings: list[str] = []
+        self.delay = DelayMonitor(config.delay_range_s, config.compensated_delay_s, config.delay_window_cycles,
+                                  config.delay_warn_s, self.warnings) if timed else None
         self.checks_off = tuple(
             name for name, on in (("watchdog", paced), ("heartbeat", heartbeat), ("workspace", config.workspace is not None),
-                                  ("statusword age", statusword_max_age_s is not None))
+                                  ("statusword age", statusword_max_age_s is not None),
+                                  ("singularity margins", singular), ("delay", timed))
             if not on
         )
 
@@ -311,9 +428,30 @@ class Safety:
                 return reason
         return None
 
-    def check_pose(self, pose: np.ndarray | None) -> str | None:
-        if self.config.workspace is None:
+    def check_pose(self, pose: np.ndarray | None, singularity=None) -> str | None:
+        """The estimate inside the workspace box, and its singularity measures (serial,
+        parallel) above the margins."""
+        cfg = self.config
+        if cfg.workspace is not None:
+            if pose is None:
+                return "a workspace box is set but the controller state exposes no pose estimate"
+            reason = check_workspace(pose, cfg.workspace)
+            if reason is not None:
+                return reason
+        return self.check_singularity(singularity, pose)
+
+    def check_singularity(self, singularity, pose=None) -> str | None:
+        cfg = self.config
+        if cfg.serial_margin <= 0 and cfg.parallel_margin <= 0:
             return None
-        if pose is None:
-            return "a workspace box is set but the controller state exposes no pose estimate"
-        return check_workspace(pose, self.config.workspace)
+        if singularity is None:
+            return "singularity margins are set but the controller state exposes no singularity measures"
+        return check_singularity(singularity, cfg.serial_margin, cfg.parallel_margin, pose)
+
+    def check_delay(self, delay_s: float, cycle: int) -> str | None:
+        return self.delay.check(delay_s, cycle) if self.delay is not None else None
+
+    def finish(self) -> None:
+        """At the end of the loop: what only a whole run can show (``warnings``)."""
+        if self.delay is not None:
+            self.delay.finish()

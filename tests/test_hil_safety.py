@@ -7,6 +7,7 @@ from hypothesis import strategies as st
 
 from hil.feedback import Snapshot
 from hil.safety import (
+    DelayMonitor,
     EncoderJumpMonitor,
     Safety,
     StuckEncoderMonitor,
@@ -16,6 +17,7 @@ from hil.safety import (
     WorkspaceBox,
     check_emcy,
     check_heartbeat,
+    check_singularity,
     check_statusword,
     check_workspace,
     clamp_torque,
@@ -167,16 +169,75 @@ def _snapshot(**overrides):
 
 def test_safety_bundle_reports_first_reason_and_checks_off():
     safety = Safety(SafetyConfig(workspace=BOX), NODES, 1e-3, DriveUnits(), paced=False)
-    assert safety.checks_off == ("watchdog", "statusword age")
+    assert safety.checks_off == ("watchdog", "statusword age", "singularity margins", "delay")
     assert safety.check_feedback(_snapshot()) is None
     assert "EMCY" in safety.check_feedback(_snapshot(emcy=[(1, 0x1000, 1)], statusword=np.full(4, 0x0208)))
     assert "malformed" in safety.check_feedback(_snapshot(malformed=["node 1: TPDO1 has 6 bytes"]))
     assert safety.check_pose(None) == "a workspace box is set but the controller state exposes no pose estimate"
     assert safety.check_pose(np.array([0.0, 0.0, -0.45, 0.0])) is None
     no_box = Safety(SafetyConfig(), NODES, 1e-3, DriveUnits(), paced=True, heartbeat=False, statusword_max_age_s=0.1)
-    assert no_box.checks_off == ("heartbeat", "workspace") and no_box.check_pose(None) is None
+    assert no_box.checks_off == ("heartbeat", "workspace", "singularity margins", "delay")
+    assert no_box.check_pose(None) is None
     assert no_box.check_feedback(_snapshot(statusword_age_s=np.array([0.0, 0.0, 0.12, 0.0]))) == (
         "node 3: no statusword for 120.0 ms (limit 100.0 ms)")
+
+
+def test_singularity_margins_name_the_measure_its_value_the_margin_and_the_pose():
+    pose = np.array([0.042, 0.007, -0.457, 0.101])
+    assert check_singularity([0.3, 0.07], 0.05, 0.06, pose) is None
+    assert check_singularity([0.3, 0.0412], 0.05, 0.06, pose) == (
+        "parallel singularity measure 0.0412 below the gains file's margin 0.06 at pose [0.042, 0.007, -0.457, 0.101] "
+        "(the gains were verified only above it)")
+    assert check_singularity([0.01, 0.5], 0.05, 0.06).startswith("serial singularity measure 0.0100 below")
+    assert check_singularity([0.3, np.nan], 0.05, 0.06).startswith("parallel singularity measure nan")
+    assert check_singularity([0.0, 0.0], 0.0, 0.0) is None  # margins 0 (a /1 file): no check
+    safety = Safety(SafetyConfig(parallel_margin=0.06), NODES, 1e-3, DriveUnits())
+    assert "singularity margins" not in safety.checks_off
+    assert safety.check_pose(pose, None) == (
+        "singularity margins are set but the controller state exposes no singularity measures")
+    assert safety.check_pose(pose, np.array([0.3, 0.05])).startswith("parallel singularity measure 0.0500 below")
+    assert Safety(SafetyConfig(workspace=BOX, parallel_margin=0.06), NODES, 1e-3, DriveUnits()).check_pose(
+        np.array([0.3, 0.0, -0.45, 0.0]), np.array([0.3, 0.5])).startswith("pose x = 0.3000 outside")
+
+
+def test_delay_median_over_the_window_trips_and_single_late_cycles_do_not():
+    monitor = DelayMonitor((0.0, 0.02), 0.01, window=5, warn_s=0.005)
+    delays = [0.011, 0.5, 0.012, 0.011, 0.6, 0.012, 0.013, 0.010]  # two late cycles in any five
+    assert [monitor.check(d, k) for k, d in enumerate(delays)] == [None] * len(delays)
+    assert monitor.warnings == []
+    assert monitor.check(0.5, 8) is None and monitor.check(0.03, 9) is None  # two of the last five out
+    reason = monitor.check(0.04, 10)  # three of five: the median, 30 ms, is out
+    assert reason == ("measured delay (SYNC to the torque's RPDO) median 30.00 ms over the last 5 cycles is outside "
+                      "the gains file's verified delays [0, 20] ms (cycle 10)")
+
+
+def test_delay_far_from_the_compensated_one_warns_once_and_runs_on():
+    monitor = DelayMonitor((0.0, 0.02), 0.015, window=3, warn_s=0.005)
+    assert [monitor.check(0.002, k) for k in range(6)] == [None] * 6
+    assert monitor.warnings == ["measured delay median 2.00 ms over the last 3 cycles differs from the compensated "
+                                "delay 15 ms by more than 5 ms (cycle 2)"]
+    short = DelayMonitor((0.0, 0.0), 0.0, window=101, warn_s=0.005)
+    for k in range(10):
+        assert short.check(0.007, k) is None  # fewer cycles than the window: judged at the end
+    short.finish()
+    assert short.warnings == [
+        "measured delay (SYNC to the torque's RPDO) median 7.00 ms over the run's 10 cycles (shorter than the "
+        "101-cycle window) is outside the gains file's verified delays [0, 0] ms (cycle 9)",
+        "measured delay median 7.00 ms over the run's 10 cycles (shorter than the 101-cycle window) differs from "
+        "the compensated delay 0 ms by more than 5 ms (cycle 9)"]
+
+
+@given(st.lists(st.floats(0.0, 0.05), min_size=1, max_size=40), st.integers(1, 9))
+def test_delay_verdict_is_the_window_median(delays, window):
+    """Odd windows: the check trips exactly when the median of the last `window` delays is out."""
+    window = 2 * (window // 2) + 1
+    monitor = DelayMonitor((0.01, 0.03), None, window=window, warn_s=0.005)
+    for k, d in enumerate(delays):
+        tripped = monitor.check(d, k) is not None
+        median = np.median(delays[max(0, k + 1 - window):k + 1])
+        assert tripped == (k + 1 >= window and not 0.01 <= median <= 0.03)
+        if tripped:
+            break
 
 
 def test_config_validation():
@@ -184,3 +245,7 @@ def test_config_validation():
         SafetyConfig(torque_limit_permille=0)
     with pytest.raises(ValueError):
         SafetyConfig(watchdog_s=0)
+    with pytest.raises(ValueError, match="parallel_margin must be a singularity measure in"):
+        SafetyConfig(parallel_margin=-0.1)
+    with pytest.raises(ValueError, match="delay_range_s must be"):
+        SafetyConfig(delay_range_s=(0.02, 0.0))
