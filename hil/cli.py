@@ -4,6 +4,15 @@
                [--duration 10] [--period-ms 1] [--dry-run] [--log run.blf] [--signals run.npz]
                [--params robot.toml] [--force] [--wrench FX FY FZ MPHI] [--wrench-at S]
                [--node-ids 1 2 3 4] [--realtime]
+               [--velocity-cutoff-hz HZ] [--compensated-delay-ms MS]
+
+The controller is the gains file's (``[controller]``: structure, velocity source and low-pass,
+compensated delay); ``--velocity-cutoff-hz`` and ``--compensated-delay-ms`` override it, with a
+warning that the run is not the verified design. The runner enforces the file's validity: the
+workspace box, the singularity margins (a pose estimate below them trips, a start pose below
+them is never enabled) and, on paced runs, the verified delays (the measured SYNC-to-torque
+delay's median over the last ``SafetyConfig.delay_window_cycles`` cycles outside [min, max] of
+the file's delays trips; more than ``SafetyConfig.delay_warn_s`` from the compensated delay warns).
 
 Everything is checked before a frame is sent: the gains file must parse, its control period must
 equal ``--period-ms`` and its robot parameters (sha256) those of ``--params`` (``--force``
@@ -72,9 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--busy-wait", action="store_true",
                    help="the loop never sleeps: it spins between cycles and polls for the TPDOs (the lowest "
                         "jitter; it takes a CPU core, so pin the process to one, e.g. taskset -c 3)")
-    p.add_argument("--velocity-cutoff-hz", type=float,
-                   help="first-order low-pass on the controller's velocity estimate, Hz (default off, as the "
-                        "gains were designed)")
+    p.add_argument("--velocity-cutoff-hz", type=float, metavar="HZ",
+                   help="override the gains file's first-order low-pass on the velocity estimate, Hz; 0 is off "
+                        "(default: the file's; an override warns that the run differs from the verified design)")
+    p.add_argument("--compensated-delay-ms", type=float, metavar="MS",
+                   help="override the gains file's compensated delay, ms (default: the file's; an override warns "
+                        "that the run differs from the verified design)")
     p.add_argument("--torque-limit-permille", type=int,
                    help="software torque limit, per mille of rated torque (default and maximum: the "
                         "parameters' max_torque_permille, also written to 0x6072)")
@@ -110,8 +122,11 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.virtual and args.wrench is not None and not all(math.isfinite(w) for w in args.wrench):
         raise Refused(f"--wrench must be finite, got {args.wrench}")
     if args.velocity_cutoff_hz is not None and not (math.isfinite(args.velocity_cutoff_hz)
-                                                    and args.velocity_cutoff_hz > 0):
-        raise Refused(f"--velocity-cutoff-hz must be positive, got {args.velocity_cutoff_hz}")
+                                                    and args.velocity_cutoff_hz >= 0):
+        raise Refused(f"--velocity-cutoff-hz must be a frequency > 0 Hz, or 0 for off; got {args.velocity_cutoff_hz}")
+    if args.compensated_delay_ms is not None and not (math.isfinite(args.compensated_delay_ms)
+                                                      and args.compensated_delay_ms >= 0):
+        raise Refused(f"--compensated-delay-ms must be a delay >= 0 ms, got {args.compensated_delay_ms}")
     if len(set(args.node_ids)) != 4 or not all(1 <= n <= 127 for n in args.node_ids):
         raise Refused(f"--node-ids must be four distinct ids in 1..127, got {args.node_ids}")
 
@@ -143,6 +158,34 @@ def load_inputs(args: argparse.Namespace):
     return params, gf, source
 
 
+def run_controller(args: argparse.Namespace, gf):
+    """(ControllerConfig, compensated delay s, differences) the run executes: the gains file's,
+    with the overrides; ``differences`` says, per override, how the run differs from the file."""
+    controller, compensated = gf.controller, float(gf.compensated_delay_s)
+    differences = []
+    low_pass = lambda hz: "off" if hz is None else f"{hz:g} Hz"  # noqa: E731
+    if args.velocity_cutoff_hz is not None:
+        cutoff = args.velocity_cutoff_hz or None
+        if cutoff != controller.cutoff_hz:
+            differences.append(f"velocity low-pass {low_pass(cutoff)} instead of the file's "
+                               f"{low_pass(controller.cutoff_hz)} (--velocity-cutoff-hz)")
+        controller = controller.replace(cutoff_hz=cutoff)
+    if args.compensated_delay_ms is not None:
+        override = args.compensated_delay_ms / 1e3
+        if override != compensated:
+            differences.append(f"compensated delay {args.compensated_delay_ms:g} ms instead of the file's "
+                               f"{1e3 * compensated:g} ms (--compensated-delay-ms)")
+        compensated = override
+    return controller, compensated, differences
+
+
+def describe_controller(controller, compensated_s: float) -> str:
+    """The controller as the start line says it."""
+    low_pass = "off" if controller.cutoff_hz is None else f"{controller.cutoff_hz:g} Hz"
+    return (f"controller {controller.structure}, compensated delay {1e3 * compensated_s:g} ms, velocity "
+            f"{controller.velocity}, low-pass {low_pass}, {controller.fk_iterations} FK iterations")
+
+
 # The lockstep virtual run's transport and host-loss times: it runs as fast as the machine lets it,
 # so these only bound a hang (a paced run, and the real robot, keep DriveSettings' own).
 LOCKSTEP_DRIVE_TIMES = dict(sdo_timeout_s=2.0, state_timeout_s=4.0, shutdown_timeout_s=2.0, consumer_heartbeat_ms=5000)
@@ -167,13 +210,17 @@ def runner_config(args: argparse.Namespace, params, gf):
     lockstep = args.virtual and not args.realtime
     if lockstep:  # not paced, so wall-clock limits only detect a hang: the machine's load must not trip them
         drive = dataclasses.replace(drive, **LOCKSTEP_DRIVE_TIMES)
+    _, compensated, _ = run_controller(args, gf)
     try:
         config = RunnerConfig(
             node_ids=tuple(args.node_ids), period_s=args.period_ms / 1e3,
             paced=not lockstep, tpdo_deadline_s=0.7 * args.period_ms / 1e3, dry_run=args.dry_run,
             bitrate_bps=float(args.bitrate or 1_000_000), units=units, drive=drive,
             safety=SafetyConfig(torque_limit_permille=limit,
-                                workspace=WorkspaceBox(tuple(gf.workspace_lower), tuple(gf.workspace_upper))),
+                                workspace=WorkspaceBox(tuple(gf.workspace_lower), tuple(gf.workspace_upper)),
+                                serial_margin=float(gf.serial_margin), parallel_margin=float(gf.parallel_margin),
+                                delay_range_s=(float(min(gf.delays_s)), float(max(gf.delays_s))),
+                                compensated_delay_s=compensated),
             can_log=args.log, signal_log=args.signals,
             spin_s=args.period_ms / 1e3 if args.busy_wait else RunnerConfig.spin_s)
         config.check()
@@ -209,8 +256,8 @@ def _announcing(control_step, dry_run: bool):
     return step
 
 
-def _compare(params, gf, controller, start_pose, wrench, k_wrench: int, period_s: float, dt_s: float,
-             signals_path: Path, cycles: int) -> list[str]:
+def _compare(params, gf, controller, compensated_s: float, start_pose, wrench, k_wrench: int, period_s: float,
+             dt_s: float, signals_path: Path, cycles: int) -> list[str]:
     """Overshoot per loaded axis from the HIL signal log and from the offline simulate."""
     from ragnar_jax.metrics import overshoot
     from ragnar_jax.simulate import simulate, step_scenario
@@ -219,13 +266,14 @@ def _compare(params, gf, controller, start_pose, wrench, k_wrench: int, period_s
     signals = np.load(signals_path)
     pose = signals["pose"][:cycles]
     scenario = step_scenario(start_pose, wrench, wrench_time=k_wrench * period_s, control_period=period_s,
-                             dt=dt_s, duration=cycles * period_s, quantise=True, record_every=1)
+                             dt=dt_s, duration=cycles * period_s, quantise=True, record_every=1,
+                             compensated_delay=compensated_s)
     traj = simulate(params, gf.gains, scenario, config=controller)
     plant, estimate = np.asarray(traj.pose), np.asarray(traj.pose_estimate)
     kp = np.asarray(gf.gains.kp, dtype=np.float64)
     lines = [f"overshoot of the {np.round(wrench, 4).tolist()} step at {k_wrench * period_s:.3f} s "
              f"(lockstep equivalent: simulate, control period {1e3 * period_s:g} ms, dt {1e3 * dt_s:g} ms, "
-             "no delay, quantised):"]
+             f"no delay, quantised, {controller.structure} compensating {1e3 * compensated_s:g} ms):"]
     for a in np.flatnonzero(wrench):
         target = wrench[a] / kp[a]
         hil = float(overshoot(pose[:, a] - pose[0, a], target))
@@ -247,8 +295,6 @@ def _run(args: argparse.Namespace) -> int:
 
     setup(sync_dispatch=True)
     import ragnar_jax as rj
-    from ragnar_jax.controller import ControllerConfig
-
     from hil.loop import Runner
     from hil.model import make_controller
 
@@ -261,25 +307,37 @@ def _run(args: argparse.Namespace) -> int:
         if reason is not None:
             raise Refused(f"--start-pose: {reason}")
 
+    controller, compensated, differences = run_controller(args, gf)
+    for difference in differences:
+        print(f"ragnar hil: warning: this run differs from the verified design: {difference}", file=sys.stderr)
     # compile the controller (and the plant) before any frame is sent
-    controller = ControllerConfig(cutoff_hz=args.velocity_cutoff_hz)
-    init_state, control_step = make_controller(params, gf.gains, period_s, config=controller,
-                                               start_guess=args.start_pose)
+    try:
+        init_state, control_step = make_controller(params, gf.gains, period_s, config=controller,
+                                                   start_guess=args.start_pose, compensated_delay_s=compensated)
+    except ValueError as err:
+        raise Refused(str(err)) from None
     theta_warm = np.asarray(rj.inverse_kinematics(params, start_pose).theta, dtype=np.float64)
     control_step(init_state(theta_warm), theta_warm, 0.0)
 
     law = gf.gains.damping_law
     print(f"ragnar hil: gains {args.gains} (kp {np.asarray(gf.gains.kp).tolist()}, zeta "
-          f"{np.asarray(gf.gains.zeta).tolist()}, {law} law) on {source}; period {args.period_ms:g} ms, "
-          f"{args.duration:g} s; torque limit {config.safety.torque_limit_permille} per mille; RPDO {args.rpdo}"
-          + (f"; velocity low-pass {args.velocity_cutoff_hz:g} Hz" if args.velocity_cutoff_hz else "")
-          + (", dry run" if args.dry_run else ""), flush=True)
+          f"{np.asarray(gf.gains.zeta).tolist()}, {law} law) on {source}; {describe_controller(controller, compensated)}; "
+          f"period {args.period_ms:g} ms, {args.duration:g} s; torque limit {config.safety.torque_limit_permille} per "
+          f"mille; RPDO {args.rpdo}" + (", dry run" if args.dry_run else ""), flush=True)
+    safety = config.safety
+    margins = (f"serial {safety.serial_margin:g}, parallel {safety.parallel_margin:g}"
+               if safety.serial_margin > 0 or safety.parallel_margin > 0 else "none in the file")
+    checked = (f"checked: the median of the last {safety.delay_window_cycles} cycles" if config.paced
+               else "not checked: lockstep is not paced")
+    delays = f"verified delays [{1e3 * safety.delay_range_s[0]:g}, {1e3 * safety.delay_range_s[1]:g}] ms ({checked})"
+    print(f"ragnar hil: validity: workspace box, singularity margins {margins}; {delays}", flush=True)
 
     with tempfile.TemporaryDirectory(prefix="ragnar-hil-") as tmp:
         if args.virtual and config.signal_log is None:
             config = dataclasses.replace(config, signal_log=Path(tmp) / "signals.npz")
         if args.virtual:
-            return _run_virtual(args, params, gf, controller, config, start_pose, init_state, control_step)
+            return _run_virtual(args, params, gf, controller, compensated, config, start_pose, init_state,
+                                control_step)
         bus = _open_bus(args)
         try:
             print(f"ragnar hil: bus {bus.channel_info}; node ids {list(config.node_ids)}", flush=True)
@@ -289,7 +347,7 @@ def _run(args: argparse.Namespace) -> int:
         return _finish(report)
 
 
-def _run_virtual(args, params, gf, controller, config, start_pose, init_state, control_step) -> int:
+def _run_virtual(args, params, gf, controller, compensated, config, start_pose, init_state, control_step) -> int:
     import can
 
     from hil.loop import Runner
@@ -349,8 +407,8 @@ def _run_virtual(args, params, gf, controller, config, start_pose, init_state, c
     if mode == "lockstep" and report.cycles:
         print("timing: lockstep, the loop ran as fast as the emulator answered (not real time)")
     if code == 0 and np.any(wrench) and report.cycles > k_wrench:
-        for line in _compare(params, gf, controller, start_pose, wrench, k_wrench, period_s, dt_s, report.signal_log,
-                             report.cycles):
+        for line in _compare(params, gf, controller, compensated, start_pose, wrench, k_wrench, period_s, dt_s,
+                             report.signal_log, report.cycles):
             print(line)
     return code
 

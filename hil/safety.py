@@ -152,7 +152,7 @@ def check_singularity(measures, serial_margin: float, parallel_margin: float, po
     """The estimate's (serial, parallel) singularity measures (2,) against the margins (0: off);
     a measure below its margin, or not finite, trips, naming the measure, its value, the margin
     and the pose."""
-    at = "" if pose is None else f" at pose {np.round(np.asarray(pose, dtype=np.float64), 4).tolist()}"
+    at = "" if pose is None else f" at pose {(np.round(np.asarray(pose, dtype=np.float64), 4) + 0.0).tolist()}"
     for name, value, margin in zip(SINGULARITY_MEASURES, measures, (serial_margin, parallel_margin)):
         if margin > 0 and not value >= margin:
             return (f"{name} singularity measure {float(value):.4f} below the gains file's margin {margin:g}{at} "

@@ -19,7 +19,7 @@ from ragnar_jax.simulate import simulate, step_scenario
 sys.path.insert(0, os.path.dirname(__file__))
 from hil_rig import assert_log_complete, drive_settings, last_rpdo, read_log, rpdo_torques  # noqa: E402
 
-from hil.loop import Runner, RunnerConfig  # noqa: E402
+from hil.loop import Runner, RunnerConfig, StartRefused  # noqa: E402
 from hil.model import (AmbiguousStartPose, EstimateLost, PlantLeftReachableSet, RagnarPlant,  # noqa: E402
                        make_controller, start_pose)
 from hil.safety import SafetyConfig, WorkspaceBox  # noqa: E402
@@ -243,6 +243,62 @@ def test_an_ambiguous_power_on_pose_is_never_enabled(params, tmp_path):
     error, states, sniffed = _lockstep_run(params, tmp_path, AMBIGUOUS, lambda robot: None, 50, init_state, control_step)
     assert isinstance(error, AmbiguousStartPose), error  # the encoders' counts: on the singular band
     assert "not enabling" in str(error) and "--start-pose" in str(error)
+    assert set(states) <= {"READY TO SWITCH ON", "SWITCH ON DISABLED"}
+    controlwords = [bytes(m.data) for m in sniffed if 0x301 <= m.arbitration_id <= 0x304]
+    assert controlwords and bytes([0x0F, 0x00]) not in controlwords  # enable operation was never sent
+
+
+@pytest.mark.parametrize("structure", ["estimate", "predicted_gravity", "predicted"])
+def test_the_cycle_gives_the_singularity_measures_at_the_estimate(params, structure):
+    """The packed measures are ragnar_jax.singularity_measures at the cycle's pose estimate,
+    whatever the structure evaluates the law at (here 20 ms ahead, the robot moving)."""
+    config = ControllerConfig(structure=structure)
+    init_state, control_step = make_controller(params, TUNED, PERIOD, config=config, compensated_delay_s=0.02)
+    path = [HOME + [0.004 * k, -0.002 * k, 0.001 * k, 0.01 * k] for k in range(6)]
+    state = init_state(np.asarray(rj.inverse_kinematics(params, path[0]).theta))
+    np.testing.assert_allclose(state.singularity, np.ravel(rj.singularity_measures(params, state.pose)), rtol=1e-12)
+    for k, pose in enumerate(path[1:]):
+        state, _ = control_step(state, np.asarray(rj.inverse_kinematics(params, pose).theta), k * PERIOD)
+        expected = np.array([float(m) for m in rj.singularity_measures(params, state.pose)])
+        np.testing.assert_allclose(state.singularity, expected, rtol=1e-12, atol=1e-15)
+    assert state.singularity[1] < 0.03  # from 0.057 at home: the measures follow the estimate
+
+
+TOWARDS_BAND = np.array([-0.03, 0.0, -0.45, 0.0])  # parallel measure 0.10; it falls to 0 near x = 0.04
+
+
+def test_an_estimate_in_the_box_below_the_singularity_margin_trips(params, tmp_path):
+    """A 0.5 N push along +x from x = -0.03 m (kp_x 12 N/m: to x = +0.012, parallel measure 0.04)
+    on the virtual robot: the estimate stays inside the workspace box, but the cycle its parallel
+    measure falls below the file's margin 0.06 trips, with the measure, the margin and the pose;
+    the drives end disabled."""
+    controller = make_controller(params, TUNED, PERIOD, reference=TOWARDS_BAND)
+    push = lambda robot: robot.set_wrench(np.array([0.5, 0.0, 0.0, 0.0]), at_cycle=10)  # noqa: E731
+    report, states, sniffed = _lockstep_run(params, tmp_path, TOWARDS_BAND, push, 600, *controller,
+                                            serial_margin=0.05, parallel_margin=0.06)
+    assert report.trip is not None and report.trip.startswith("parallel singularity measure 0.05"), report.trip
+    assert "below the gains file's margin 0.06 at pose [" in report.trip
+    signals = np.load(tmp_path / "run.npz")
+    pose, measures = signals["pose"][-1], signals["singularity"]
+    assert measures[-1, 1] < 0.06 <= measures[-2, 1] and np.all(measures[:-1, 1] >= 0.06)  # the first cycle below
+    lo, hi = np.asarray(params.workspace.lower), np.asarray(params.workspace.upper)
+    assert np.all(lo < pose) and np.all(pose < hi)  # inside the box
+    assert f"{(np.round(pose, 4) + 0.0).tolist()}" in report.trip
+    assert set(states) == {"READY TO SWITCH ON"}
+    for node_id in (1, 2, 3, 4):
+        assert last_rpdo(sniffed, node_id) == (0, 0x06)
+    free, _, _ = _lockstep_run(params, tmp_path, TOWARDS_BAND, push, 600, *controller)  # margins 0: no check
+    assert free.trip is None and free.cycles == 600 and "singularity margins" in free.checks_off, free.summary()
+
+
+def test_a_start_pose_below_the_singularity_margin_is_never_enabled(params, tmp_path):
+    """Home's parallel measure is 0.057: with a margin of 0.06 the runner stops before enabling."""
+    init_state, control_step = make_controller(params, TUNED, PERIOD, reference=HOME)
+    error, states, sniffed = _lockstep_run(params, tmp_path, HOME, lambda robot: None, 50, init_state, control_step,
+                                           parallel_margin=0.06)
+    assert isinstance(error, StartRefused), error
+    assert str(error).startswith("not enabling: at the start pose the parallel singularity measure 0.0571 below "
+                                 "the gains file's margin 0.06 at pose [0.0, 0.0, -0.45, 0.0]"), str(error)
     assert set(states) <= {"READY TO SWITCH ON", "SWITCH ON DISABLED"}
     controlwords = [bytes(m.data) for m in sniffed if 0x301 <= m.arbitration_id <= 0x304]
     assert controlwords and bytes([0x0F, 0x00]) not in controlwords  # enable operation was never sent
