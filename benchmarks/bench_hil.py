@@ -12,7 +12,10 @@ the emulator does not compete with the loop for the interpreter lock; ``--same-p
 them on one python-can virtual bus.
 
 Printed: cycle period mean, p99 and max, the p99 period error; deadline misses and cycles with a
-late TPDO; controller compute p99 inside the loop and alone; the bus-time model per cycle at
+late TPDO; controller compute p99 inside the loop and alone, and alone for each controller
+structure (estimate, predicted_gravity, predicted, compensating ``--compensated-delay-ms``),
+called in turn in one run so that they share the machine's state; the delay the loop measured
+(SYNC to the torque's RPDO: median, p99, max); the bus-time model per cycle at
 1 Mbit/s, nominal and worst-case stuffing, for both RPDO layouts. Targets (issue 5): p99 period
 error <= 200 us, no cycle over 2 ms, compute p99 <= 150 us, bus time <= 0.9 ms.
 The loop never sleeps (``RunnerConfig.spin_s`` = the period; ``--spin-us`` to sleep): it spins
@@ -81,18 +84,20 @@ def machine_stalls(duration_s: float) -> np.ndarray:
     return np.asarray(gaps)
 
 
-def controller_alone(control_step, init_state, n: int = 5000) -> np.ndarray:
-    """Per-call time (s) of the controller on its own, on slightly moving angles."""
+def controllers_alone(controllers, n: int = 5000) -> list[np.ndarray]:
+    """Per-call times (s) of each (init_state, control_step) of make_controller, called in turn on the same slightly
+    moving angles, so that the machine's load falls on all of them alike."""
     import ragnar_jax as rj
 
     theta0 = np.asarray(rj.inverse_kinematics(rj.default_params(), np.array(HOME)).theta)
-    state = init_state(theta0)
-    out = np.empty(n)
+    states = [init_state(theta0) for init_state, _ in controllers]
+    out = [np.empty(n) for _ in controllers]
     for i in range(n):
         theta = theta0 + 1e-4 * np.sin(1e-2 * i)
-        t0 = time.perf_counter()
-        state, tau = control_step(state, theta, i * 1e-3)
-        out[i] = time.perf_counter() - t0
+        for j, (_, control_step) in enumerate(controllers):
+            t0 = time.perf_counter()
+            states[j], tau = control_step(states[j], theta, i * 1e-3)
+            out[j][i] = time.perf_counter() - t0
     return out
 
 
@@ -106,6 +111,10 @@ def main(argv=None) -> int:
     ap.add_argument("--velocity-cutoff-hz", type=float, default=25.0,
                     help="low-pass on the velocity estimate (default 25; 0 is off: with quantised encoders the raw "
                          "1 ms difference destabilises phi once the motion is not mirror-symmetric)")
+    ap.add_argument("--structure", choices=("estimate", "predicted_gravity", "predicted"), default="estimate",
+                    help="controller structure of the loop run (default estimate)")
+    ap.add_argument("--compensated-delay-ms", type=float, default=2.0,
+                    help="the compensated delay of the predicting structures, ms (default 2)")
     ap.add_argument("--same-process", action="store_true", help="virtual drives in this process")
     ap.add_argument("--switch-interval-us", type=float, default=100.0,
                     help="sys.setswitchinterval in both processes, us (default 100; 0 keeps Python's 5000)")
@@ -122,7 +131,7 @@ def main(argv=None) -> int:
     setup_process(switch_s)
 
     import ragnar_jax as rj
-    from ragnar_jax.controller import ControllerConfig, Gains
+    from ragnar_jax.controller import STRUCTURES, ControllerConfig, Gains
     from hil.bustime import pdo_cycle
     from hil.drive import DriveSettings
     from hil.loop import Runner, RunnerConfig
@@ -132,16 +141,21 @@ def main(argv=None) -> int:
     period_s = args.period_ms / 1e3
     wrench, k_wrench = (0.2, 0.0, 0.0, 0.0), int(round(0.1 / period_s))
     gains = Gains(np.array([12.0, 8.0, 4.0, 0.05]), np.full(4, 0.69), "scheduled")
-    controller = ControllerConfig(cutoff_hz=args.velocity_cutoff_hz or None)
-    init_state, control_step = make_controller(rj.default_params(), gains, period_s, config=controller)
-    alone = controller_alone(control_step, init_state)
+    compensated_s = args.compensated_delay_ms / 1e3
+    built = {structure: make_controller(rj.default_params(), gains, period_s, compensated_delay_s=compensated_s,
+                                        config=ControllerConfig(cutoff_hz=args.velocity_cutoff_hz or None,
+                                                                structure=structure))
+             for structure in STRUCTURES}
+    init_state, control_step = built[args.structure]
+    per_structure = dict(zip(STRUCTURES, controllers_alone([built[s] for s in STRUCTURES])))
+    alone = per_structure[args.structure]
     stalls_before = machine_stalls(args.floor_s) if args.floor_s > 0 else np.zeros(0)
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-hil-"))
     config = RunnerConfig(
         period_s=period_s, paced=True, tpdo_deadline_s=0.7 * period_s,
         drive=DriveSettings(controlword_in_rpdo1=args.rpdo == "combined"),
-        safety=SafetyConfig(watchdog_s=0.05, max_missed_tpdo_cycles=50),
+        safety=SafetyConfig(watchdog_s=0.05, max_missed_tpdo_cycles=50, compensated_delay_s=compensated_s),
         signal_log=tmp / "bench.npz", spin_s=period_s if args.spin_us is None else args.spin_us * 1e-6)
     if args.same_process:
         channel = f"bench-hil-{uuid.uuid4().hex}"
@@ -185,11 +199,14 @@ def main(argv=None) -> int:
     compute = compute[np.isfinite(compute)]
     wait = signals["tpdo_wait_s"]
     wait = wait[np.isfinite(wait)]
+    delay = signals["delay_s"]
+    delay = delay[np.isfinite(delay)]
     cycles = int(signals["t_s"].shape[0])
     us = 1e6
     where = "same process, python-can virtual bus" if args.same_process else "separate process, PipeBus"
     print(f"bench_hil: {cycles} cycles at {args.period_ms:g} ms ({args.duration:g} s requested), virtual drives in "
-          f"real-time mode, {where}; RPDO layout {args.rpdo}; velocity low-pass "
+          f"real-time mode, {where}; RPDO layout {args.rpdo}; controller {args.structure} (compensated "
+          f"{args.compensated_delay_ms:g} ms); velocity low-pass "
           f"{args.velocity_cutoff_hz or 'off'} Hz; GIL switch interval {1e6 * sys.getswitchinterval():g} us; "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}"
           + (f"; host {host_pinned}, drives {robot_info.get('pinned')}" if args.pin else ""))
@@ -219,7 +236,16 @@ def main(argv=None) -> int:
           f"{us * (compute.max() if compute.size else np.nan):7.1f} us   (target p99 <= 150 us)")
     print(f"  controller compute alone         p50 {us * np.median(alone):7.1f} us   p99 "
           f"{us * np.percentile(alone, 99):7.1f} us   ({alone.size} calls)")
+    for structure, times in per_structure.items():
+        print(f"  controller cycle at B = 1, {structure:17s} p50 {us * np.median(times):7.1f} us   p99 "
+              f"{us * np.percentile(times, 99):7.1f} us   max {us * times.max():7.1f} us   (alone, in turn, "
+              f"{times.size} calls each)")
     print(f"  SYNC -> all TPDOs in             p50 {us * pct(wait, 50):7.1f} us   p99 {us * pct(wait, 99):7.1f} us")
+    print(f"  measured delay (SYNC -> torque RPDO sent)  median {us * pct(delay, 50):7.1f} us   p99 "
+          f"{us * pct(delay, 99):7.1f} us   max {us * (delay.max() if delay.size else np.nan):7.1f} us   "
+          f"(compensated {args.compensated_delay_ms:g} ms)")
+    if report is not None and report.warnings:
+        print("  " + "; ".join(f"warning: {w}" for w in report.warnings))
     for layout, rpdo_bytes in (("torque", 2), ("combined", 4)):
         bt = pdo_cycle(1_000_000.0, rpdo_bytes=rpdo_bytes)
         print(f"  bus-time model, RPDO {layout:8s} ({bt.frames} frames) at 1 Mbit/s: nominal "

@@ -18,7 +18,7 @@ import pytest
 import tomli_w
 
 import ragnar_jax as rj
-from ragnar_jax.controller import Gains
+from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.io import GainsFile, gains_file_to_dict, params_digest, save_gains
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -32,12 +32,12 @@ OVERSHOOT_LINE = re.compile(r"x: HIL \(pose estimate in the log\) (-?[\d.]+) %; 
                             r"\(plant pose\), (-?[\d.]+) % \(pose estimate\)")
 
 
-def write_gains(path, params, period_s=2e-3, digest=None):
+def write_gains(path, params, period_s=2e-3, digest=None, **fields):
     save_gains(GainsFile(
-        gains=TUNED, control_period_s=period_s, delays_s=(0.0,),
+        gains=TUNED, control_period_s=period_s, delays_s=(0.0, 0.005, 0.01, 0.02),
         workspace_lower=tuple(params.workspace.lower.tolist()), workspace_upper=tuple(params.workspace.upper.tolist()),
         params_sha256=digest or params_digest(params), tool_version=rj.__version__,
-        created="2026-01-01T00:00:00+00:00", command="test"), path)
+        created="2026-01-01T00:00:00+00:00", command="test", **fields), path)
     return path
 
 
@@ -231,3 +231,45 @@ def test_realtime_virtual_run_has_its_drives_in_a_second_process(tmp_path, gains
         assert re.search(f"node {node_id} (READY TO SWITCH ON|SWITCH ON DISABLED|FAULT), target torque 0", out), out
     s = np.load(signals)
     assert s["t_s"].shape[0] >= 1 and np.all(np.abs(s["torque_permille"]) <= 1000)
+
+
+def test_the_run_is_the_files_controller_and_an_override_says_so(tmp_path, params, capsys):
+    """A /2 file's structure, low-pass and compensated delay are what runs, and what the offline
+    comparison simulates; --compensated-delay-ms overrides the delay with a warning."""
+    gains = write_gains(tmp_path / "g.toml", params, controller=ControllerConfig(structure="predicted_gravity",
+                                                                                 cutoff_hz=40.0),
+                        compensated_delay_s=0.01)
+    code = main(["--gains", str(gains), "--virtual", "--period-ms", "2", "--duration", "1.4",
+                 "--compensated-delay-ms", "4"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.out + captured.err
+    assert ("ragnar hil: warning: this run differs from the verified design: compensated delay 4 ms instead of the "
+            "file's 10 ms (--compensated-delay-ms)") in captured.err
+    assert ("controller predicted_gravity, compensated delay 4 ms, velocity difference, low-pass 40 Hz, "
+            "3 FK iterations") in captured.out
+    assert "no delay, quantised, predicted_gravity compensating 4 ms):" in captured.out
+    assert "verified delays [0, 20] ms (not checked: lockstep is not paced)" in captured.out
+    hil, _, offline_estimate = map(float, OVERSHOOT_LINE.search(captured.out).groups())
+    # the run holds its quantised start estimate, simulate the exact start pose (exactness is test_hil_model's)
+    assert abs(hil - offline_estimate) <= 2.0, captured.out
+
+
+def test_a_start_below_the_files_singularity_margin_is_not_enabled(tmp_path, params, capsys):
+    """Home's parallel measure is 0.057; a file verified above 0.06 does not enable there."""
+    gains = write_gains(tmp_path / "g.toml", params, serial_margin=0.05, parallel_margin=0.06)
+    code = main(["--gains", str(gains), "--virtual", "--period-ms", "2", "--duration", "0.2"])
+    captured = capsys.readouterr()
+    assert code == 1, captured.out + captured.err
+    assert "singularity margins serial 0.05, parallel 0.06" in captured.out
+    assert ("StartRefused: not enabling: at the start pose the parallel singularity measure 0.0571 below the gains "
+            "file's margin 0.06") in captured.err
+    assert "loop running" not in captured.out
+    for node_id in (1, 2, 3, 4):  # the Runner's shutdown, in the error's notes
+        assert re.search(rf"node {node_id}: 0x\w+ \((READY TO SWITCH ON|SWITCH ON DISABLED)\)", captured.err), captured.err
+
+
+def test_bad_overrides_are_refused(tmp_path, gains_2ms, capsys):
+    for flag, value, reason in (("--compensated-delay-ms", "-1", "--compensated-delay-ms must be a delay >= 0 ms"),
+                                ("--velocity-cutoff-hz", "nan", "--velocity-cutoff-hz must be a frequency > 0 Hz")):
+        assert main(["--gains", str(gains_2ms), "--virtual", "--period-ms", "2", flag, value]) == 2
+        assert reason in capsys.readouterr().err

@@ -446,11 +446,12 @@ def _stalling(clock, stalls):
     return init_state, step
 
 
-def _paced_on(clock, tmp_path, stalls, watchdog_s=5.0):
+def _paced_on(clock, tmp_path, stalls, watchdog_s=5.0, **safety):
     """A paced run of 1 s periods on ``clock`` (the lockstep robot answers at once): the schedule,
-    the late cycles and the watchdog follow ``clock`` only."""
+    the late cycles, the watchdog and the measured delay follow ``clock`` only."""
     drive = drive_settings(heartbeat_ms=0, consumer_heartbeat_ms=0, statusword_event_timer_ms=0)
-    config = RunnerConfig(period_s=1.0, tpdo_deadline_s=0.9, drive=drive, safety=SafetyConfig(watchdog_s=watchdog_s),
+    config = RunnerConfig(period_s=1.0, tpdo_deadline_s=0.9, drive=drive,
+                          safety=SafetyConfig(watchdog_s=watchdog_s, **safety),
                           can_log=tmp_path / "paced.blf", signal_log=tmp_path / "paced.npz")
     init_state, control_step = _stalling(clock, stalls)
     with Rig(period_s=0.01) as rig:  # the plant moves 10 ms a SYNC
@@ -478,3 +479,44 @@ def test_a_stall_beyond_the_watchdog_trips(tmp_path):
     report, s, states = _paced_on(clock, tmp_path, {6: 5.5})
     assert report.trip == "loop watchdog: 5500.00 ms between cycles (limit 5000 ms)"  # cycle 6 to 7
     assert report.cycles == 7 and set(states) <= POWER_OFF
+
+
+def test_a_sustained_delay_outside_the_verified_range_trips(tmp_path):
+    """From cycle 5 on every cycle's torque goes out 0.6 s after its SYNC, the file was verified
+    for 0-0.5 s: the median of the last 5 cycles is out at cycle 7 (three of five), and the run
+    stops there with the drives disabled; the delay of every cycle is in the signal log."""
+    clock = StepClock()
+    stalls = {k: 0.6 for k in range(5, 20)}
+    report, s, states = _paced_on(clock, tmp_path, stalls, delay_range_s=(0.0, 0.5), compensated_delay_s=0.2,
+                                  delay_window_cycles=5, delay_warn_s=0.5)
+    assert report.trip == ("measured delay (SYNC to the torque's RPDO) median 600.00 ms over the last 5 cycles is "
+                           "outside the gains file's verified delays [0, 500] ms (cycle 7)"), report.summary()
+    assert report.cycles == 8 and set(states) <= POWER_OFF
+    np.testing.assert_allclose(s["delay_s"], [0.0] * 5 + [0.6] * 3, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(s["delay_s"], s["compute_s"])  # this clock moves in the compute only
+    assert report.delay_median_s == 0.0 and report.delay_max_s == pytest.approx(0.6)
+    assert "delay (SYNC to torque RPDO) median 0.000 ms, p99 600.000 ms, max 600.000 ms; compensated 200 ms; " \
+           "verified [0, 500] ms" in report.summary()
+
+
+def test_single_late_cycles_do_not_trip_the_delay_and_a_mismatch_warns(tmp_path):
+    """Two cycles at 2 s in a window of 5 do not trip; a delay of 0.4 s every cycle against a
+    compensated 0.1 s (warning 0.005 s off) warns once and runs on."""
+    clock = StepClock()
+    stalls = {**{k: 0.4 for k in range(20)}, 6: 0.9, 9: 0.9}
+    report, s, states = _paced_on(clock, tmp_path, stalls, delay_range_s=(0.0, 0.5), compensated_delay_s=0.1,
+                                  delay_window_cycles=5)
+    assert report.trip is None and report.cycles == 20, report.summary()
+    assert report.warnings == ["measured delay median 400.00 ms over the last 5 cycles differs from the compensated "
+                               "delay 100 ms by more than 5 ms (cycle 4)"]
+    assert "warning: measured delay median 400.00 ms" in report.summary()
+    assert report.delay_median_s == pytest.approx(0.4) and report.delay_max_s == pytest.approx(0.9)
+    assert set(states) <= POWER_OFF
+
+
+def test_lockstep_runs_record_the_delay_but_do_not_check_it(tmp_path):
+    """Unpaced, the emulator's plant time stands still while the loop waits: no physical delay."""
+    out = run(tmp_path, duration=0.05, safety=SafetyConfig(delay_range_s=(0.0, 0.0), compensated_delay_s=0.0,
+                                                           delay_window_cycles=3))
+    assert out.report.clean and "delay" in out.report.checks_off and out.report.warnings == []
+    assert np.all(np.isfinite(out.signals["delay_s"])) and np.all(out.signals["delay_s"] >= 0)

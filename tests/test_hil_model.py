@@ -174,6 +174,36 @@ def test_lockstep_step_response_is_the_offline_simulate(params, tmp_path):
         assert last_rpdo(log, node_id) == (0, 0x06)
 
 
+def test_lockstep_is_the_offline_simulate_for_a_predicting_structure(params, tmp_path):
+    """The whole law at the pose predicted 4 ms ahead, a 40 Hz low-pass: the logged estimates
+    are simulate's with the same structure and compensated delay."""
+    n_cycles, k_wrench, wrench = 300, 20, np.array([0.0, 0.3, 0.0, 0.0])
+    config = ControllerConfig(structure="predicted", cutoff_hz=40.0)
+    channel = f"hil-model-{uuid.uuid4().hex}"
+    buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
+    robot = VirtualRagnar(buses[0], RagnarPlant(params, OFF_HOME, dt_s=1e-3),
+                          VirtualConfig(mode="lockstep", period_s=PERIOD))
+    run_config = RunnerConfig(period_s=PERIOD, paced=False, drive=FAST, signal_log=tmp_path / "run.npz")
+    init_state, control_step = make_controller(params, TUNED, PERIOD, reference=OFF_HOME, config=config,
+                                               compensated_delay_s=0.004)
+    try:
+        robot.start()
+        robot.set_wrench(wrench, at_cycle=k_wrench)
+        report = Runner(buses[1], run_config, control_step, init_state).run(n_cycles * PERIOD)
+    finally:
+        robot.stop()
+        for bus in buses:
+            bus.shutdown()
+    assert report.clean and report.cycles == n_cycles, report.summary()
+    scenario = step_scenario(OFF_HOME, wrench, wrench_time=k_wrench * PERIOD, control_period=PERIOD, dt=1e-3,
+                             duration=n_cycles * PERIOD, quantise=True, record_every=1, compensated_delay=0.004)
+    traj = simulate(params, TUNED, scenario, config=config)
+    assert not bool(traj.diverged)
+    np.testing.assert_allclose(np.load(tmp_path / "run.npz")["pose"], np.asarray(traj.pose_estimate), atol=1e-9)
+    other = simulate(params, TUNED, scenario.replace(compensated_delay=np.asarray(0.0)), config=config)
+    assert np.abs(np.asarray(other.pose_estimate) - np.asarray(traj.pose_estimate)).max() > 1e-6  # it matters
+
+
 def _lockstep_run(params, tmp_path, pose, setup, n_cycles, init_state, control_step, **safety):
     """The Runner over the virtual bus on RagnarPlant at ``pose`` in lockstep; ``setup(robot)``
     schedules the faults. Returns (report or the exception raised, drive states, frames seen)."""
