@@ -101,6 +101,36 @@ def controllers_alone(controllers, n: int = 5000) -> list[np.ndarray]:
     return out
 
 
+def checks_alone(safety_config, period_s: float, n: int = 20000) -> dict[str, np.ndarray]:
+    """Per-cycle time (s) of the safety checks on their own (``Safety.check_feedback``, then
+    ``check_pose`` with the singularity measures, then ``check_delay``), on feedback that passes
+    every check: four fresh encoders, three of them moving a count every few cycles."""
+    from hil.feedback import Snapshot
+    from hil.objects import NMT_STATE_OPERATIONAL
+    from hil.safety import Safety
+    from hil.units import DriveUnits
+
+    safety = Safety(safety_config, (1, 2, 3, 4), period_s, DriveUnits(), paced=True, heartbeat=True,
+                    statusword_max_age_s=0.101)
+    pose, measures = np.array(HOME), np.array([0.68, 0.057])
+    base, rate = np.array([1000, 2000, 3000, 4000], np.int64), np.array([1, 2, 1, 0], np.int64)
+    out = {name: np.empty(n) for name in ("feedback", "pose", "delay")}
+    for i in range(n):
+        snap = Snapshot(base + (i // 3) * rate, np.zeros(4, np.int64), np.ones(4, bool), np.full(4, 0x0237),
+                        np.full(4, 0.01), np.full(4, 0.05), np.full(4, NMT_STATE_OPERATIONAL), [], [], [])
+        t0 = time.perf_counter()
+        reasons = safety.check_feedback(snap)
+        t1 = time.perf_counter()
+        reasons = reasons or safety.check_pose(pose, measures)
+        t2 = time.perf_counter()
+        reasons = reasons or safety.check_delay(0.5 * period_s, i)
+        t3 = time.perf_counter()
+        if reasons is not None:
+            raise RuntimeError(f"checks_alone: the synthetic feedback tripped: {reasons}")
+        out["feedback"][i], out["pose"][i], out["delay"][i] = t1 - t0, t2 - t1, t3 - t2
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=60.0, help="run time, s (default 60)")
@@ -136,7 +166,7 @@ def main(argv=None) -> int:
     from hil.drive import DriveSettings
     from hil.loop import Runner, RunnerConfig
     from hil.model import make_controller
-    from hil.safety import SafetyConfig
+    from hil.safety import SafetyConfig, WorkspaceBox
 
     period_s = args.period_ms / 1e3
     wrench, k_wrench = (0.2, 0.0, 0.0, 0.0), int(round(0.1 / period_s))
@@ -149,6 +179,9 @@ def main(argv=None) -> int:
     init_state, control_step = built[args.structure]
     per_structure = dict(zip(STRUCTURES, controllers_alone([built[s] for s in STRUCTURES])))
     alone = per_structure[args.structure]
+    checks = checks_alone(SafetyConfig(workspace=WorkspaceBox((-0.15, -0.15, -0.55, -0.3), (0.15, 0.15, -0.3, 0.3)),
+                                       serial_margin=0.05, parallel_margin=0.02, delay_range_s=(0.0, 0.02),
+                                       compensated_delay_s=compensated_s), period_s)
     stalls_before = machine_stalls(args.floor_s) if args.floor_s > 0 else np.zeros(0)
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-hil-"))
@@ -240,6 +273,10 @@ def main(argv=None) -> int:
         print(f"  controller cycle at B = 1, {structure:17s} p50 {us * np.median(times):7.1f} us   p99 "
               f"{us * np.percentile(times, 99):7.1f} us   max {us * times.max():7.1f} us   (alone, in turn, "
               f"{times.size} calls each)")
+    checks_total = sum(checks.values())
+    print("  safety checks per cycle alone    " + "   ".join(
+        f"{name} p50 {us * np.median(t):5.1f} us p99 {us * np.percentile(t, 99):5.1f} us" for name, t in
+        (*checks.items(), ("all", checks_total))) + f"   ({checks_total.size} cycles)")
     print(f"  SYNC -> all TPDOs in             p50 {us * pct(wait, 50):7.1f} us   p99 {us * pct(wait, 99):7.1f} us")
     print(f"  measured delay (SYNC -> torque RPDO sent)  median {us * pct(delay, 50):7.1f} us   p99 "
           f"{us * pct(delay, 99):7.1f} us   max {us * (delay.max() if delay.size else np.nan):7.1f} us   "
