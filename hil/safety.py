@@ -2,13 +2,14 @@
 
 Checks are pure functions of what the caller hands in, or small classes whose state is explicit
 (``missed``, ``last_counts``, ``last_s``). ``Safety`` bundles them for the loop; every trip ends
-the run with zero torque, quick stop and disable (see ``loop``).
+the run with zero torque, quick stop and disable (see ``loop``). They run every cycle on four
+values each, so they loop over Python lists (``tolist``): a numpy call on a (4,) array costs
+more than the arithmetic.
 """
 
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -93,9 +94,13 @@ def clamp_torque(tau_arm_nm: np.ndarray, limit_permille: int, units: DriveUnits)
     return arm_torque_to_permille(tau_arm_nm, limit_permille, units), None
 
 
+def _values(x) -> list:
+    return x.tolist() if isinstance(x, np.ndarray) else list(x)
+
+
 def check_statusword(node_ids: Sequence[int], statusword: np.ndarray, expected_state: str) -> str | None:
     """Fault bit set, or the drive left the state the loop runs in."""
-    for node_id, sw in zip(node_ids, statusword):
+    for node_id, sw in zip(node_ids, _values(statusword)):
         sw = int(sw)
         if sw & SW_FAULT_BIT:
             return f"node {node_id}: statusword fault bit set, {describe_statusword(sw)}"
@@ -106,7 +111,7 @@ def check_statusword(node_ids: Sequence[int], statusword: np.ndarray, expected_s
 
 def check_statusword_age(node_ids: Sequence[int], age_s: np.ndarray, max_age_s: float) -> str | None:
     """No statusword (TPDO2 or SDO) for longer than ``max_age_s``: the drive's state is unknown."""
-    for node_id, age in zip(node_ids, age_s):
+    for node_id, age in zip(node_ids, _values(age_s)):
         if not age <= max_age_s:
             return f"node {node_id}: no statusword for {1e3 * age:.1f} ms (limit {1e3 * max_age_s:.1f} ms)"
     return None
@@ -125,7 +130,7 @@ def check_heartbeat(node_ids: Sequence[int], age_s: np.ndarray, nmt_state: np.nd
     """Heartbeat older than ``timeout_s``, a drive no longer NMT operational, or a boot-up."""
     if bootups:
         return f"node {bootups[0]}: boot-up message (the drive restarted)"
-    for node_id, age, state in zip(node_ids, age_s, nmt_state):
+    for node_id, age, state in zip(node_ids, _values(age_s), _values(nmt_state)):
         if not age <= timeout_s:
             return f"node {node_id}: no heartbeat for {age:.3f} s (limit {timeout_s:g} s)"
         if state != NMT_STATE_OPERATIONAL:
@@ -136,10 +141,10 @@ def check_heartbeat(node_ids: Sequence[int], age_s: np.ndarray, nmt_state: np.nd
 def check_workspace(pose: np.ndarray, box: WorkspaceBox) -> str | None:
     """Pose (4,) [x, y, z, phi] outside the validated box, or not finite."""
     pose = np.asarray(pose, dtype=np.float64)
-    names = ("x", "y", "z", "phi")
-    if pose.shape != (4,) or not np.all(np.isfinite(pose)):
+    values = pose.tolist()
+    if pose.shape != (4,) or not all(math.isfinite(v) for v in values):
         return f"pose estimate unusable: {pose!r}"
-    for name, value, lo, hi in zip(names, pose, box.lo, box.hi):
+    for name, value, lo, hi in zip(("x", "y", "z", "phi"), values, box.lo, box.hi):
         if not lo <= value <= hi:
             return f"pose {name} = {value:.4f} outside the validated workspace [{lo:g}, {hi:g}]"
     return None
@@ -152,9 +157,9 @@ def check_singularity(measures, serial_margin: float, parallel_margin: float, po
     """The estimate's (serial, parallel) singularity measures (2,) against the margins (0: off);
     a measure below its margin, or not finite, trips, naming the measure, its value, the margin
     and the pose."""
-    at = "" if pose is None else f" at pose {(np.round(np.asarray(pose, dtype=np.float64), 4) + 0.0).tolist()}"
-    for name, value, margin in zip(SINGULARITY_MEASURES, measures, (serial_margin, parallel_margin)):
+    for name, value, margin in zip(SINGULARITY_MEASURES, _values(measures), (serial_margin, parallel_margin)):
         if margin > 0 and not value >= margin:
+            at = "" if pose is None else f" at pose {(np.round(np.asarray(pose, dtype=np.float64), 4) + 0.0).tolist()}"
             return (f"{name} singularity measure {float(value):.4f} below the gains file's margin {margin:g}{at} "
                     "(the gains were verified only above it)")
     return None
@@ -183,16 +188,18 @@ class TpdoMonitor:
 
     node_ids: tuple[int, ...]
     max_missed: int
-    missed: np.ndarray = field(init=False)
+
+    missed: list[int] = field(init=False)
 
     def __post_init__(self) -> None:
-        self.missed = np.zeros(len(self.node_ids), np.int64)
+        self.missed = [0] * len(self.node_ids)
 
     def check(self, fresh: np.ndarray) -> str | None:
-        self.missed = np.where(fresh, 0, self.missed + 1)
-        worst = int(np.argmax(self.missed))
-        if self.missed[worst] > self.max_missed:
-            return f"node {self.node_ids[worst]}: no position TPDO for {self.missed[worst]} cycles (limit {self.max_missed})"
+        self.missed = [0 if f else m + 1 for f, m in zip(_values(fresh), self.missed)]
+        worst = max(self.missed)
+        if worst > self.max_missed:
+            node = self.node_ids[self.missed.index(worst)]
+            return f"node {node}: no position TPDO for {worst} cycles (limit {self.max_missed})"
         return None
 
 
@@ -202,27 +209,28 @@ class EncoderJumpMonitor:
 
     node_ids: tuple[int, ...]
     max_step_counts: float
-    last_counts: np.ndarray | None = None
-    cycles_since: np.ndarray | None = None
+    last_counts: list[int] | None = None  # each drive's last fresh position
+    cycles_since: list[int] | None = None  # cycles since it
 
     @staticmethod
     def step_limit_counts(max_arm_speed_rad_s: float, period_s: float, units: DriveUnits) -> float:
         return max_arm_speed_rad_s * period_s * units.counts_per_arm_rad()
 
     def check(self, counts: np.ndarray, fresh: np.ndarray) -> str | None:
-        counts = np.asarray(counts, np.int64)
+        counts = [int(c) for c in _values(counts)]
         if self.last_counts is None:
-            self.last_counts, self.cycles_since = counts.copy(), np.zeros(len(counts), np.int64)
+            self.last_counts, self.cycles_since = counts, [0] * len(counts)
             return None
-        self.cycles_since = self.cycles_since + 1
-        step = np.abs(int32_diff(counts, self.last_counts))
-        allowed = self.max_step_counts * self.cycles_since
-        for i in np.flatnonzero(fresh):
-            if step[i] > allowed[i]:
-                return (f"node {self.node_ids[i]}: encoder jump of {int(step[i])} counts in "
-                        f"{int(self.cycles_since[i])} cycle(s) (limit {allowed[i]:.0f})")
-        self.last_counts = np.where(fresh, counts, self.last_counts)
-        self.cycles_since = np.where(fresh, 0, self.cycles_since)
+        fresh = _values(fresh)
+        self.cycles_since = since = [n + 1 for n in self.cycles_since]
+        for i, (new, old, is_fresh) in enumerate(zip(counts, self.last_counts, fresh)):
+            if is_fresh:
+                step, allowed = abs(int32_diff(new, old)), self.max_step_counts * since[i]
+                if step > allowed:
+                    return (f"node {self.node_ids[i]}: encoder jump of {step} counts in {since[i]} cycle(s) "
+                            f"(limit {allowed:.0f})")
+        self.last_counts = [new if f else old for new, old, f in zip(counts, self.last_counts, fresh)]
+        self.cycles_since = [0 if f else n for n, f in zip(since, fresh)]
         return None
 
 
@@ -258,51 +266,51 @@ class StuckEncoderMonitor:
     others_counts: int
     entry_cycles: int = 2
     margin: float = 1.5
-    recent: list[np.ndarray] = field(default_factory=list)  # the last entry_cycles + 1 fresh samples
-    still: np.ndarray | None = None  # per arm: cycles on its present count
-    entry: np.ndarray | None = None  # per arm: counts moved over the entry_cycles before that count
-    others: np.ndarray | None = None  # per arm: counts the others moved since
-    others_moved: np.ndarray | None = None  # per arm: which arms moved since (4, 4)
+    recent: list[list[int]] = field(default_factory=list)  # the last entry_cycles + 1 fresh samples
+    still: list[int] | None = None  # per arm: cycles on its present count
+    entry: list[int] | None = None  # per arm: counts moved over the entry_cycles before that count
+    others: list[int] | None = None  # per arm: counts the others moved since
+    others_moved: list[list[bool]] | None = None  # per arm: which arms moved since (4 x 4)
 
     def check(self, counts: np.ndarray, fresh: np.ndarray) -> str | None:
-        if not np.all(fresh):  # a missing TPDO is the TPDO monitor's; start afresh
+        if not all(_values(fresh)):  # a missing TPDO is the TPDO monitor's; start afresh
             self.recent.clear()
             self.still = None
             return None
-        counts = np.asarray(counts, np.int64).copy()
-        n = counts.size
+        counts = [int(c) for c in _values(counts)]
+        n = len(counts)
         if self.still is None or not self.recent:
             self.recent = [counts]
-            self.still = np.zeros(n, np.int64)
-            self.entry = np.zeros(n, np.int64)  # arriving unseen: no entry motion, no trip
-            self.others = np.zeros(n, np.int64)
-            self.others_moved = np.zeros((n, n), bool)
+            self.still, self.entry, self.others = [0] * n, [0] * n, [0] * n  # arriving unseen: no entry, no trip
+            self.others_moved = [[False] * n for _ in range(n)]
             return None
-        step = np.abs(int32_diff(counts, self.recent[-1]))
-        moved = step != 0
+        step = [abs(int32_diff(new, old)) for new, old in zip(counts, self.recent[-1])]
+        moved = [s != 0 for s in step]
+        total = sum(step)
         back = self.recent[max(0, len(self.recent) - self.entry_cycles)]
+        entered = len(self.recent) >= self.entry_cycles
         for i in range(n):
             if moved[i]:
                 self.still[i] = 0
-                self.entry[i] = abs(int(int32_diff(counts, back)[i])) if len(self.recent) >= self.entry_cycles else 0
+                self.entry[i] = abs(int32_diff(counts[i], back[i])) if entered else 0
                 self.others[i] = 0
-                self.others_moved[i] = False
+                self.others_moved[i] = [False] * n
             else:
                 self.still[i] += 1
-                self.others[i] += int(step.sum())
-                self.others_moved[i] |= moved
+                self.others[i] += total
+                self.others_moved[i] = [a or b for a, b in zip(self.others_moved[i], moved)]
         self.recent.append(counts)
         del self.recent[:-(self.entry_cycles + 1)]
-        long_still = np.flatnonzero(self.still >= self.window)
-        if long_still.size != 1:  # at rest, or not one encoder alone
+        long_still = [i for i, s in enumerate(self.still) if s >= self.window]
+        if len(long_still) != 1:  # at rest, or not one encoder alone
             return None
-        i = int(long_still[0])
-        limit = max(float(self.window), self.margin * reversal_dwell_cycles(int(self.entry[i]), self.entry_cycles))
-        all_others = bool(np.all(np.delete(self.others_moved[i], i)))
+        i = long_still[0]
+        limit = max(float(self.window), self.margin * reversal_dwell_cycles(self.entry[i], self.entry_cycles))
+        all_others = all(m for j, m in enumerate(self.others_moved[i]) if j != i)
         if self.still[i] > limit and all_others and self.others[i] >= self.others_counts:
-            return (f"node {self.node_ids[i]}: encoder stuck: position unchanged for {int(self.still[i])} cycles "
-                    f"after moving {int(self.entry[i])} counts in {self.entry_cycles} (a reversal dwells at most "
-                    f"{limit:.1f}), while the other arms moved {int(self.others[i])} counts")
+            return (f"node {self.node_ids[i]}: encoder stuck: position unchanged for {self.still[i]} cycles "
+                    f"after moving {self.entry[i]} counts in {self.entry_cycles} (a reversal dwells at most "
+                    f"{limit:.1f}), while the other arms moved {self.others[i]} counts")
         return None
 
 
@@ -323,6 +331,7 @@ class DelayMonitor:
         c = compensated_s if compensated_s is not None else np.nan
         self.bounds = (lo, hi, c - warn_s, c + warn_s)  # below, above, warn below, warn above
         self.ring = [np.nan] * self.window
+        self.ring_flags = [(False, False, False, False)] * self.window
         self.counts = [0, 0, 0, 0]
         self.seen = 0
         self.warnings = [] if warnings is None else warnings
@@ -337,19 +346,18 @@ class DelayMonitor:
 
     def check(self, delay_s: float, cycle: int) -> str | None:
         i = self.seen % self.window
-        old, self.ring[i] = self.ring[i], float(delay_s)
+        new = self.flags(delay_s)
+        gone, self.ring_flags[i], self.ring[i] = self.ring_flags[i], new, float(delay_s)
         self.seen += 1
-        for j, (new, gone) in enumerate(zip(self.flags(delay_s), self.flags(old))):
-            self.counts[j] += new - gone
+        self.counts = [n + a - b for n, a, b in zip(self.counts, new, gone)]
         if self.seen < self.window:
             return None
         half = self.window // 2
         low, high, warn_low, warn_high = (n > half for n in self.counts)
-        over = f"over the last {self.window} cycles"
         if low or high:
-            return self.outside(self.median_s(), over, cycle)
+            return self.outside(self.median_s(), f"over the last {self.window} cycles", cycle)
         if (warn_low or warn_high) and not self.warned:
-            self.warn(self.median_s(), over, cycle)
+            self.warn(self.median_s(), f"over the last {self.window} cycles", cycle)
         return None
 
     def outside(self, median_s: float, over: str, cycle: int) -> str:

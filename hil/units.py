@@ -104,15 +104,20 @@ def permille_to_arm_torque(torque_permille: np.ndarray, units: DriveUnits = Driv
     return np.asarray(torque_permille, dtype=np.float64) * units.arm_nm_per_permille()
 
 
-def int32_wrap(value: np.ndarray) -> np.ndarray:
-    """Any integer -> the INT32 it reads as on the bus (two's complement, modulo 2^32)."""
-    value = np.asarray(value, dtype=np.int64)
+def int32_wrap(value):
+    """Any integer -> the INT32 it reads as on the bus (two's complement, modulo 2^32). A Python
+    int gives an int (the per-cycle checks' scalar path), anything else an int64 array."""
+    if not isinstance(value, int):
+        value = np.asarray(value, dtype=np.int64)
     return ((value - INT32_MIN) % 2**32) + INT32_MIN
 
 
-def int32_diff(counts_new: np.ndarray, counts_old: np.ndarray) -> np.ndarray:
-    """INT32 position difference ``new - old`` taken modulo 2^32, as a signed int64.
+def int32_diff(counts_new, counts_old):
+    """INT32 position difference ``new - old`` taken modulo 2^32, as a signed int64 (an int for
+    two Python ints).
 
     Correct across the INT32 wrap as long as the true difference is within +-2^31.
     """
+    if isinstance(counts_new, int) and isinstance(counts_old, int):
+        return int32_wrap(counts_new - counts_old)
     return int32_wrap(np.asarray(counts_new, dtype=np.int64) - np.asarray(counts_old, dtype=np.int64))
