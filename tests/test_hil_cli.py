@@ -273,3 +273,20 @@ def test_bad_overrides_are_refused(tmp_path, gains_2ms, capsys):
                                 ("--velocity-cutoff-hz", "nan", "--velocity-cutoff-hz must be a frequency > 0 Hz")):
         assert main(["--gains", str(gains_2ms), "--virtual", "--period-ms", "2", flag, value]) == 2
         assert reason in capsys.readouterr().err
+
+
+def test_a_v1_file_runs_the_estimate_structure_without_margins(tmp_path, params, capsys):
+    """A ragnar-gains/1 file: today's law at the estimate, no compensation, no low-pass, no margins."""
+    data = gains_file_to_dict(GainsFile(TUNED, 2e-3, (0.0, 0.02), tuple(params.workspace.lower.tolist()),
+                                        tuple(params.workspace.upper.tolist()), params_digest(params), "0", "now",
+                                        "test"))
+    data["schema"] = "ragnar-gains/1"
+    del data["controller"], data["validity"]["serial_margin"], data["validity"]["parallel_margin"]
+    f = tmp_path / "v1.toml"
+    f.write_text(tomli_w.dumps(data))
+    code = main(["--gains", str(f), "--virtual", "--period-ms", "2", "--duration", "0.2"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.out + captured.err
+    assert "controller estimate, compensated delay 0 ms, velocity difference, low-pass off" in captured.out
+    assert "singularity margins none in the file" in captured.out and "warning" not in captured.err
+    assert "checks off: watchdog, statusword age, singularity margins, delay" in captured.out
