@@ -192,6 +192,9 @@ class RunReport:
     delay_median_s: float = float("nan")
     delay_p99_s: float = float("nan")
     delay_max_s: float = float("nan")
+    tpdo_wait_median_s: float = float("nan")  # SYNC to the last TPDO in: the bus and the drives' part of it
+    tpdo_wait_p99_s: float = float("nan")
+    tpdo_wait_max_s: float = float("nan")
     compensated_delay_s: float | None = None
     delay_range_s: tuple[float, float] | None = None
     warnings: list[str] = field(default_factory=list)
@@ -222,6 +225,8 @@ class RunReport:
             + ("" if self.compensated_delay_s is None else f"; compensated {ms * self.compensated_delay_s:g} ms")
             + ("" if self.delay_range_s is None else
                f"; verified [{ms * self.delay_range_s[0]:g}, {ms * self.delay_range_s[1]:g}] ms"),
+            f"SYNC to all TPDOs in median {ms * self.tpdo_wait_median_s:.3f} ms, p99 {ms * self.tpdo_wait_p99_s:.3f} "
+            f"ms, max {ms * self.tpdo_wait_max_s:.3f} ms",
         ]
         if self.bus_time is not None:
             lines.append(f"bus time model {ms * self.bus_time.nominal_s:.3f} ms nominal, "
@@ -556,9 +561,10 @@ class Runner:
         if compute.size:
             report.compute_p99_s = float(np.percentile(compute, 99))
             report.compute_max_s = float(compute.max())
-        delay = signals.arrays["delay_s"][:n]
-        delay = delay[np.isfinite(delay)]
-        if delay.size:
-            report.delay_median_s = float(np.median(delay))
-            report.delay_p99_s = float(np.percentile(delay, 99))
-            report.delay_max_s = float(delay.max())
+        for key, name in (("delay_s", "delay"), ("tpdo_wait_s", "tpdo_wait")):
+            values = signals.arrays[key][:n]
+            values = values[np.isfinite(values)]
+            if values.size:
+                setattr(report, f"{name}_median_s", float(np.median(values)))
+                setattr(report, f"{name}_p99_s", float(np.percentile(values, 99)))
+                setattr(report, f"{name}_max_s", float(values.max()))

@@ -495,6 +495,7 @@ def test_a_sustained_delay_outside_the_verified_range_trips(tmp_path):
     np.testing.assert_allclose(s["delay_s"], [0.0] * 5 + [0.6] * 3, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(s["delay_s"], s["compute_s"])  # this clock moves in the compute only
     assert report.delay_median_s == 0.0 and report.delay_max_s == pytest.approx(0.6)
+    assert report.tpdo_wait_max_s == 0.0  # the TPDOs were in at once: the delay is the loop's own
     assert "delay (SYNC to torque RPDO) median 0.000 ms, p99 600.000 ms, max 600.000 ms; compensated 200 ms; " \
            "verified [0, 500] ms" in report.summary()
 
