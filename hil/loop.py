@@ -14,8 +14,8 @@ singularity measures are read by ``singularity_of`` (default ``singularity_from_
 
 Before any drive is enabled, control_step is called once with theta0 so a jitted controller is
 compiled; its state is the start pose's, and the run stops before enabling (``StartRefused``)
-when that pose is already below the singularity margins. Time is read from the injected ``clock`` (``SystemClock``: the
-monotonic clock; tests step a fake one). Each cycle k:
+when that pose is already below the singularity margins. Time is read from the injected
+``clock`` (``SystemClock``: the monotonic clock; tests step a fake one). Each cycle k:
 1. (paced) wait for t0 + k * period_s; watchdog on the time since the last cycle;
 2. send SYNC and, when due, the host's heartbeat (the loop itself: a stalled host sends neither,
    so it cannot look alive, and the drives stop themselves when the heartbeat stops);
