@@ -321,7 +321,8 @@ def _run(args: argparse.Namespace) -> int:
 
     law = gf.gains.damping_law
     print(f"ragnar hil: gains {args.gains} (kp {np.asarray(gf.gains.kp).tolist()}, zeta "
-          f"{np.asarray(gf.gains.zeta).tolist()}, {law} law) on {source}; {describe_controller(controller, compensated)}; "
+          f"{np.asarray(gf.gains.zeta).tolist()}, {law} law) on {source}; "
+          f"{describe_controller(controller, compensated)}; "
           f"period {args.period_ms:g} ms, {args.duration:g} s; torque limit {config.safety.torque_limit_permille} per "
           f"mille; RPDO {args.rpdo}" + (", dry run" if args.dry_run else ""), flush=True)
     safety = config.safety

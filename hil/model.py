@@ -210,7 +210,8 @@ _CYCLES: dict[tuple, Callable] = {}
 
 def estimate_singularity(params: RobotParams, ar: soa_model.Arms, pose):
     """(serial, parallel) (2,) at the estimate pose (4, 1), from the structure-of-arrays
-    Jacobian blocks (the controller's own kinematics there: XLA computes them once)."""
+    Jacobian blocks there (the kinematics the law evaluates at the estimate; the `predicted`
+    structure evaluates its law elsewhere, so there they are computed once more)."""
     kin = soa_model.kinematics(params, ar, pose)
     rows = (kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi)
     ja = jnp.stack([jnp.stack([rows[k][i][0] for k in range(4)]) for i in range(4)])  # J_a[i, k]

@@ -74,7 +74,8 @@ class SafetyConfig:
         if self.delay_range_s is not None:
             lo, hi = self.delay_range_s
             if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo <= hi):
-                raise ValueError(f"delay_range_s must be (min, max) delays with 0 <= min <= max, got {self.delay_range_s}")
+                raise ValueError(f"delay_range_s must be (min, max) delays with 0 <= min <= max, got "
+                                 f"{self.delay_range_s}")
         if self.compensated_delay_s is not None and not (np.isfinite(self.compensated_delay_s)
                                                          and self.compensated_delay_s >= 0):
             raise ValueError(f"compensated_delay_s must be a delay >= 0 s, got {self.compensated_delay_s}")
