@@ -2,8 +2,9 @@
 
 Method: inverse-dynamics residual. From each signal log, the arm angles (encoder counts) are
 low-passed with a zero-phase Butterworth filter, taken through forward kinematics, and
-differentiated twice; the torque actually sent (per mille of rated torque, through the belt)
-goes through the same filter, so the filter's own distortion cancels to first order. The
+differentiated twice; the torque the drives applied (the per-mille commands sent, through the
+belt, moved toward at most the torque slope 0x6087 per cycle that the log states) goes through
+the same filter, so the filter's own distortion cancels to first order. The
 residual is measured minus predicted arm torque,
 
     tau - J^T (M(z) z_ddot + h(z, z_dot) + g(z)) - f(theta_dot),
@@ -94,6 +95,21 @@ class Prepared:
     cycles: int
 
 
+def applied_permille(commands, slope_permille_per_s: float, period_s: float) -> np.ndarray:
+    """The torque a drive applies (N, 4) per mille, from the commands it was sent: it moves
+    toward each at most slope * period per cycle (0x6087, the profile-torque slope; 0: as sent)."""
+    commands = np.asarray(commands, dtype=np.float64)
+    if slope_permille_per_s <= 0:
+        return commands
+    max_step = slope_permille_per_s * period_s
+    out = np.empty_like(commands)
+    level = np.zeros(commands.shape[1:])  # enabled from zero torque
+    for k, target in enumerate(commands):
+        level = np.clip(target, level - max_step, level + max_step)
+        out[k] = level
+    return out
+
+
 def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepared:
     """Filtered, differentiated and thinned samples of one signal log (see the module
     docstring). ValueError if the log is too short for the filter or FK fails on it."""
@@ -113,7 +129,8 @@ def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepare
         raise ValueError(f"{sig.source}: {n} cycles ({n * period:.2f} s) is too short; "
                          f"identify needs well over {4 * opts.edge_s:.1f} s of motion")
     step = float(arm_nm_per_permille(params.drive.rated_torque, params.drive.belt_ratio))
-    sent = sig.torque_permille * step
+    sent = applied_permille(sig.torque_permille, float(sig.meta.get("torque_slope_permille_per_s", 0.0)),
+                            period) * step
     # a command is held for one cycle (zero-order hold): centred on the sample it lies
     # half a cycle later, so the sample at t_k sees the mean of commands k-1 and k
     tau = np.concatenate([sent[:1], 0.5 * (sent[1:] + sent[:-1])])

@@ -1,6 +1,7 @@
 """``ragnar hil``: run designed gains on the robot's drives, or on the virtual Ragnar.
 
-    ragnar hil --gains gains.toml [--interface socketcan --channel can0 --bitrate 1000000 | --virtual]
+    ragnar hil (--gains gains.toml | --excite excite.toml)
+               [--interface socketcan --channel can0 --bitrate 1000000 | --virtual [--virtual-params P]]
                [--duration 10] [--period-ms 1] [--dry-run] [--log run.blf] [--signals run.npz]
                [--params robot.toml] [--force] [--wrench FX FY FZ MPHI] [--wrench-at S]
                [--node-ids 1 2 3 4] [--realtime]
@@ -13,6 +14,13 @@ workspace box, the singularity margins (a pose estimate below them trips, a star
 them is never enabled) and, on paced runs, the verified delays (the measured SYNC-to-torque
 delay's median over the last ``SafetyConfig.delay_window_cycles`` cycles outside [min, max] of
 the file's delays trips; more than ``SafetyConfig.delay_warn_s`` from the compensated delay warns).
+
+``--excite SPEC`` (``schema = "ragnar-excite/1"``, the fields of
+``ragnar_jax.excitation.ExcitationSpec``) runs an identification excitation instead of holding a
+pose: the spec's stiff gains follow its multi-sine from its centre, where the robot must stand
+(the virtual one starts there), for the spec's duration; its reference is checked against the
+workspace box and the spec's singularity margins before anything is sent. ``ragnar identify``
+reads the signal log (``--signals``).
 
 Everything is checked before a frame is sent: the gains file must parse, its control period must
 equal ``--period-ms`` and its robot parameters (sha256) those of ``--params`` (``--force``
@@ -53,7 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ragnar hil", description="Run designed gains on the robot's drives, or on the virtual Ragnar.",
         epilog="exit codes: 0 a clean run, 1 a safety trip or an error (drives disabled), 2 refused before any "
                "frame was sent, 130 stopped by Ctrl-C / SIGINT / SIGTERM. See the README, section \"Running on the robot\".")
-    p.add_argument("--gains", required=True, help="gains file (schema ragnar-gains/2 or /1, from `ragnar tune`)")
+    task = p.add_mutually_exclusive_group(required=True)
+    task.add_argument("--gains", help="gains file (schema ragnar-gains/2 or /1, from `ragnar tune`): hold a pose")
+    task.add_argument("--excite", metavar="SPEC",
+                      help="excitation spec (schema ragnar-excite/1): run an identification excitation")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--virtual", action="store_true", help="run the virtual Ragnar instead of the drives")
     where.add_argument("--interface", help="python-can interface (socketcan, pcan, kvaser, ...); default: "
@@ -61,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--channel", help="python-can channel (can0, PCAN_USBBUS1, ...)")
     p.add_argument("--bitrate", type=int, help="bit rate, bit/s (default: the interface's configuration; the "
                                                "bus-time model assumes 1000000)")
-    p.add_argument("--duration", type=float, default=10.0, help="run time, s (default 10)")
+    p.add_argument("--duration", type=float, help="run time, s (default 10; with --excite, the spec's)")
     p.add_argument("--period-ms", type=float, default=1.0, help="control period, ms; must equal the gains "
                                                                "file's (default 1)")
     p.add_argument("--dry-run", action="store_true", help="drives stay SWITCHED ON, zero torque is sent")
@@ -101,17 +112,29 @@ def build_parser() -> argparse.ArgumentParser:
                          help="external wrench step, N and N·m (default 0.2 0 0 0)")
     virtual.add_argument("--wrench-at", type=float, default=0.1, metavar="S",
                          help="time of the wrench step, s (default 0.1)")
+    virtual.add_argument("--virtual-params", metavar="FILE",
+                         help="the virtual robot's own parameter TOML, which the controller does not know "
+                              "(default: --params)")
     return p
 
 
 def _check_args(args: argparse.Namespace) -> None:
+    if args.excite is not None:
+        for flag, value in (("--duration", args.duration is not None), ("--wrench", args.wrench is not None),
+                            ("--compensated-delay-ms", args.compensated_delay_ms is not None),
+                            ("--velocity-cutoff-hz", args.velocity_cutoff_hz is not None)):
+            if value:
+                raise Refused(f"{flag} does not apply to --excite (the spec sets its duration and controller)")
+    elif args.duration is None:
+        args.duration = 10.0
     if not args.virtual:
-        for flag, value in (("--realtime", args.realtime), ("--wrench", args.wrench is not None)):
+        for flag, value in (("--realtime", args.realtime), ("--wrench", args.wrench is not None),
+                            ("--virtual-params", args.virtual_params is not None)):
             if value:
                 raise Refused(f"{flag} applies to the virtual Ragnar only (add --virtual)")
     elif args.channel is not None or args.bitrate is not None:
         raise Refused("--channel and --bitrate select a real bus; --virtual uses its own")
-    if not (math.isfinite(args.duration) and args.duration > 0):
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise Refused(f"--duration must be positive, got {args.duration}")
     if not (math.isfinite(args.period_ms) and args.period_ms > 0):
         raise Refused(f"--period-ms must be positive, got {args.period_ms}")
@@ -136,12 +159,24 @@ def load_inputs(args: argparse.Namespace):
     import ragnar_jax as rj
     from ragnar_jax.io import load_gains, load_params, params_digest
 
+    from ragnar_jax.io import load_excitation
+
     try:
         params = rj.default_params() if args.params is None else load_params(args.params)
-        gf = load_gains(args.gains)
+        if args.excite is not None:
+            from hil.excite import excitation_gains_file
+
+            spec = load_excitation(args.excite)
+            args.duration = spec.duration_s
+            gf = excitation_gains_file(params, spec, command="ragnar hil --excite " + args.excite)
+        else:
+            gf = load_gains(args.gains)
     except ValueError as err:
         raise Refused(str(err)) from None
     period_s = args.period_ms / 1e3
+    if args.excite is not None and abs(gf.control_period_s - period_s) > 1e-9 * period_s:
+        raise Refused(f"{args.excite} runs at a {1e3 * gf.control_period_s:g} ms control period (period_s), this run "
+                      f"is {args.period_ms:g} ms (--period-ms): run at --period-ms {1e3 * gf.control_period_s:g}")
     if abs(gf.control_period_s - period_s) > 1e-9 * period_s:
         raise Refused(
             f"{args.gains} was designed for a {1e3 * gf.control_period_s:g} ms control period, this run is "
@@ -301,7 +336,13 @@ def _run(args: argparse.Namespace) -> int:
     params, gf, source = load_inputs(args)
     config = runner_config(args, params, gf)
     period_s = config.period_s
-    start_pose = np.asarray(args.start_pose if args.start_pose is not None else rj.HOME_POSE, dtype=np.float64)
+    spec = None
+    if args.excite is not None:
+        from ragnar_jax.io import load_excitation
+
+        spec = load_excitation(args.excite)
+    default_start = rj.HOME_POSE if spec is None else spec.centre
+    start_pose = np.asarray(args.start_pose if args.start_pose is not None else default_start, dtype=np.float64)
     if args.start_pose is not None or args.virtual:
         reason = rj.explain_unreachable(params, start_pose)
         if reason is not None:
@@ -312,15 +353,21 @@ def _run(args: argparse.Namespace) -> int:
         print(f"ragnar hil: warning: this run differs from the verified design: {difference}", file=sys.stderr)
     # compile the controller (and the plant) before any frame is sent
     try:
-        init_state, control_step = make_controller(params, gf.gains, period_s, config=controller,
-                                                   start_guess=args.start_pose, compensated_delay_s=compensated)
+        if spec is not None:
+            from hil.excite import excitation_controller
+
+            init_state, control_step, _ = excitation_controller(params, spec, controller.fk_iterations)
+        else:
+            init_state, control_step = make_controller(params, gf.gains, period_s, config=controller,
+                                                       start_guess=args.start_pose, compensated_delay_s=compensated)
     except ValueError as err:
         raise Refused(str(err)) from None
     theta_warm = np.asarray(rj.inverse_kinematics(params, start_pose).theta, dtype=np.float64)
     control_step(init_state(theta_warm), theta_warm, 0.0)
 
     law = gf.gains.damping_law
-    print(f"ragnar hil: gains {args.gains} (kp {np.asarray(gf.gains.kp).tolist()}, zeta "
+    what = f"gains {args.gains}" if spec is None else f"excitation {args.excite} ({spec.duration_s:g} s multi-sine)"
+    print(f"ragnar hil: {what} (kp {np.asarray(gf.gains.kp).tolist()}, zeta "
           f"{np.asarray(gf.gains.zeta).tolist()}, {law} law) on {source}; "
           f"{describe_controller(controller, compensated)}; "
           f"period {args.period_ms:g} ms, {args.duration:g} s; torque limit {config.safety.torque_limit_permille} per "
@@ -358,14 +405,24 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
     period_s = config.period_s
     dt_s = period_s / math.ceil(period_s / 1e-3 - 1e-9)  # substeps of at most 1 ms that divide the period
     wrench = np.asarray(args.wrench if args.wrench is not None else DEFAULT_WRENCH, dtype=np.float64)
+    if args.excite is not None:
+        wrench = np.zeros(4)
     k_wrench = int(round(args.wrench_at / period_s))
     mode = "realtime" if args.realtime else "lockstep"
     plant_params = params
+    if args.virtual_params is not None:
+        from ragnar_jax.io import load_params
+
+        try:
+            plant_params = load_params(args.virtual_params)
+        except ValueError as err:
+            raise Refused(str(err)) from None
     if args.dry_run:  # no torque: the virtual robot is held where it is, as a real one would be supported
-        plant_params = params._replace(inertia=params.inertia._replace(gravity=np.asarray(0.0)))
+        plant_params = plant_params._replace(inertia=plant_params.inertia._replace(gravity=np.asarray(0.0)))
         wrench = np.zeros(4)
     virtual = VirtualConfig(node_ids=config.node_ids, mode=mode, period_s=period_s, units=config.units)
-    announce = (f"ragnar hil: virtual Ragnar ({mode}) at pose {start_pose.tolist()}; "
+    own = "" if args.virtual_params is None else f" with the parameters of {args.virtual_params}"
+    announce = (f"ragnar hil: virtual Ragnar ({mode}){own} at pose {start_pose.tolist()}; "
                 + ("dry run: no gravity, no wrench" if args.dry_run else
                    f"wrench {wrench.tolist()} from {k_wrench * period_s:.3f} s"))
     if mode == "realtime":  # the drives in a second process: one interpreter lock would stall both by ms

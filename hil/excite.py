@@ -11,13 +11,18 @@ from __future__ import annotations
 
 import numpy as np
 
+import ragnar_jax as rj
 from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.excitation import ExcitationSpec, commanded_reference
+from ragnar_jax.io import GainsFile, params_digest
 from ragnar_jax.types import RobotParams
 
 from hil.model import EstimateLost, make_controller
 
 START_TOLERANCE = (0.005, 0.005, 0.005, 0.02)  # m, m, m, rad: how far from the centre a run may start
+# The excitation's gains are not designed over bus delays; the runner holds it to the range
+# `ragnar tune` verifies by default.
+EXCITATION_DELAYS_S = (0.0, 0.02)
 
 
 def excitation_gains(spec: ExcitationSpec) -> Gains:
@@ -25,11 +30,29 @@ def excitation_gains(spec: ExcitationSpec) -> Gains:
     return Gains(np.asarray(spec.kp, dtype=np.float64), np.full(4, float(spec.zeta)), "mass")
 
 
+def excitation_config(spec: ExcitationSpec, fk_iterations: int = 3) -> ControllerConfig:
+    """The controller the excitation runs: the estimate structure, the spec's velocity low-pass."""
+    return ControllerConfig(fk_iterations=fk_iterations, cutoff_hz=spec.velocity_cutoff_hz)
+
+
+def excitation_gains_file(params: RobotParams, spec: ExcitationSpec, command: str) -> GainsFile:
+    """What the runner checks an excitation against, as a gains file would state it: its gains
+    and controller, the robot's workspace box, the spec's singularity margins and
+    EXCITATION_DELAYS_S."""
+    return GainsFile(
+        gains=excitation_gains(spec), control_period_s=spec.period_s, delays_s=EXCITATION_DELAYS_S,
+        workspace_lower=tuple(np.asarray(params.workspace.lower, float).tolist()),
+        workspace_upper=tuple(np.asarray(params.workspace.upper, float).tolist()),
+        params_sha256=params_digest(params), tool_version=rj.__version__, created="", command=command,
+        controller=excitation_config(spec), serial_margin=float(spec.serial_margin),
+        parallel_margin=float(spec.parallel_margin))
+
+
 def excitation_controller(params: RobotParams, spec: ExcitationSpec, fk_iterations: int = 3):
     """``(init_state, control_step, reference (N, 4))`` for ``hil.loop.Runner``; ValueError if the
     reference is unsafe for `params` (outside the box, unreachable, near a singularity)."""
     _, commanded = commanded_reference(params, spec)
-    config = ControllerConfig(fk_iterations=fk_iterations, cutoff_hz=spec.velocity_cutoff_hz)
+    config = excitation_config(spec, fk_iterations)
     centre = np.asarray(spec.centre, dtype=np.float64)
     init_inner, step_inner = make_controller(params, excitation_gains(spec), spec.period_s,
                                              reference=centre, config=config)

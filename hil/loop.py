@@ -461,6 +461,7 @@ class Runner:
                     "period_s": cfg.period_s, "node_ids": np.asarray(cfg.node_ids), "dry_run": cfg.dry_run,
                     "paced": cfg.paced, "trip": report.trip or "", "error": report.error or "",
                     "torque_limit_permille": cfg.safety.torque_limit_permille,
+                    "torque_slope_permille_per_s": cfg.drive.torque_slope_permille_per_s,
                     "counts_per_rev": cfg.units.counts_per_rev, "belt_ratio": cfg.units.belt_ratio,
                     "rated_torque_nm": cfg.units.rated_torque_nm,
                     "zero_offset_counts": np.asarray(cfg.units.zero_offset_counts),

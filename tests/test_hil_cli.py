@@ -290,3 +290,34 @@ def test_a_v1_file_runs_the_estimate_structure_without_margins(tmp_path, params,
     assert "controller estimate, compensated delay 0 ms, velocity difference, low-pass off" in captured.out
     assert "singularity margins none in the file" in captured.out and "warning" not in captured.err
     assert "checks off: watchdog, statusword age, singularity margins, delay" in captured.out
+
+
+def test_an_excitation_runs_on_a_virtual_robot_of_other_parameters_and_identify_reads_its_log(tmp_path, params,
+                                                                                              capsys):
+    from ragnar_jax.io import load_signals, save_params
+
+    spec = tmp_path / "excite.toml"
+    spec.write_text('schema = "ragnar-excite/1"\nduration_s = 1.5\nfade_s = 0.5\n')
+    heavier = tmp_path / "heavier.toml"
+    save_params(params._replace(inertia=params.inertia._replace(effector_mass=np.float64(0.2))), heavier)
+    signals = tmp_path / "run.npz"
+    code = main(["--excite", str(spec), "--virtual", "--virtual-params", str(heavier), "--signals", str(signals)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert f"excitation {spec} (1.5 s multi-sine)" in out and f"with the parameters of {heavier}" in out
+    log = load_signals(signals, drive=params.drive)
+    assert log.t_s.size == 1500 and float(log.meta["torque_slope_permille_per_s"]) > 0
+    assert np.ptp(log.pose, axis=0).min() > 1e-3  # every axis moved
+
+
+def test_excitation_arguments_are_checked_before_a_frame(tmp_path, capsys):
+    spec = tmp_path / "excite.toml"
+    spec.write_text('schema = "ragnar-excite/1"\nduration_s = 1.5\nfade_s = 0.5\n')
+    assert main(["--excite", str(spec), "--virtual", "--duration", "3"]) == 2
+    assert "--duration does not apply to --excite" in capsys.readouterr().err
+    assert main(["--excite", str(spec), "--virtual", "--period-ms", "2"]) == 2
+    assert "runs at a 1 ms control period" in capsys.readouterr().err
+    spec.write_text('schema = "ragnar-excite/1"\namplitude = [0.04, 0.07, 0.06, 0.4]\n')
+    assert main(["--excite", str(spec), "--virtual"]) == 2
+    assert "leaves the workspace box on axis p" in capsys.readouterr().err
+    assert main(["--gains", str(spec), "--excite", str(spec), "--virtual"]) == 2  # one task at a time (argparse)

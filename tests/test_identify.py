@@ -138,3 +138,12 @@ def test_bad_log_writes_nothing(params, nominal_log, tmp_path, capsys):
     assert rc == 2
     assert "cut.npz: not a readable NPZ signal log" in capsys.readouterr().err
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["cut.npz"]
+
+
+def test_the_applied_torque_follows_the_commands_at_the_drives_slope():
+    from design.identify import applied_permille
+
+    cmd = np.array([[0, 0], [250, -30], [250, -30], [0, 0]], float)
+    np.testing.assert_array_equal(applied_permille(cmd, 0.0, 1e-3), cmd)  # no slope: as sent
+    np.testing.assert_array_equal(applied_permille(cmd, 1e5, 1e-3),  # 100 per mille per 1 ms cycle
+                                  [[0, 0], [100, -30], [200, -30], [100, 0]])
