@@ -101,6 +101,17 @@ def main() -> None:
         print(f"  torque residual RMS {1e3 * rep.rms_prior_nm:.2f} mN m (prior) -> "
               f"{1e3 * rep.rms_fit_nm:.2f} mN m")
 
+    t0 = time.perf_counter()
+    hil_logs = [load_signals(hil_virtual_log(out, hidden, seed), drive=prior.drive) for seed in (0, 1)]
+    print(f"\nvirtual Ragnar logs (ragnar hil --excite --virtual, lockstep): 2 x 20 s "
+          f"({time.perf_counter() - t0:.1f} s)")
+    rep_hil, _ = identify(prior, hil_logs)
+    table, worst = recovery_table(rep_hil, hidden)
+    print(f"recovered vs hidden, two virtual-Ragnar logs:\n{table}")
+    print(f"  worst error of the identifiable: {worst['inertial']:.2f} % (masses, inertias; target 5 %), "
+          f"{worst['friction']:.2f} % (friction; target 10 %)")
+    print(f"  torque residual RMS {1e3 * rep_hil.rms_prior_nm:.2f} mN m (prior) -> {1e3 * rep_hil.rms_fit_nm:.2f} mN m")
+
     identified = rep2.params
     assert load_params(out / "identified_1log.toml") is not None  # the file reads back
     held = load_signals(paths["heldout"], drive=prior.drive)
@@ -120,6 +131,23 @@ def main() -> None:
               f"{1e3 * rms(arrays['theta'] - theta_true):.4f} mrad "
               f"({rms(arrays['theta'] - theta_true) / floor:.1f} x the quantisation floor "
               f"{1e3 * floor:.4f} mrad)")
+
+
+def hil_virtual_log(out: Path, hidden, seed: int) -> Path:
+    """A 20 s excitation through `ragnar hil --excite --virtual` (lockstep): the virtual drives,
+    their torque slope and the CAN loop, on a robot of the hidden parameters."""
+    from hil.cli import main as hil_main
+    from ragnar_jax.io import save_params
+
+    save_params(hidden, out / "hidden.toml")
+    spec = out / f"excite{seed}.toml"
+    spec.write_text(f'schema = "ragnar-excite/1"\nduration_s = 20.0\nseed = {seed}\n')
+    log = out / f"hil{seed}.npz"
+    code = hil_main(["--excite", str(spec), "--virtual", "--virtual-params", str(out / "hidden.toml"),
+                     "--signals", str(log)])
+    if code != 0:
+        raise SystemExit(f"ragnar hil --excite failed (exit {code})")
+    return log
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ from matplotlib.figure import Figure
 
 
 def torque_fit(prior, identified, part, tau_prior, tau_identified, path) -> Path:
-    """Per arm: the filtered torque sent (measured) and the model's torque with the prior and
+    """Per arm: the filtered torque the drives applied (measured) and the model's torque with the prior and
     with the identified parameters, on the samples the fit used (N m against s)."""
     del prior, identified  # the predictions are passed in; kept for a stable signature
     fig = Figure(figsize=(12, 8), layout="constrained")
@@ -19,7 +19,7 @@ def torque_fit(prior, identified, part, tau_prior, tau_identified, path) -> Path
     for i, ax in enumerate(axs):
         rms_p = np.sqrt(np.mean((tau[:, i] - tau_prior[:, i]) ** 2))
         rms_i = np.sqrt(np.mean((tau[:, i] - tau_identified[:, i]) ** 2))
-        ax.plot(t, tau[:, i], "k-", lw=1.2, label="measured (sent, filtered)")
+        ax.plot(t, tau[:, i], "k-", lw=1.2, label="applied (commands at the drive's slope, filtered)")
         ax.plot(t, tau_prior[:, i], "C3--", lw=1, label=f"prior (RMS {1e3 * rms_p:.1f} mN m)")
         ax.plot(t, tau_identified[:, i], "C0-", lw=1,
                 label=f"identified (RMS {1e3 * rms_i:.1f} mN m)")
