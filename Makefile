@@ -15,14 +15,18 @@ $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
+# The rehearsal starts off home: home's parallel-singularity measure (0.057) is below the 0.06
+# margin the gains are verified above, and the runner holds to the file's margins.
 demo: $(STAMP)
 	$(BIN)/ragnar tune --out out/tune
-	$(BIN)/ragnar hil --gains out/tune/gains.toml --virtual --period-ms 2 --duration 2
+	$(BIN)/ragnar hil --gains out/tune/gains.toml --virtual --period-ms 2 --duration 2 \
+		--start-pose -0.05 0 -0.45 0
 
-# The model tests mostly wait for XLA, which compiles on one thread: two worker processes.
-# The HIL tests run after them, on two workers as well (their real-time runs assert only a safe end).
+# The model tests mostly wait for XLA, which compiles on one thread: two worker processes, each
+# taking whole files (a module's fixtures are built once). The HIL tests run after them, on two
+# workers as well (their real-time runs assert only a safe end).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --ignore-glob='tests/test_hil_*'
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --ignore-glob='tests/test_hil_*'
 	$(BIN)/python -m pytest -q -n 2 tests/test_hil_*.py
 
 bench: $(STAMP)

@@ -28,6 +28,9 @@ def gains_file(params, spec: TuneSpec, gains: Gains, heldout: dict, delays, comm
         workspace_upper=tuple(np.asarray(hi, float).tolist()),
         params_sha256=params_digest(params), tool_version=rj.__version__,
         created=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), command=command,
+        # the held-out poses were drawn above these margins, with this load: the runner holds to them
+        serial_margin=float(spec.serial_margin), parallel_margin=float(spec.parallel_margin),
+        test_load=tuple(abs(float(w)) for w in spec.wrench) if all(spec.wrench) else None,
         metrics={"target_overshoot": np.asarray(spec.target_overshoot, float),
                  "worst_abs_error": heldout["worst_abs_error"],
                  "mean_abs_error": heldout["mean_abs_error"], "spread": heldout["spread"],

@@ -17,6 +17,12 @@ def test_ragnar_tune_and_sweep_end_to_end(tmp_path, capsys):
     gf = load_gains(out / "gains.toml")
     assert gf.gains.damping_law == "scheduled" and gf.control_period_s == 0.002
     assert gf.delays_s == (0.0, 0.002, 0.004)
+    # the margins and the load the held-out poses were drawn and stepped with: the runner holds to them
+    from design.spec import TuneSpec
+
+    small = TuneSpec().replace(**SMALL)
+    assert (gf.serial_margin, gf.parallel_margin) == (small.serial_margin, small.parallel_margin)
+    assert gf.test_load == tuple(abs(w) for w in small.wrench)
     for name in ("heatmap_overshoot", "histogram_overshoot", "loss", "overshoot_vs_delay",
                  "step_responses"):
         assert (out / f"{name}.png").stat().st_size > 10_000
