@@ -112,6 +112,9 @@ def main() -> None:
           f"{worst['friction']:.2f} % (friction; target 10 %)")
     print(f"  torque residual RMS {1e3 * rep_hil.rms_prior_nm:.2f} mN m (prior) -> {1e3 * rep_hil.rms_fit_nm:.2f} mN m")
 
+    print("\nre-tuned gains on the hidden robot (model identified from one 20 s offline log):")
+    retune_comparison(prior, load_params(out / "identified_1log.toml"), hidden)
+
     identified = rep2.params
     assert load_params(out / "identified_1log.toml") is not None  # the file reads back
     held = load_signals(paths["heldout"], drive=prior.drive)
@@ -131,6 +134,30 @@ def main() -> None:
               f"{1e3 * rms(arrays['theta'] - theta_true):.4f} mrad "
               f"({rms(arrays['theta'] - theta_true) / floor:.1f} x the quantisation floor "
               f"{1e3 * floor:.4f} mrad)")
+
+
+def retune_comparison(prior, identified, hidden, spec=None) -> None:
+    """Gains tuned on the nominal and on the identified model, each run by a controller that
+    uses its own model, on the hidden robot: worst |OS - OS*| over a held-out set."""
+    from design.spec import TuneSpec
+    from design.tune import scenario_metrics, tune
+    from ragnar_jax.sweep import sweep
+
+    spec = spec or TuneSpec(poses=4, heldout_poses=16, steps=15)
+    for label, model in (("nominal", prior), ("identified", identified)):
+        t0 = time.perf_counter()
+        res = tune(model, spec, progress=False)
+        held = res.heldout
+        traj = sweep(hidden, res.gains, held.scenarios, controller_params=model)
+        os_, _, _, div = (np.asarray(x) for x in scenario_metrics(
+            hidden, traj, held.scenarios.start_pose, held.axis, held.step, np.asarray(res.gains.kp)))
+        err = np.abs(os_ - np.asarray(spec.target_overshoot)[held.axis])
+        ok = ~div
+        worst = float(np.max(err[ok])) if ok.any() else float("inf")
+        own = res.heldout_metrics["worst_abs_error"]
+        print(f"gains tuned on the {label:<10} model: on the hidden robot worst |OS - OS*| "
+              f"{100 * worst:.2f} pp, {int(div.sum())} of {div.size} diverged (on its own model "
+              f"{100 * own:.2f} pp; {time.perf_counter() - t0:.0f} s)", flush=True)
 
 
 def hil_virtual_log(out: Path, hidden, seed: int) -> Path:
