@@ -1,5 +1,5 @@
-"""The only bridge to files: robot parameter files, gains files and `read_toml` for
-other TOML inputs (the tuning spec of `design.spec`).
+"""The only bridge to files: robot parameter files, gains files, excitation specs, signal logs
+and `read_toml` for other TOML inputs (the tuning spec of `design.spec`).
 
 A parameter file overrides any subset of the defaults of MODEL.md:
 
