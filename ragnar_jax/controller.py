@@ -252,9 +252,6 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
         diag = soa_model.stack_rows([tm.mass[(k, k)] for k in range(4)])
         damp = -damping_gains(law, kp, zeta, mass_home, diag) * vel
     force = [tm.coriolis[k] + gravity[k] + damp[k] + kp[k] * err[k] for k in range(4)]
-    # tau = J^T f = J_b J_a^-T f
-    rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]
-    y, _ = solve4_entries([[rows[r][c] for c in range(4)] for r in range(4)], force)  # J_a^T
-    tau = soa_model.stack_rows([kin.jb[i] * y[i] for i in range(4)])
+    tau = soa_model.stack_rows(soa_model.joint_torques(kin, force))
     ok = (residual < config.fk_tolerance) & jnp.all(jnp.isfinite(tau), axis=0)
     return ControllerState(pose, vel, theta), ControlOutput(tau, residual, ok)

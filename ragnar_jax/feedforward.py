@@ -15,14 +15,6 @@ import jax.numpy as jnp
 from . import soa_model
 from .batching import as_batch, flat_batch, soa
 from .types import RobotParams
-from .unrolled4x4 import solve4_entries
-
-
-def joint_torques(kin: soa_model.Kinematics, force):
-    """tau = J^T f = J_b J_a^-T f for a task-space force f (4 entries, each (B,)): 4 x (B,)."""
-    rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]  # columns of J_a, per arm
-    y, _ = solve4_entries([[rows[r][c] for c in range(4)] for r in range(4)], force)  # J_a^T y = f
-    return tuple(kin.jb[i] * y[i] for i in range(4))
 
 
 def feedforward_soa(params: RobotParams, ar: soa_model.Arms, z, zd, zdd, wrench=None):
@@ -33,7 +25,7 @@ def feedforward_soa(params: RobotParams, ar: soa_model.Arms, z, zd, zdd, wrench=
     sym = lambda a, b: m[(min(a, b), max(a, b))]  # noqa: E731
     force = [sum(sym(k, j) * zdd[j] for j in range(4)) + tm.coriolis[k] + tm.gravity[k]
              - (0.0 if wrench is None else wrench[k]) for k in range(4)]
-    return joint_torques(tm.kin, force)
+    return soa_model.joint_torques(tm.kin, force)
 
 
 def _flat(params, pose, pose_dot, pose_ddot, wrench):

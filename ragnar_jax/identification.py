@@ -20,7 +20,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import soa_model
-from .unrolled4x4 import solve4_entries
 from .types import Array, RobotParams
 
 
@@ -130,10 +129,7 @@ def arm_torques(params: RobotParams, pose, pose_dot, pose_ddot, friction: bool =
     full = lambda i, j: m[(min(i, j), max(i, j))]  # noqa: E731
     force = [sum(full(k, j) * pose_ddot[:, j] for j in range(4)) + tm.coriolis[k]
              + tm.gravity[k] for k in range(4)]
-    kin = tm.kin
-    rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]  # J_a[i] = (rod_i, ja_phi_i)
-    y, _ = solve4_entries([[rows[r][c] for c in range(4)] for r in range(4)], force)  # J_a^T
-    tau = [kin.jb[i] * y[i] for i in range(4)]
+    tau = list(soa_model.joint_torques(tm.kin, force))
     if friction:
         fr = soa_model.friction(params, tm.theta_dot)
         tau = [t + f for t, f in zip(tau, fr)]

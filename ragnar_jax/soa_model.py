@@ -309,6 +309,13 @@ def mass_matrix(mass: dict):
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
+def joint_torques(kin: Kinematics, force):
+    """tau = J^T f = J_b J_a^-T f for a task-space force f (4 entries, each (B,)): 4 x (B,)."""
+    rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]  # J_a[i] = (rod_i, ja_phi_i)
+    y, _ = solve4_entries([[rows[r][c] for c in range(4)] for r in range(4)], force)  # J_a^T y = f
+    return tuple(kin.jb[i] * y[i] for i in range(4))
+
+
 def joint_angles(kin: Kinematics):
     """theta (4, B) rad from a kinematics evaluation."""
     return stack_rows([2.0 * jnp.arctan(t) for t in kin.tan_half])
