@@ -40,7 +40,9 @@ NEAR_HOME = WorkspaceBox(lo=(-0.05, -0.05, -0.5, -0.2), hi=(0.05, 0.05, -0.4, 0.
 
 
 def lockstep_config(tmp_path, name="run", ext=".blf", drive=FAST, **kw):
-    return RunnerConfig(paced=False, tpdo_timeout_s=0.02, drive=drive,
+    # in lockstep a delayed or dropped TPDO never comes within its cycle; the wait only has to
+    # outlast a loaded machine's answer to the ones that do come
+    return RunnerConfig(paced=False, tpdo_timeout_s=0.5, drive=drive,
                         can_log=tmp_path / f"{name}{ext}", signal_log=tmp_path / f"{name}.npz", **kw)
 
 

@@ -98,7 +98,6 @@ def test_a_killed_host_leaves_every_drive_quick_stopped():
         wait_for(lambda: all(robot.state(n) == "OPERATION ENABLED" and robot.consumer_seen(n) is not None
                              for n in (1, 2, 3, 4)) and robot.cycle > 50, "the host running its loop", True)
         os.kill(host.pid, signal.SIGKILL)
-        t_kill = time.monotonic()
         host.join(10)
         wait_for(lambda: all(robot.state(n) != "OPERATION ENABLED" for n in (1, 2, 3, 4)), "the drives stopping", False)
         losses = [robot.host_loss(n) for n in (1, 2, 3, 4)]
@@ -111,8 +110,7 @@ def test_a_killed_host_leaves_every_drive_quick_stopped():
         assert len(loss) == 1, loss
         last_seen, expired, acted, before, after = loss[0]
         assert (before, after) == ("OPERATION ENABLED", "SWITCH ON DISABLED")
-        # The last heartbeat may still be in the pipe when the host dies; a frame the dead host sent
-        # is read within the guard, never one sent after the kill (there are none).
-        assert last_seen <= t_kill + 0.5
+        # (the last heartbeat may still be in the pipe when the host dies, so it can be read after
+        # the kill: when is the machine's, the consumer time is the drives')
         assert expired - last_seen == pytest.approx(1.0)  # the configured consumer time
         assert acted >= expired  # never before the consumer time has passed
