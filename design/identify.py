@@ -41,6 +41,7 @@ import datetime as dt
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -110,9 +111,25 @@ def applied_permille(commands, slope_permille_per_s: float, period_s: float) -> 
     return out
 
 
-def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepared:
-    """Filtered, differentiated and thinned samples of one signal log (see the module
-    docstring). ValueError if the log is too short for the filter or FK fails on it."""
+class FullRate(NamedTuple):
+    """One log at every cycle: the applied arm torque held over each cycle (N, 4) and its
+    filtered, centred form, the filtered angles, poses and their derivatives, and which
+    cycles are clear of filter edges and stale feedback."""
+
+    t_s: np.ndarray
+    period_s: float
+    tau_held: np.ndarray
+    tau: np.ndarray
+    theta: np.ndarray
+    pose: np.ndarray
+    pose_dot: np.ndarray
+    pose_ddot: np.ndarray
+    valid: np.ndarray
+
+
+def full_rate(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> FullRate:
+    """The filtered and differentiated log at every cycle (see the module docstring).
+    ValueError if the log is too short for the filter or FK fails on it."""
     t = sig.t_s
     period = float(np.median(np.diff(t)))
     if np.max(np.abs(np.diff(t) - period)) > 0.01 * period:
@@ -160,13 +177,53 @@ def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepare
         stale[-1] = True  # the cycle that tripped sent no torque
     for k in np.flatnonzero(stale):
         valid[max(0, k - edge): k + edge + 1] = False
-    thin = opts.decimate or max(1, int(round(0.5 * fs / opts.cutoff_hz)))
-    keep = np.flatnonzero(valid)[::thin]
+    return FullRate(t, period, sent, tau_f, theta_f, pose, pose_dot, pose_ddot, valid)
+
+
+def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepared:
+    """Filtered, differentiated and thinned samples of one signal log (see the module
+    docstring). ValueError if the log is too short for the filter or FK fails on it."""
+    fr = full_rate(params, sig, opts)
+    thin = opts.decimate or max(1, int(round(0.5 / (fr.period_s * opts.cutoff_hz))))
+    keep = np.flatnonzero(fr.valid)[::thin]
     if keep.size < 20:
         raise ValueError(f"{sig.source}: only {keep.size} usable samples after dropping "
                          f"stale feedback and filter edges")
-    data = idn.MotionData(pose[keep], pose_dot[keep], pose_ddot[keep], tau_f[keep])
-    return Prepared(sig.source, sig.sha256, data, t[keep], n)
+    data = idn.MotionData(fr.pose[keep], fr.pose_dot[keep], fr.pose_ddot[keep], fr.tau[keep])
+    return Prepared(sig.source, sig.sha256, data, fr.t_s[keep], fr.t_s.size)
+
+
+class AnglePrediction(NamedTuple):
+    """Measured arm angles (encoder counts as rad) and the angles each model predicts over
+    windows, on the cycles of whole windows clear of edges and stale feedback, all (N, 4)."""
+
+    t_s: np.ndarray
+    measured: np.ndarray
+    predicted: list  # one (N, 4) per model
+    window_s: float
+
+
+def predicted_angles(models, sig: Signals, opts: IdentifyOptions, window_s: float = 0.1
+                     ) -> AnglePrediction:
+    """Arm angles predicted by each of `models` (RobotParams) over windows of `window_s`:
+    each window starts at the log's filtered state and integrates the model under the torques
+    the drives applied (`identification.window_angles`). The filtered state comes from the
+    first model, so every model starts each window at the same state."""
+    fr = full_rate(models[0], sig, opts)
+    length = max(2, int(round(window_s / fr.period_s)))
+    n_win = fr.t_s.size // length
+    starts = np.arange(n_win) * length
+    whole = np.array([fr.valid[s:s + length].all() for s in starts], bool)
+    starts = starts[whole]
+    if starts.size == 0:
+        raise ValueError(f"{sig.source}: no window of {window_s} s clear of edges and stale "
+                         f"feedback to predict the angles on")
+    idx = starts[:, None] + np.arange(length)[None, :]
+    preds = [np.asarray(idn.window_angles(m, fr.pose[starts], fr.pose_dot[starts],
+                                          fr.tau_held[idx], fr.period_s)).reshape(-1, 4)
+             for m in models]
+    flat = idx.reshape(-1)
+    return AnglePrediction(fr.t_s[flat], np.asarray(sig.theta)[flat], preds, window_s)
 
 
 # ---------------------------------------------------------------- fit and report
@@ -400,6 +457,9 @@ def run_identify(prior: RobotParams, signal_paths, out: Path, command: str,
                                          predicted_torques(prior, parts[0]),
                                          predicted_torques(report.params, parts[0]),
                                          plots / "identify_torques.png")
+        print(f"wrote {path}")
+        angles = predicted_angles([prior, report.params], logs[0], opts)
+        path = identify_plots.angle_fit(angles, plots / "identify_angles.png")
         print(f"wrote {path}")
     save_params(report.params, out, provenance=provenance)
     print(f"wrote {out}")

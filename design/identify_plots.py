@@ -30,3 +30,42 @@ def torque_fit(prior, identified, part, tau_prior, tau_identified, path) -> Path
     fig.suptitle(f"ragnar identify: {Path(part.source).name}")
     fig.savefig(path, dpi=110, bbox_inches="tight")
     return Path(path)
+
+
+def angle_fit(prediction, path, span_s: float = 3.0) -> Path:
+    """Per arm: the measured arm angle and the angles the prior and the identified model
+    predict over windows (`design.identify.predicted_angles`, models in that order), left; the
+    prediction errors, right; on the first `span_s` of predicted cycles. The legend gives each
+    model's RMS error over the whole log."""
+    t, meas = prediction.t_s, prediction.measured
+    prior, ident = prediction.predicted
+    show = t <= t[0] + span_s
+    starts = np.concatenate([[False], np.diff(t) > 1.5 * np.median(np.diff(t))])
+    fig = Figure(figsize=(14, 9), layout="constrained")
+    axs = fig.subplots(4, 2, sharex=True, squeeze=False)
+
+    def broken(y):  # a line per window: no segment joins one window's end to the next start
+        y = np.asarray(y, float).copy()
+        y[starts] = np.nan
+        return y[show]
+
+    for i in range(4):
+        left, right = axs[i]
+        rms = [1e3 * np.sqrt(np.mean((p[:, i] - meas[:, i]) ** 2)) for p in (prior, ident)]
+        left.plot(t[show], 1e3 * meas[show, i], "k-", lw=1.2, label="measured (encoder)")
+        for p, style, name, r in ((prior, "C3--", "prior", rms[0]),
+                                  (ident, "C0-", "identified", rms[1])):
+            left.plot(t[show], broken(1e3 * p[:, i]), style, lw=1, label=name)
+            right.plot(t[show], broken(1e3 * (p[:, i] - meas[:, i])), style, lw=1,
+                       label=f"{name} (RMS {r:.3f} mrad over the log)")
+        left.set_ylabel(f"arm {i + 1} angle mrad")
+        right.set_ylabel("predicted - measured mrad")
+        for ax in (left, right):
+            ax.legend(loc="upper right", fontsize=8)
+            ax.grid(alpha=0.3)
+    for ax in axs[-1]:
+        ax.set_xlabel("t (s)")
+    fig.suptitle(f"ragnar identify: arm angles predicted over {1e3 * prediction.window_s:.0f} ms "
+                 f"windows, each from the measured state under the applied torques")
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    return Path(path)

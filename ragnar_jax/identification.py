@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import soa_model
+from .integrate import plant_step
 from .types import Array, RobotParams
 
 
@@ -178,3 +179,35 @@ def track_poses(params: RobotParams, theta, start, iterations: int = 6):
     Returns (poses (N, 4), residual (N,) m)."""
     theta = jnp.asarray(theta)
     return _track_jit(params, theta, jnp.asarray(start, theta.dtype), iterations)
+
+
+# ---------------------------------------------------------------- angles predicted over windows
+
+def _window_angles(params, pose0, pose_dot0, tau, period):
+    ar = soa_model.arms(params)
+    z0 = tuple(pose0[:, k] for k in range(4))
+    zd0 = tuple(pose_dot0[:, k] for k in range(4))
+    zero = jnp.zeros_like(pose0[:, 0])
+
+    def step(carry, tau_k):
+        z, zd = carry
+        theta = soa_model.joint_angles(soa_model.kinematics(params, ar, z))
+        z, zd, _ = plant_step(params, ar, z, zd, tau_k.T, (zero, zero, zero, zero), period)
+        return (z, zd), soa_model.stack_rows(theta).T
+
+    _, theta = jax.lax.scan(step, (z0, zd0), jnp.swapaxes(tau, 0, 1))
+    return jnp.swapaxes(theta, 0, 1)
+
+
+_window_angles_jit = jax.jit(_window_angles, static_argnums=(4,))
+
+
+def window_angles(params: RobotParams, pose0, pose_dot0, tau, period: float):
+    """Arm angles (W, L, 4) rad the model predicts over W windows of L cycles: each starts at
+    its own measured state pose0, pose_dot0 (W, 4) and is driven by the arm torques tau
+    (W, L, 4) N m the drives applied, each held for one period (s). Row k of a window is the
+    angle at the start of cycle k. A simulation error that restarts every window stays
+    bounded even though the open loop is not stable, so it compares models on angles."""
+    pose0 = jnp.asarray(pose0, jnp.float64)
+    return _window_angles_jit(params, pose0, jnp.asarray(pose_dot0, pose0.dtype),
+                              jnp.asarray(tau, pose0.dtype), float(period))

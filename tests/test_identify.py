@@ -11,7 +11,7 @@ import pytest
 
 from design.excitation import hold_arm_poses, prescribed_log, simulate_log
 from ragnar_jax.excitation import ExcitationSpec
-from design.identify import IdentifyOptions, identify, run_identify
+from design.identify import IdentifyOptions, identify, predicted_angles, run_identify
 from ragnar_jax import identification as idn
 from ragnar_jax.dynamics import forward_dynamics
 from ragnar_jax.io import load_params, load_provenance, load_signals, save_signals
@@ -124,7 +124,20 @@ def test_command_writes_a_loadable_file_with_provenance(params, nominal_log, tmp
     assert prov["signals"][0]["sha256"] == sig.sha256
     assert prov["tool"] == "ragnar identify" and prov["fit_rms_nm"] > 0
     assert (tmp_path / "plots" / "identify_torques.png").stat().st_size > 10_000
+    assert (tmp_path / "plots" / "identify_angles.png").stat().st_size > 10_000
     assert "identified" in capsys.readouterr().out
+
+
+def test_the_true_model_predicts_the_logged_angles_and_a_wrong_one_does_not(params, hidden_logs):
+    # windows restart from the log's state under the torques the drives applied: the robot's own
+    # parameters stay within a few encoder counts, the nominal ones (30 % off, no payload) drift
+    log = load_signals(hidden_logs[0], drive=params.drive)
+    pred = predicted_angles([perturbed(params), params], log, IdentifyOptions(), window_s=0.1)
+    count = 2 * np.pi / (params.drive.counts_per_rev * params.drive.belt_ratio)
+    rms = [float(np.sqrt(np.mean((p - pred.measured) ** 2))) for p in pred.predicted]
+    assert pred.measured.shape == pred.predicted[0].shape and pred.t_s.size > 10_000
+    assert rms[0] < 2 * count, (rms, count)
+    assert rms[1] > 2 * rms[0], (rms, count)
 
 
 def test_bad_log_writes_nothing(params, nominal_log, tmp_path, capsys):
