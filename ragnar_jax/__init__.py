@@ -7,7 +7,8 @@ M h g, FK Newton), `kinematics` (IK, FK, Jacobians for any batch shape), `dynami
 `integrate` (RK4), `sampled` (encoders, torque commands, delay lines), `controller`,
 `simulate` (the closed loop), `sweep` (chunked, sharded), `excitation` (the identification
 reference); beside them `metrics`, `workspace`, `identification`, `trajectory` (jerk-limited
-moves), `feedforward`, `regions` (singularity-free regions and paths), `contact`,
+moves), `feedforward`, `regions` (singularity-free regions and paths), `contact`, `plan` (a
+task's Motion, phases and impedance schedule, sampled per control cycle),
 `io` (the only module that touches files) and `runtime` (JAX settings for entry points).
 Nothing here imports `design` or `hil`.
 

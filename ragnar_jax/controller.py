@@ -207,14 +207,19 @@ class ControlOutput(NamedTuple):
 
 def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, mass_home,
                    config: ControllerConfig, state: ControllerState, theta, reference,
-                   period: float, compensated_delay=0.0):
+                   period: float, compensated_delay=0.0, reference_velocity=None,
+                   feedforward=None):
     """One control cycle: FK of the measured theta (4, B), velocity estimate, control law
     (at the estimate or the predicted pose, as `config.structure` says).
 
     `params` is the controller's own model (it may differ from the plant's); `law` one of
-    DAMPING_LAWS; kp and zeta (4, B) or (4, 1); mass_home (4, 1) (see `home_masses`);
-    reference (4, B) pose; period in s; compensated_delay tau_c (s), (B,) or a scalar, used by
-    the predicting structures.
+    DAMPING_LAWS; kp and zeta (4, B) or (4, 1) (a schedule passes each cycle's values);
+    mass_home (4, 1) (see `home_masses`); reference (4, B) pose; period in s;
+    compensated_delay tau_c (s), (B,) or a scalar, used by the predicting structures.
+    Tracking (MODEL.md section 5.1): reference_velocity (4, B) z_dot_ref, so the damping acts
+    on z_dot_ref - z_dot_hat (None: 0, a held reference); feedforward (4, B) a task-space
+    force (e.g. `plan.feedforward_forces`) that replaces the compensation h_hat + g_hat (None:
+    the model's h_hat + g_hat). With both None this is the law above exactly.
     Returns (new ControllerState, ControlOutput).
     """
     cos_t, sin_t = soa_model.cos_sin(params, theta)
@@ -244,14 +249,17 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
                if predict and not whole else tm.gravity)
     err = reference - (at if whole else pose)
     err = err.at[3].set(wrap(err[3]))
+    rate = -vel if reference_velocity is None else reference_velocity - vel  # z_dot_ref - z_dot_hat
     if law == "modal":
         kv = modal_damping_entries(tm.mass, [kp[k] for k in range(4)], zeta[0])
-        damp = [-(kv[i][0] * vel[0] + kv[i][1] * vel[1] + kv[i][2] * vel[2] + kv[i][3] * vel[3])
+        damp = [kv[i][0] * rate[0] + kv[i][1] * rate[1] + kv[i][2] * rate[2] + kv[i][3] * rate[3]
                 for i in range(4)]
     else:
         diag = soa_model.stack_rows([tm.mass[(k, k)] for k in range(4)])
-        damp = -damping_gains(law, kp, zeta, mass_home, diag) * vel
-    force = [tm.coriolis[k] + gravity[k] + damp[k] + kp[k] * err[k] for k in range(4)]
+        damp = damping_gains(law, kp, zeta, mass_home, diag) * rate
+    comp = ([tm.coriolis[k] + gravity[k] for k in range(4)] if feedforward is None
+            else [feedforward[k] for k in range(4)])
+    force = [comp[k] + damp[k] + kp[k] * err[k] for k in range(4)]
     tau = soa_model.stack_rows(soa_model.joint_torques(kin, force))
     ok = (residual < config.fk_tolerance) & jnp.all(jnp.isfinite(tau), axis=0)
     return ControllerState(pose, vel, theta), ControlOutput(tau, residual, ok)

@@ -1,5 +1,5 @@
-"""The only bridge to files: robot parameter files, gains files, excitation specs, signal logs
-and `read_toml` for other TOML inputs (the tuning spec of `design.spec`).
+"""The only bridge to files: robot parameter files, gains files, plan files, excitation specs,
+signal logs and `read_toml` for other TOML inputs (the tuning spec of `design.spec`).
 
 A parameter file overrides any subset of the defaults of MODEL.md:
 
@@ -29,8 +29,12 @@ from typing import NamedTuple
 import numpy as np
 import tomli_w
 
+from . import trajectory as tr
+from .contact import Contact
 from .controller import ControllerConfig, Gains
 from .excitation import ExcitationSpec
+from .plan import Plan, check_plan
+from .regions import Margins
 from .params import check_leaf, default_params, validate_params
 from .types import SECTIONS, SHAPES, RobotParams
 
@@ -499,3 +503,210 @@ def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
                    np.asarray(data["tau_cmd_nm"], dtype=np.float64), permille,
                    np.asarray(data["tpdo_fresh"], dtype=bool),
                    np.asarray(data["pose"], dtype=np.float64), meta, late)
+
+
+# ---------------------------------------------------------------- plan files
+
+PLAN_SCHEMA = "ragnar-plan/1"
+
+
+@dataclass(frozen=True)
+class PlanFile:
+    """A designed pick-and-place plan with where it holds, where it came from and how it did.
+
+    plan: the `ragnar_jax.plan.Plan` (waypoints, timing, phases and their impedance schedule,
+        contact, payload, margins, control period).
+    controller: the ControllerConfig the runner executes; compensated_delay_s its tau_c.
+    validity: delays_s and payloads_kg (tuples) it was verified with (the margins are the
+        plan's own; the workspace box is the robot's, stated in the file).
+    provenance: params_sha256, tool_version, created (ISO 8601), command.
+    metrics: figures of the verification (`PLAN_METRIC_KEYS`), SI units.
+    """
+
+    plan: Plan
+    delays_s: tuple
+    payloads_kg: tuple
+    params_sha256: str
+    tool_version: str
+    created: str
+    command: str
+    metrics: dict = field(default_factory=dict)
+    controller: ControllerConfig = ControllerConfig()
+    compensated_delay_s: float = 0.0
+
+
+#: [metrics] of a plan file: scalars >= 0 (s, m, N, fractions, counts)
+PLAN_METRIC_KEYS = ("cycle_time_s", "bound_time_s", "bound_ratio", "worst_place_error_m",
+                    "worst_peak_force_n", "peak_torque_over_limit", "worst_tracking_error_m",
+                    "divergences", "held_out_pairs", "force_limit_n", "place_error_limit_m")
+_PLAN_TOP = ("schema", "control_period_s", "damping_law", "payload_kg", "controller",
+             "waypoints", "timing", "schedule", "contact", "validity", "provenance", "metrics")
+
+
+def plan_file_to_dict(pf: PlanFile) -> dict:
+    p = pf.plan
+    if not isinstance(p, Plan):
+        raise ValueError(f"plan file: plan must be a ragnar_jax.plan.Plan, got {type(p).__name__}")
+    m = p.motion
+    lst = lambda a: np.asarray(a, dtype=np.float64).tolist()  # noqa: E731
+    return {
+        "schema": PLAN_SCHEMA,
+        "control_period_s": float(p.control_period),
+        "damping_law": p.damping_law,
+        "payload_kg": float(p.payload),
+        "controller": _controller_to_dict(pf.controller, pf.compensated_delay_s),
+        "waypoints": {"pose": lst(m.waypoints)},
+        "timing": {"t_jerk_s": lst(m.t_jerk), "t_acc_s": lst(m.t_acc), "t_cruise_s": lst(m.t_cruise),
+                   "phase_start_s": lst(p.phase_starts)},
+        "schedule": {"phases": list(p.phase_names), "kp": lst(p.kp), "zeta": lst(p.zeta)},
+        "contact": {k: (lst(v) if np.ndim(v) else float(v)) for k, v in p.contact._asdict().items()},
+        "validity": {"serial_margin": float(p.margins.serial),
+                     "parallel_margin": float(p.margins.parallel),
+                     "delays_s": [float(d) for d in pf.delays_s],
+                     "payloads_kg": [float(d) for d in pf.payloads_kg]},
+        "provenance": {"params_sha256": pf.params_sha256, "tool_version": pf.tool_version,
+                       "created": pf.created, "command": pf.command},
+        "metrics": {k: (int(v) if k in ("divergences", "held_out_pairs") else float(v))
+                    for k, v in pf.metrics.items()},
+    }
+
+
+def _table(data: dict, key: str, where: str, source: str, allowed) -> dict:
+    table = _require(data, key, where, source)
+    if not isinstance(table, dict):
+        raise ValueError(f"{source}: [{key}] must be a table")
+    _check_keys(table, allowed, f"[{key}]", source)
+    return table
+
+
+def _seconds_list(value, key: str, source: str) -> np.ndarray:
+    if not isinstance(value, list) or not value:
+        raise ValueError(f"{source}: {key} must be a non-empty list, got {value!r}")
+    return check_leaf(key, value, (len(value),), non_negative=True)
+
+
+def plan_file_from_dict(data: dict, params: RobotParams | None = None, *,
+                        source: str = "plan file") -> PlanFile:
+    """Validate a parsed plan file and its plan (`ragnar_jax.plan.check_plan` against
+    `params`, default the model's defaults); every error names the file and the problem."""
+    try:
+        return _parse_plan(data, default_params() if params is None else params, source)
+    except ValueError as err:
+        msg = str(err)
+        raise ValueError(msg if msg.startswith(source) else f"{source}: {msg}") from None
+
+
+def _parse_plan(data: dict, params: RobotParams, source: str) -> PlanFile:
+    if not isinstance(data, dict):
+        raise ValueError(f"expected a TOML table, got {type(data).__name__}")
+    schema = data.get("schema")
+    if schema != PLAN_SCHEMA:
+        raise ValueError(f"schema must be {PLAN_SCHEMA!r}, got {schema!r}"
+                         + (" (not a plan file)" if schema is None else ""))
+    _check_keys(data, _PLAN_TOP, "the top level", source)
+    period = float(check_leaf("control_period_s", _require(data, "control_period_s", "the top level",
+                                                          source), (), positive=True))
+    law = _string(_require(data, "damping_law", "the top level", source), "damping_law", source)
+    payload = check_leaf("payload_kg", _require(data, "payload_kg", "the top level", source), (),
+                         non_negative=True)
+    controller, compensated = _controller_from_dict(
+        _require(data, "controller", "the top level", source), source)
+    pose = _require(_table(data, "waypoints", "the top level", source, ("pose",)), "pose",
+                    "[waypoints]", source)
+    n = len(pose) if isinstance(pose, list) else 0
+    if n < 2:
+        raise ValueError(f"waypoints.pose must be a list of at least 2 poses (x, y, z, phi), got "
+                         f"{pose!r}")
+    # NaN is checked by the plan check with the waypoint's index
+    w = np.asarray(pose, dtype=np.float64) if all(isinstance(r, list) and len(r) == 4 for r in pose) \
+        else None
+    if w is None:
+        raise ValueError("waypoints.pose: every pose must be a list of 4 numbers (x, y, z, phi)")
+    s = n - 1
+    timing = _table(data, "timing", "the top level", source,
+                    ("t_jerk_s", "t_acc_s", "t_cruise_s", "phase_start_s"))
+    durations = {}
+    for key in ("t_jerk_s", "t_acc_s", "t_cruise_s"):
+        arr = np.asarray(_require(timing, key, "[timing]", source), dtype=np.float64)
+        if arr.shape != (s,):
+            raise ValueError(f"timing.{key}: expected {s} durations, one per segment, got shape "
+                             f"{arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"timing.{key}: NaN or inf in {arr.tolist()}")
+        if np.any(arr < 0):
+            raise ValueError(f"timing.{key}: negative duration in {arr.tolist()} (time must not "
+                             f"run backwards)")
+        durations[key] = arr
+    motion = tr.Motion(w, durations["t_jerk_s"], durations["t_acc_s"], durations["t_cruise_s"])
+    if "phase_start_s" in timing:
+        starts = np.asarray(timing["phase_start_s"], dtype=np.float64)
+        if starts.shape != (s + 1,) or not np.all(np.isfinite(starts)):
+            raise ValueError(f"timing.phase_start_s: expected {s + 1} finite times, got "
+                             f"{np.asarray(timing['phase_start_s']).tolist()}")
+        back = np.flatnonzero(np.diff(starts) < 0)
+        if len(back):
+            k = int(back[0])
+            raise ValueError(f"timing.phase_start_s is not monotonic: {starts[k]} s then "
+                             f"{starts[k + 1]} s at phase {k + 1}")
+        own = np.asarray(tr.segment_starts(motion))
+        if not np.allclose(starts, own, rtol=0.0, atol=1e-9):
+            raise ValueError(f"timing.phase_start_s {starts.tolist()} disagrees with the segment "
+                             f"durations, which give {own.tolist()}")
+    sched = _table(data, "schedule", "the top level", source, ("phases", "kp", "zeta"))
+    phases = _require(sched, "phases", "[schedule]", source)
+    if not isinstance(phases, list) or not all(isinstance(p, str) for p in phases):
+        raise ValueError(f"schedule.phases must be a list of names, got {phases!r}")
+    kp = check_leaf("schedule.kp", _require(sched, "kp", "[schedule]", source), (len(phases), 4))
+    zeta = check_leaf("schedule.zeta", _require(sched, "zeta", "[schedule]", source),
+                      (len(phases), 4))
+    ctab = _table(data, "contact", "the top level", source, Contact._fields)
+    contact = Contact(**{k: _require(ctab, k, "[contact]", source) for k in Contact._fields})
+    val = _table(data, "validity", "the top level", source,
+                 ("serial_margin", "parallel_margin", "delays_s", "payloads_kg"))
+    margins = Margins(*(float(check_leaf(f"validity.{k}", _require(val, k, "[validity]", source),
+                                         (), non_negative=True))
+                        for k in ("serial_margin", "parallel_margin")))
+    delays = _seconds_list(_require(val, "delays_s", "[validity]", source), "validity.delays_s",
+                           source)
+    payloads = _seconds_list(_require(val, "payloads_kg", "[validity]", source),
+                             "validity.payloads_kg", source)
+    prov = _table(data, "provenance", "the top level", source,
+                  ("params_sha256", "tool_version", "created", "command"))
+    sha = _string(_require(prov, "params_sha256", "[provenance]", source), "params_sha256", source)
+    if len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
+        raise ValueError(f"provenance.params_sha256 must be 64 hex digits, got {sha!r}")
+    metrics_in = data.get("metrics", {})
+    if not isinstance(metrics_in, dict):
+        raise ValueError("[metrics] must be a table")
+    _check_keys(metrics_in, PLAN_METRIC_KEYS, "[metrics]", source)
+    metrics = {}
+    for key, value in metrics_in.items():
+        arr = check_leaf(f"metrics.{key}", value, (), non_negative=True)
+        metrics[key] = int(arr) if key in ("divergences", "held_out_pairs") else float(arr)
+    plan = Plan(motion, kp, zeta, contact, payload, tuple(phases), law, margins, period)
+    plan = check_plan(params, plan)
+    return PlanFile(plan=plan, delays_s=tuple(delays.tolist()), payloads_kg=tuple(payloads.tolist()),
+                    params_sha256=sha,
+                    tool_version=_string(_require(prov, "tool_version", "[provenance]", source),
+                                         "tool_version", source),
+                    created=_string(_require(prov, "created", "[provenance]", source), "created",
+                                    source),
+                    command=_string(_require(prov, "command", "[provenance]", source), "command",
+                                    source),
+                    metrics=metrics, controller=controller, compensated_delay_s=compensated)
+
+
+def load_plan(path, params: RobotParams | None = None) -> PlanFile:
+    """Read and validate a plan file (schema ragnar-plan/1), refusing, with a ValueError that
+    names the file and the problem, a bad schema or field and everything `plan.check_plan`
+    refuses against `params` (default the model's defaults): NaN, non-monotonic time, a
+    waypoint outside the workspace box, a path through or too near a singularity."""
+    return plan_file_from_dict(read_toml(path), params, source=str(path))
+
+
+def save_plan(path, plan_file: PlanFile, params: RobotParams | None = None) -> None:
+    """Write a plan file that `load_plan` reads back exactly; a plan it would refuse is not
+    written (ValueError). Atomic."""
+    data = plan_file_to_dict(plan_file)
+    plan_file_from_dict(data, params, source="plan to save")
+    _write_atomic(path, tomli_w.dumps(data).encode())

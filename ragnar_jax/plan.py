@@ -1,0 +1,239 @@
+"""A pick-and-place plan (issue 15, items 1-3): the jerk-limited Motion, its phases, the
+impedance schedule per phase, the object at the pick point, the part's mass, the singularity
+margins and the control period, as one frozen pytree; and what a controller reads from it
+per cycle (`Sampled`: the reference, its velocity and acceleration, kp and zeta, the phase).
+
+A phase is a segment of the Motion (one name per segment, `trajectory.CYCLE_SEGMENTS` for a
+cycle): its schedule holds over the segment, [start_k, start_{k+1}). The model feedforward of
+MODEL.md section 5.1 (Tracking), M_z(z_d) z_ddot_d + h(z_d, z_dot_d) + g(z_d), is a task-space
+force that `controller.control_update` takes in place of h_hat + g_hat.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import soa_model, trajectory as tr
+from .contact import Contact, check_contact
+from .controller import DAMPING_LAWS, Gains
+from .regions import Margins, check_margins, check_path, outside_box
+from .types import Array, RobotParams
+
+_static = dict(static=True)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Plan:
+    """One task. Array leaves (differentiable): the Motion (waypoints (S + 1, 4), t_jerk,
+    t_acc, t_cruise (S,)), kp and zeta (P, 4) per phase (P = S), the contact object and the
+    part's mass payload (kg, carried from the end of the contact phase to the end of release).
+    Static: phase names (P,), the damping law, the margins and the control period (s)."""
+
+    motion: tr.Motion
+    kp: Array  # (P, 4) N/m, N/m, N/m, N m/rad
+    zeta: Array  # (P, 4)
+    contact: Contact
+    payload: Array  # () kg
+    phase_names: tuple = field(default=(), metadata=_static)
+    damping_law: str = field(default="mass", metadata=_static)
+    margins: Margins = field(default=Margins(), metadata=_static)
+    control_period: float = field(default=2e-3, metadata=_static)
+
+    @property
+    def phase_starts(self):
+        """Start time of every phase and the end time, (P + 1,) s."""
+        return tr.segment_starts(self.motion)
+
+    @property
+    def duration(self):
+        return tr.motion_duration(self.motion)
+
+    def phase_index(self, name: str) -> int:
+        """Index of the first phase called `name`, or a ValueError listing the phases."""
+        if name not in self.phase_names:
+            raise ValueError(f"plan has no phase {name!r}; its phases are {list(self.phase_names)}")
+        return self.phase_names.index(name)
+
+    def gains(self, phase: int) -> Gains:
+        """The schedule of one phase as Gains."""
+        return Gains(np.asarray(self.kp)[phase], np.asarray(self.zeta)[phase], self.damping_law)
+
+    def replace(self, **kw) -> "Plan":
+        return dataclasses.replace(self, **kw)
+
+
+class Sampled(NamedTuple):
+    """A plan on a control clock: what the controller reads each cycle."""
+
+    t: Array  # (N,) s
+    pose: Array  # (N, 4) z_d
+    velocity: Array  # (N, 4) z_dot_d
+    acceleration: Array  # (N, 4) z_ddot_d
+    kp: Array  # (N, 4)
+    zeta: Array  # (N, 4)
+    phase: Array  # (N,) int, index into plan.phase_names
+
+
+def sample_at(plan: Plan, t) -> Sampled:
+    """The plan at times t (N,) (traceable; before 0 and after the end it holds the ends)."""
+    t = jnp.asarray(t)
+    ref = tr.evaluate_core(plan.motion, t)
+    starts = plan.phase_starts
+    n_phase = jnp.shape(plan.kp)[0]
+    phase = jnp.clip(jnp.searchsorted(starts, t, side="right") - 1, 0, n_phase - 1)
+    kp, zeta = jnp.asarray(plan.kp)[phase], jnp.asarray(plan.zeta)[phase]
+    return Sampled(t, ref.pose, ref.velocity, ref.acceleration, kp, zeta, phase)
+
+
+def sample_times(plan: Plan, period_s: float) -> np.ndarray:
+    """0, period, ... up to the end of the plan (concrete), (N,) s."""
+    return tr.sample_times(plan.motion, 1.0 / period_s)
+
+
+def sample(plan: Plan, period_s: float | None = None) -> Sampled:
+    """The plan every period_s (default: its control period) from 0 to its end, as numpy."""
+    period = plan.control_period if period_s is None else float(period_s)
+    if not (np.isfinite(period) and period > 0):
+        raise ValueError(f"period_s: expected a finite period > 0 s, got {period_s}")
+    out = _sample_jit(plan, jnp.asarray(sample_times(plan, period)))
+    return Sampled(*(np.asarray(x) for x in out))
+
+
+_sample_jit = jax.jit(sample_at)
+
+
+# ---------------------------------------------------------------- feedforward
+
+def feedforward_soa(params: RobotParams, ar: soa_model.Arms, z, zd, zdd):
+    """M_z(z) zdd + h(z, zd) + g(z), 4 entries each (B,) in and out: the task-space force
+    under which the plant (no friction, no wrench) follows the reference."""
+    tm = soa_model.terms(params, ar, z, zd)
+    m = tm.mass
+    sym = lambda a, b: m[(min(a, b), max(a, b))]  # noqa: E731
+    return [sum(sym(k, j) * zdd[j] for j in range(4)) + tm.coriolis[k] + tm.gravity[k]
+            for k in range(4)]
+
+
+FF_CHUNK = 1024  # samples per compiled call: one compilation for every plan length
+
+
+@jax.jit
+def _ff_chunk(params, pose, vel, acc):
+    cols = lambda a: [a[:, k] for k in range(4)]  # noqa: E731
+    out = feedforward_soa(params, soa_model.arms(params), cols(pose), cols(vel), cols(acc))
+    return jnp.stack(out, -1)
+
+
+def feedforward_forces(params: RobotParams, sampled: Sampled) -> np.ndarray:
+    """Task-space feedforward M_z(z_d) z_ddot_d + h(z_d, z_dot_d) + g(z_d), (N, 4) N, N, N,
+    N m, for every sample; `params` is the controller's model (add a carried payload to its
+    effector mass to feed it forward). In fixed chunks, so any N reuses one compilation."""
+    pose, vel, acc = (np.asarray(x, dtype=np.float64) for x in
+                      (sampled.pose, sampled.velocity, sampled.acceleration))
+    n = len(pose)
+    pad = (-n) % FF_CHUNK
+    grow = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, axis=0)])  # noqa: E731
+    pose, vel, acc = grow(pose), grow(vel), grow(acc)
+    parts = [np.asarray(_ff_chunk(params, pose[k:k + FF_CHUNK], vel[k:k + FF_CHUNK],
+                                  acc[k:k + FF_CHUNK])) for k in range(0, len(pose), FF_CHUNK)]
+    return np.concatenate(parts)[:n]
+
+
+# ---------------------------------------------------------------- checks (Python boundary)
+
+def check_plan(params: RobotParams, plan: Plan) -> Plan:
+    """The plan with float64 leaves, or a ValueError naming the problem: a malformed or
+    non-finite Motion (NaN, negative or non-monotonic time), a schedule of the wrong shape or
+    not > 0, a bad contact or payload, an unknown damping law, a waypoint outside the
+    workspace box, or a path that crosses or comes closer to a singularity than the plan's
+    margins (`regions.check_path`)."""
+    if not isinstance(plan, Plan):
+        raise ValueError(f"plan: expected a ragnar_jax.plan.Plan, got {type(plan).__name__}")
+    try:
+        motion = tr.check_motion(plan.motion)
+    except ValueError as err:
+        raise ValueError(f"plan timing: {err}") from None
+    n_seg = len(motion.t_jerk)
+    total = float(np.sum(tr.segment_durations(motion.t_jerk, motion.t_acc, motion.t_cruise)))
+    if not total > 0:
+        raise ValueError("plan timing: the plan lasts 0 s (every segment has zero duration)")
+    names = tuple(plan.phase_names)
+    if len(names) != n_seg or not all(isinstance(n, str) and n for n in names):
+        raise ValueError(f"plan.phase_names: expected {n_seg} names, one per segment, got "
+                         f"{list(names)}")
+    sched = {}
+    for key in ("kp", "zeta"):
+        arr = np.asarray(getattr(plan, key), dtype=np.float64)
+        if arr.shape != (n_seg, 4):
+            raise ValueError(f"plan.{key}: expected shape ({n_seg}, 4), one row per phase, got "
+                             f"{arr.shape}")
+        bad = np.argwhere(~(np.isfinite(arr) & (arr > 0)))
+        if len(bad):
+            k = int(bad[0][0])
+            raise ValueError(f"plan.{key}: phase {k} ({names[k]}) has {arr[k].tolist()}; "
+                             f"expected finite values > 0")
+        sched[key] = arr
+    if plan.damping_law not in DAMPING_LAWS:
+        raise ValueError(f"plan.damping_law must be one of {DAMPING_LAWS}, got "
+                         f"{plan.damping_law!r}")
+    if plan.damping_law == "modal" and not np.all(sched["zeta"] == sched["zeta"][:, :1]):
+        raise ValueError("plan.zeta: the modal law takes one damping ratio per phase (four "
+                         "equal values per row)")
+    contact = check_contact(plan.contact)
+    payload = np.asarray(plan.payload, dtype=np.float64)
+    if payload.shape != () or not (np.isfinite(payload) and payload >= 0):
+        raise ValueError(f"plan.payload: expected a finite mass >= 0 kg, got {plan.payload!r}")
+    period = float(plan.control_period)
+    if not (np.isfinite(period) and period > 0):
+        raise ValueError(f"plan.control_period: expected a finite period > 0 s, got {period}")
+    margins = check_margins(plan.margins)
+    outside = outside_box(params, motion.waypoints)
+    if outside is not None:
+        raise ValueError(f"plan path: {outside}")
+    path = check_path(params, motion.waypoints, margins)
+    if not path.clear:
+        raise ValueError(f"plan path: {path.reason} (margins: serial {margins.serial}, "
+                         f"parallel {margins.parallel})")
+    return Plan(motion, sched["kp"], sched["zeta"], contact, payload, names, plan.damping_law,
+                margins, period)
+
+
+def carrying(plan: Plan, phase):
+    """Whether the part is held in `phase` (int array): from after the contact phase to the
+    end of the release phase (a cycle's names; False throughout if it has no such phases)."""
+    names = plan.phase_names
+    if "contact" not in names or "release" not in names:
+        return jnp.zeros(jnp.shape(phase), bool)
+    return (phase > names.index("contact")) & (phase <= names.index("release"))
+
+
+def build(cycle: tr.Cycle, contact: Contact, *, kp, zeta, payload: float = 0.0,
+          damping_law: str = "mass", margins: Margins = Margins(),
+          control_period: float = 2e-3) -> Plan:
+    """A Plan from a `trajectory.Cycle` (or any Motion with names) and a schedule: kp, zeta
+    (P, 4), or a dict {phase name: (4,)} with a "default" entry for the phases it omits."""
+    names = tuple(cycle.names)
+
+    def rows(value, key):
+        if isinstance(value, dict):
+            if "default" not in value and not set(names) <= set(value):
+                raise ValueError(f"{key}: a schedule dict needs a 'default' entry or every phase "
+                                 f"{list(names)}")
+            unknown = set(value) - set(names) - {"default"}
+            if unknown:
+                raise ValueError(f"{key}: unknown phase(s) {sorted(unknown)}; phases are "
+                                 f"{list(names)}")
+            return np.stack([np.broadcast_to(np.asarray(value.get(n, value.get("default")),
+                                                        dtype=np.float64), (4,)) for n in names])
+        return np.broadcast_to(np.asarray(value, dtype=np.float64), (len(names), 4)).copy()
+
+    return Plan(cycle.motion, rows(kp, "kp"), rows(zeta, "zeta"), contact,
+                np.asarray(payload, dtype=np.float64), names, damping_law, margins,
+                float(control_period))
