@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import soa_model, trajectory as tr
-from .contact import Contact, check_contact
+from .contact import Contact, check_contact, wrench_components
 from .controller import DAMPING_LAWS, Gains
 from .regions import Margins, check_margins, check_path, outside_box
 from .types import Array, RobotParams
@@ -121,6 +121,7 @@ def feedforward_soa(params: RobotParams, ar: soa_model.Arms, z, zd, zdd):
             for k in range(4)]
 
 
+MIDSHIFT = 0.5
 FF_CHUNK = 1024  # samples per compiled call: one compilation for every plan length
 
 
@@ -144,6 +145,91 @@ def feedforward_forces(params: RobotParams, sampled: Sampled) -> np.ndarray:
     parts = [np.asarray(_ff_chunk(params, pose[k:k + FF_CHUNK], vel[k:k + FF_CHUNK],
                                   acc[k:k + FF_CHUNK])) for k in range(0, len(pose), FF_CHUNK)]
     return np.concatenate(parts)[:n]
+
+
+# ---------------------------------------------------------------- per-cycle controller inputs
+
+class CycleInputs(NamedTuple):
+    """What the tracking controller takes in cycle k (leaves (..., 4) or (...,)): pass
+    reference, reference_velocity and feedforward to `controller.control_update` as they are."""
+
+    reference: Array  # z_d(t_k - tau_c): the pose the delayed measurement is compared with
+    reference_velocity: Array  # z_dot_d(t_k - tau_c - T/2): a backward difference's instant
+    feedforward: Array  # M z_ddot_d + h + g at t_k + T/2 (the middle of the held torque)
+    kp: Array
+    zeta: Array
+    phase: Array  # int, the phase at t_k
+
+
+def retarget(params: RobotParams, ar: soa_model.Arms, at, to, force):
+    """The task force f' with J^T(to) f' = J^T(at) f: the arm torques of `force` at pose `at`
+    (..., 4), expressed at pose `to`, where the controller maps its force (J^T at its estimate,
+    about the reference at t_k - tau_c). 4 entries in and out."""
+    cols = lambda a: [a[..., k] for k in range(4)]  # noqa: E731
+    tau = soa_model.joint_torques(soa_model.kinematics(params, ar, cols(at)), force)
+    kin = soa_model.kinematics(params, ar, cols(to))
+    y = [tau[i] / kin.jb[i] for i in range(4)]  # J_a^T y = f', tau_i = jb_i y_i
+    rows = [kin.rod[0], kin.rod[1], kin.rod[2], kin.ja_phi]  # J_a[i] = (rod_i, ja_phi_i)
+    return [sum(rows[c][i] * y[i] for i in range(4)) for c in range(4)]
+
+
+def cycle_inputs_core(params: RobotParams, ar: soa_model.Arms, plan: Plan, t,
+                      compensated_delay, payload_known, contact_feedforward: bool = True):
+    """`CycleInputs` of one plan (no batch axes) at control times t (N,), traceable.
+
+    Timing (MODEL.md section 6): the measurement is compensated_delay tau_c old and the
+    velocity estimate half a period older still, so the feedback compares them with the
+    reference at those instants; the torque is held for one period T, so the feedforward is
+    taken at its middle, as arm torques, and expressed as the task force that the controller's
+    J^T (at its estimate, about the reference at t_k - tau_c) maps to them. With tau_c the true delay and a true model, the feedback then sees
+    only real deviations. payload_known (kg) is fed forward while the part is held
+    (`carrying`); with contact_feedforward (static) the plan's object's wrench along the
+    reference too (without it the object pushes the soft contact phase off its reference)."""
+    period = plan.control_period
+    t = jnp.asarray(t)
+    now = sample_at(plan, t)
+    fb = tr.evaluate_core(plan.motion, t - compensated_delay)
+    fbv = tr.evaluate_core(plan.motion, t - compensated_delay - 0.5 * period)
+    mid = tr.evaluate_core(plan.motion, t + MIDSHIFT * period)
+    held = carrying(plan, now.phase)
+    inr = params.inertia
+    model = params._replace(inertia=inr._replace(
+        effector_mass=inr.effector_mass + jnp.where(held, payload_known, 0.0)))
+    cols = lambda a: [a[..., k] for k in range(4)]  # noqa: E731
+    force = feedforward_soa(model, ar, cols(mid.pose), cols(mid.velocity), cols(mid.acceleration))
+    if contact_feedforward:  # the object's push along the reference, from the plan's contact model
+        w = wrench_components(params, plan.contact, cols(mid.pose), cols(mid.velocity))
+        force = [f - wk for f, wk in zip(force, w)]
+    ff = jnp.stack(retarget(params, ar, mid.pose, fb.pose, force), -1)
+    return CycleInputs(fb.pose, fbv.velocity, ff, now.kp, now.zeta, now.phase)
+
+
+def _cycle_inputs_fn(params, plan, t, compensated_delay, payload_known, contact_feedforward):
+    return cycle_inputs_core(params, soa_model.arms(params), plan, t, compensated_delay,
+                             payload_known, contact_feedforward)
+
+
+_cycle_inputs = jax.jit(_cycle_inputs_fn, static_argnames=("contact_feedforward",))
+
+
+def cycle_inputs(params: RobotParams, plan: Plan, compensated_delay: float = 0.0,
+                 payload_known: float | None = None, period_s: float | None = None,
+                 contact_feedforward: bool = True):
+    """(t (N,), CycleInputs (N, ...)) for every control cycle of a plan, as numpy: the stream
+    a runner feeds `control_update`, the same as `tracking` simulates. params: the
+    controller's model; payload_known defaults to the plan's part mass; period_s to its
+    control period; contact_feedforward: see `cycle_inputs_core`."""
+    period = plan.control_period if period_s is None else float(period_s)
+    if period != plan.control_period:
+        plan = plan.replace(control_period=period)
+    if not (np.isfinite(compensated_delay) and compensated_delay >= 0):
+        raise ValueError(f"compensated_delay: expected a finite delay >= 0 s, got "
+                         f"{compensated_delay}")
+    known = float(plan.payload) if payload_known is None else float(payload_known)
+    t = sample_times(plan, period)
+    out = _cycle_inputs(params, plan, jnp.asarray(t), compensated_delay, known,
+                        contact_feedforward=bool(contact_feedforward))
+    return t, CycleInputs(*(np.asarray(x) for x in out))
 
 
 # ---------------------------------------------------------------- checks (Python boundary)

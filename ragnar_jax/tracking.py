@@ -1,0 +1,256 @@
+"""Offline simulation of plans (issue 15, items 3-5): the plant under the tracking impedance
+controller following a `plan.Plan`, batched over tasks (pick/place locations) x delays x
+payloads, with the object's contact force on the plant.
+
+Each control period the controller reads the plan at t_k (pose, velocity, acceleration, the
+phase's kp and zeta), adds the model feedforward M_z(z_d) z_ddot_d + h(z_d, z_dot_d) + g(z_d)
+(its own model, carrying the part's stated mass while the part is held), and runs
+`controller.control_update` on the delayed, optionally quantised encoder angles; the plant
+(RK4, step dt) feels the torque command (saturated, optionally quantised), the carried part
+(its true mass, from the end of the contact phase to the end of release) and the contact
+wrench of `contact` at the start of every step. Everything is traceable and differentiable in
+the plan's durations and schedule (with quantise off), so `design` can optimise through it.
+
+Figures per scenario (`Outcome`): place error (the tool tip's largest distance from its
+reference during the release phase, where the reference is the place pose), the peak contact
+force, the peak requested torque over the drive limit, the largest position tracking error,
+and divergence (the run stopped: non-finite, singular, out of the box, FK lost) or a
+tracking-error trip (the error above `trip_error`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import sampled, soa_model, trajectory as tr
+from .contact import Contact, tool_tip, wrench_components
+from .controller import ControllerConfig, control_update, home_masses, init_state
+from .integrate import has_friction, plant_step
+from .params import arm_torque_limit
+from .plan import Plan, cycle_inputs_core
+from .simulate import Status
+from .types import Array, RobotParams
+
+
+class Outcome(NamedTuple):
+    """Per scenario (B,) unless noted; records (R = periods) for the plots."""
+
+    place_error: Array  # m, tool tip vs the place pose, worst over the release phase
+    peak_force: Array  # N, contact force, max over every plant step
+    peak_torque_ratio: Array  # max |tau requested| / the drive's arm torque limit
+    tracking_error: Array  # m, max |p - p_d| over the run
+    diverged: Array  # bool: status != OK or the tracking error tripped
+    status: Array  # int32 Status (OK where only the trip fired)
+    tripped: Array  # bool, tracking error above trip_error
+    t: Array  # (R,) s
+    pose: Array  # (B, R, 4) plant pose at t
+    reference: Array  # (B, R, 4)
+    tau: Array  # (B, R, 4) N m requested (before saturation)
+    force: Array  # (B, R) N, contact force at t
+    phase: Array  # (B, R) int
+
+
+class Setup(NamedTuple):
+    """The batch: one row per scenario, (B,) each."""
+
+    measurement_delay: Array  # s
+    payload: Array  # kg, the part's true mass
+    payload_known: Array  # kg, the mass the feedforward carries (the plan's stated part)
+    compensated_delay: Array  # s, the delay the reference timing makes up for
+
+
+def _rows(x):
+    return jnp.asarray(x).T  # (B, 4) -> (4, B)
+
+
+def _with_mass(params: RobotParams, extra):
+    inr = params.inertia
+    return params._replace(inertia=inr._replace(effector_mass=inr.effector_mass + extra))
+
+
+def track_core(params: RobotParams, cparams: RobotParams, plan: Plan, setup: Setup,
+               config: ControllerConfig, *, periods: int, dt: float = 1e-3,
+               quantise: bool = False, max_delay: float = 0.02, trip_error: float = 0.02,
+               friction: bool = True, feedforward: bool = True,
+               contact_feedforward: bool = True) -> Outcome:
+    """The batched closed loop, traceable. plan: motion leaves and contact leaves with a
+    leading batch axis B (one task each), kp and zeta (P, 4) or (B, P, 4), phase names shared;
+    setup leaves (B,). Static: periods, dt, quantise, max_delay, trip_error, friction,
+    feedforward (off: the report's compensation h_hat + g_hat, the reference still tracked)."""
+    period = float(plan.control_period)
+    n_sub = int(round(period / dt))
+    motion = plan.motion
+    batch = jnp.shape(motion.waypoints)[0]
+    dtype = jnp.asarray(motion.waypoints).dtype
+    kp_all = jnp.broadcast_to(jnp.asarray(plan.kp, dtype), (batch,) + jnp.shape(plan.kp)[-2:])
+    zeta_all = jnp.broadcast_to(jnp.asarray(plan.zeta, dtype), kp_all.shape)
+    names = plan.phase_names
+    k_contact, k_release = names.index("contact"), names.index("release")
+    starts = jax.vmap(tr.segment_starts)(motion)  # (B, P + 1)
+    ar_p, ar_c = soa_model.arms(params), soa_model.arms(cparams)
+    m_home = home_masses(cparams)[:, None]
+    limit = arm_torque_limit(params)
+    lo = params.workspace.lower[:, None] - jnp.asarray([0.05] * 3 + [0.5])[:, None]
+    hi = params.workspace.upper[:, None] + jnp.asarray([0.05] * 3 + [0.5])[:, None]
+    con = Contact(*(jnp.asarray(x, dtype) for x in plan.contact))
+    con = con._replace(centre=con.centre.T)  # (2, B): the elementwise layout of the wrench
+    delayed = max_delay > 0
+    n_line = int(np.ceil(max_delay / dt - 1e-9)) + 2
+    d_meas = jnp.asarray(setup.measurement_delay, dtype) / dt
+    drive = params.drive
+
+    per_task = plan.replace(kp=kp_all, zeta=zeta_all, payload=jnp.zeros(batch, dtype))
+
+    def inputs(t):
+        one = lambda p, tc, m: cycle_inputs_core(cparams, ar_c, p, t, tc, m,  # noqa: E731
+                                                 contact_feedforward)
+        return jax.vmap(one)(per_task, jnp.asarray(setup.compensated_delay, dtype),
+                             jnp.asarray(setup.payload_known, dtype))
+
+    def reference(t):
+        ref = jax.vmap(lambda m: tr.evaluate_core(m, t))(motion)
+        phase = jnp.clip(jax.vmap(lambda s: jnp.searchsorted(s, t, side="right") - 1)(starts),
+                         0, len(names) - 1)
+        return ref.pose, phase, (phase > k_contact) & (phase <= k_release)
+
+    def measure(z):
+        kin = soa_model.kinematics(params, ar_p, z)
+        return sampled.encoder_theta(drive, soa_model.joint_angles(kin), quantise)
+
+    start = _rows(motion.waypoints[:, 0])
+    theta0 = measure(start)
+    pose0, _ = soa_model.fk_newton(cparams, ar_c, jnp.cos(theta0), jnp.sin(theta0), tuple(start),
+                                   config.fk_iterations + 5)
+    ctrl0 = init_state(cparams, jnp.stack(pose0), theta0)
+    zero4 = jnp.zeros_like(start)
+    zeros = jnp.zeros(batch, dtype)
+    carry0 = (start, zero4, ctrl0, sampled.delay_line(n_line, theta0) if delayed else None,
+              jnp.zeros(batch, jnp.int32), zeros, zeros, zeros, jnp.zeros((), jnp.int32))
+
+    def period_step(c, _):
+        z, zd, ctrl, meas, status, peak_f, peak_tau, err_max, k = c
+        t = k.astype(dtype) * period
+        pose_now, phase, held = reference(t)
+        rp = _rows(pose_now)
+        cin = inputs(t)
+        theta_m = sampled.delay_read(meas, d_meas) if delayed else measure(z)
+        ctrl_new, out = control_update(
+            cparams, ar_c, plan.damping_law, _rows(cin.kp), _rows(cin.zeta), m_home, config, ctrl,
+            theta_m, _rows(cin.reference), period, 0.0, reference_velocity=_rows(cin.reference_velocity),
+            feedforward=_rows(cin.feedforward) if feedforward else None)
+        ok = status == 0
+        status = jnp.where(ok & ~out.fk_ok, int(Status.ESTIMATE_LOST), status)
+        running = status == 0
+        cmd = jnp.where(running, sampled.torque_command(drive, out.tau, quantise), 0.0)
+        ctrl = jax.tree_util.tree_map(lambda n, o: jnp.where(running, n, o), ctrl_new, ctrl)
+        peak_tau = jnp.maximum(peak_tau, jnp.where(running, jnp.max(jnp.abs(out.tau), 0), 0.0))
+        err = jnp.sqrt(jnp.sum((z[:3] - rp[:3]) ** 2, axis=0))
+        err_max = jnp.maximum(err_max, jnp.where(running, err, 0.0))
+        plant = _with_mass(params, jnp.where(held, setup.payload, 0.0))
+        fz0 = wrench_components(params, con, z, zd)[2]
+
+        def substep(sc, _):
+            z, zd, meas, status, peak_f = sc
+            w = wrench_components(params, con, z, zd)
+            z1, zd1, disc = plant_step(plant, ar_p, z, zd, cmd, w, dt, friction)
+            z1, zd1 = soa_model.stack_rows(z1), soa_model.stack_rows(zd1)
+            finite = jnp.all(jnp.isfinite(z1), axis=0) & jnp.all(jnp.isfinite(zd1), axis=0)
+            inside = jnp.all((z1 >= lo) & (z1 <= hi), axis=0)
+            code = jnp.where(~finite, int(Status.NONFINITE),
+                             jnp.where(disc < 0, int(Status.SINGULAR),
+                                       jnp.where(~inside, int(Status.LEFT_WORKSPACE), 0)))
+            status = jnp.where((status == 0) & (code != 0), code, status)
+            keep = status == 0
+            z, zd = jnp.where(keep, z1, z), jnp.where(keep, zd1, zd)
+            peak_f = jnp.maximum(peak_f, jnp.where(keep, w[2], 0.0))
+            if delayed:
+                meas = sampled.delay_push(meas, measure(z))
+            return (z, zd, meas, status, peak_f), None
+
+        (z1, zd1, meas, status, peak_f), _ = jax.lax.scan(
+            substep, (z, zd, meas, status, peak_f), None, length=n_sub)
+        new = (z1, zd1, ctrl, meas, status, peak_f, peak_tau, err_max, k + 1)
+        return new, (z, rp, out.tau, fz0, phase)
+
+    step = jax.checkpoint(period_step)
+    carry, (zs, refs, taus, forces, phases) = jax.lax.scan(step, carry0, None, length=periods)
+    _, _, _, _, status, peak_f, peak_tau, err_max, _ = carry
+    rows = lambda a: a.transpose(2, 0, 1)  # noqa: E731  (R, 4, B) -> (B, R, 4)
+    pose, refp = rows(zs), rows(refs)
+    tip = jnp.stack(tool_tip(params, *[pose[..., i] for i in range(4)])[0], -1)
+    tip_ref = jnp.stack(tool_tip(params, *[refp[..., i] for i in range(4)])[0], -1)
+    miss = jnp.sqrt(jnp.sum((tip - tip_ref) ** 2, axis=-1) + 1e-30)  # (B, R)
+    release = phases.T == k_release
+    place_error = jnp.max(jnp.where(release, miss, 0.0), axis=1)
+    tripped = err_max > trip_error
+    return Outcome(place_error, peak_f, peak_tau / limit, err_max, (status != 0) | tripped,
+                   status, tripped, jnp.arange(periods) * period, pose, refp, rows(taus),
+                   forces.T, phases.T)
+
+
+_track = jax.jit(track_core, static_argnames=("config", "periods", "dt", "quantise", "max_delay",
+                                              "trip_error", "friction", "feedforward",
+                                              "contact_feedforward"))
+
+
+def stack_plans(plans) -> Plan:
+    """One batched Plan from plans with the same phases, law, margins and period (numpy)."""
+    first = plans[0]
+    for p in plans[1:]:
+        if jax.tree_util.tree_structure(p) != jax.tree_util.tree_structure(first):
+            raise ValueError("plans to stack must share phase names, damping law, margins and "
+                             "control period")
+        if np.shape(p.motion.waypoints) != np.shape(first.motion.waypoints):
+            raise ValueError("plans to stack must have the same number of waypoints")
+    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *plans)
+
+
+def horizon(plan: Plan, settle: float = 0.1) -> int:
+    """Control periods covering the longest plan of a batch plus `settle` s, (int)."""
+    dur = np.max(np.asarray(tr.motion_duration(plan.motion)))
+    return int(np.ceil((dur + settle) / plan.control_period))
+
+
+def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, known_payload=None,
+          compensated_delay=None,
+          controller_params: RobotParams | None = None,
+          config: ControllerConfig = ControllerConfig(), quantise: bool = False,
+          dt: float = 1e-3, settle: float = 0.1, trip_error: float = 0.02,
+          feedforward: bool = True, contact_feedforward: bool = True,
+          periods: int | None = None) -> Outcome:
+    """Every task of a plan (one Plan, or a batched one from `stack_plans`) x every delay x
+    every payload (default: the plan's), in one run. payloads: true part masses (kg);
+    known_payload: the mass the controller's feedforward carries (default: the true one, the
+    part's stated mass); compensated_delay: the delay the reference timing assumes (default:
+    the true one of each scenario, a runner that measures its delay). Returns an Outcome with leading axis B = tasks x delays x payloads,
+    in that order (C order)."""
+    if np.ndim(plan.motion.waypoints) == 2:
+        plan = stack_plans([plan])
+    n_task = np.shape(plan.motion.waypoints)[0]
+    delays = np.atleast_1d(np.asarray(delays, dtype=np.float64))
+    payloads = np.atleast_1d(np.asarray(np.asarray(plan.payload).reshape(-1)[0] if payloads is None
+                                        else payloads, dtype=np.float64))
+    for name, arr in (("delays", delays), ("payloads", payloads)):
+        if arr.ndim != 1 or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+            raise ValueError(f"{name}: expected finite values >= 0, got {arr.tolist()}")
+    for name in ("contact", "release"):
+        if name not in plan.phase_names:
+            raise ValueError(f"plan phases {list(plan.phase_names)} lack {name!r}")
+    task, d, m = np.meshgrid(np.arange(n_task), delays, payloads, indexing="ij")
+    task, d, m = task.ravel(), d.ravel(), m.ravel()
+    known = m if known_payload is None else np.full_like(m, float(known_payload))
+    comp = d if compensated_delay is None else np.full_like(d, float(compensated_delay))
+    pick = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x)[task], tree)  # noqa: E731
+    sched = lambda a: np.asarray(a)[task] if np.ndim(a) == 3 else np.asarray(a)  # noqa: E731
+    batched = plan.replace(motion=pick(plan.motion), contact=pick(plan.contact),
+                           kp=sched(plan.kp), zeta=sched(plan.zeta))
+    n = periods if periods is not None else horizon(plan, settle)
+    cparams = params if controller_params is None else controller_params
+    return _track(params, cparams, batched, Setup(d, m, known, comp), config, periods=n, dt=dt,
+                  quantise=quantise, max_delay=float(max(delays.max(), dt)), trip_error=trip_error,
+                  friction=has_friction(params), feedforward=feedforward,
+                  contact_feedforward=contact_feedforward)
