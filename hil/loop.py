@@ -10,7 +10,10 @@ tau_arm may also be (4, 1), the structure-of-arrays layout with one batch column
 from the state by ``pose_of`` (default ``pose_from_state``: a ``z_hat`` or ``pose`` field or key,
 (4,) or (4, 1) [x, y, z, phi]); it goes to the signal log and the workspace check. Its
 singularity measures are read by ``singularity_of`` (default ``singularity_from_state``: a
-``singularity`` field or key, (serial, parallel)) for the margins check.
+``singularity`` field or key, (serial, parallel)) for the margins check. A controller that
+streams a reference gives ``reference_of`` (e.g. ``reference_from_state``: the cycle's reference
+pose): it goes to the signal log and to the tracking-error check (``SafetyConfig.tracking_bound``);
+without it (a held pose) neither is read.
 
 Before any drive is enabled, control_step is called once with theta0 so a jitted controller is
 compiled; its state is the start pose's, and the run stops before enabling (``StartRefused``)
@@ -108,6 +111,13 @@ def singularity_from_state(ctrl_state: Any) -> np.ndarray | None:
     ``singularity`` (hil.model's HilControllerState), else None."""
     value = ctrl_state.get("singularity") if isinstance(ctrl_state, dict) else getattr(ctrl_state, "singularity", None)
     return None if value is None else np.asarray(value, dtype=np.float64).reshape(2)
+
+
+def reference_from_state(ctrl_state: Any) -> np.ndarray | None:
+    """The cycle's reference pose [x, y, z, phi]: field or key ``reference`` (hil.model's
+    HilControllerState), (4,) or (4, 1) returned as (4,), else None."""
+    value = ctrl_state.get("reference") if isinstance(ctrl_state, dict) else getattr(ctrl_state, "reference", None)
+    return None if value is None else _as_vector4(value)
 
 
 class ConfigError(ValueError):
@@ -292,6 +302,7 @@ class SignalLog:
             "statusword": z(n_drives, dtype=np.int64, fill=0),
             "tpdo_fresh": z(n_drives, dtype=bool, fill=False),
             "pose": z(4),
+            "reference": z(4),
             "singularity": z(2),
             "late": z(dtype=bool, fill=False),
         }
@@ -371,11 +382,14 @@ class Runner:
 
     def __init__(self, bus: can.BusABC, config: RunnerConfig, control_step: ControlStep, init_state: InitState,
                  pose_of: PoseOf = pose_from_state, clock: SystemClock | None = None,
-                 singularity_of: PoseOf = singularity_from_state):
+                 singularity_of: PoseOf = singularity_from_state, reference_of: PoseOf | None = None):
         self.bus_time = config.check()
+        if config.safety.tracking_bound is not None and reference_of is None:
+            raise ConfigError("a tracking bound is set (SafetyConfig.tracking_bound) but no reference_of reads the "
+                              "controller's reference")
         self.bus, self.config = bus, config
         self.control_step, self.init_state, self.pose_of = control_step, init_state, pose_of
-        self.singularity_of = singularity_of
+        self.singularity_of, self.reference_of = singularity_of, reference_of
         self.clock = SystemClock() if clock is None else clock
 
     def run(self, duration_s: float) -> RunReport:
@@ -518,9 +532,11 @@ class Runner:
             row["compute_s"] = clock.now() - t0
             pose = self.pose_of(ctrl_state)
             singularity = self.singularity_of(ctrl_state)
+            reference = None if self.reference_of is None else self.reference_of(ctrl_state)
             row["tau_cmd_nm"], row["pose"], row["singularity"] = tau if tau.shape == (4,) else None, pose, singularity
+            row["reference"] = reference
             permille, reason = clamp_torque(tau, limit, cfg.units)
-            reason = reason or safety.check_pose(pose, singularity)
+            reason = reason or safety.check_pose(pose, singularity, reference)
             if reason is not None:
                 report.trip = reason
                 signals.record(**row)

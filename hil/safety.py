@@ -56,6 +56,9 @@ class SafetyConfig:
     compensated_delay_s: float | None = None
     delay_window_cycles: int = 101
     delay_warn_s: float = 0.005
+    # A streamed reference (``ragnar hil --plan``): |z_hat - z_ref| beyond this bound on any axis
+    # (m, m, m, rad; phi wrapped) trips. None: not checked (a held pose has no tracking error bound).
+    tracking_bound: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
         if not 0 < self.torque_limit_permille <= 0x7FFF:
@@ -79,6 +82,9 @@ class SafetyConfig:
         if self.compensated_delay_s is not None and not (np.isfinite(self.compensated_delay_s)
                                                          and self.compensated_delay_s >= 0):
             raise ValueError(f"compensated_delay_s must be a delay >= 0 s, got {self.compensated_delay_s}")
+        if self.tracking_bound is not None and not (
+                len(self.tracking_bound) == 4 and all(math.isfinite(b) and b > 0 for b in self.tracking_bound)):
+            raise ValueError(f"tracking_bound must be 4 bounds > 0 (x, y, z m, phi rad), got {self.tracking_bound}")
         if self.delay_window_cycles < 1 or not self.delay_warn_s > 0:
             raise ValueError(f"delay_window_cycles must be >= 1 and delay_warn_s > 0, got {self.delay_window_cycles} "
                              f"and {self.delay_warn_s}")
@@ -163,6 +169,24 @@ def check_singularity(measures, serial_margin: float, parallel_margin: float, po
             at = "" if pose is None else f" at pose {(np.round(np.asarray(pose, dtype=np.float64), 4) + 0.0).tolist()}"
             return (f"{name} singularity measure {float(value):.4f} below the gains file's margin {margin:g}{at} "
                     "(the gains were verified only above it)")
+    return None
+
+
+AXES = ("x", "y", "z", "phi")
+
+
+def check_tracking(pose, reference, bound) -> str | None:
+    """|z_hat - z_ref| (4,) against ``bound`` (4,) m, m, m, rad, per axis (phi wrapped to
+    (-pi, pi]); a larger error, or a non-finite one, trips naming the axis, the error, the bound
+    and both poses."""
+    errors = [p - r for p, r in zip(_values(pose), _values(reference))]
+    errors[3] = math.remainder(errors[3], 2.0 * math.pi) if math.isfinite(errors[3]) else errors[3]
+    for name, error, limit in zip(AXES, errors, bound):
+        if not abs(error) <= limit:
+            unit, scale = ("mrad", 1e3) if name == "phi" else ("mm", 1e3)
+            rounded = lambda v: (np.round(np.asarray(v, dtype=np.float64), 4) + 0.0).tolist()  # noqa: E731
+            return (f"tracking error {name} {scale * error:+.2f} {unit} beyond the bound {scale * limit:g} {unit} "
+                    f"(estimate {rounded(pose)}, reference {rounded(reference)})")
     return None
 
 
@@ -437,9 +461,9 @@ class Safety:
                 return reason
         return None
 
-    def check_pose(self, pose: np.ndarray | None, singularity=None) -> str | None:
-        """The estimate inside the workspace box, and its singularity measures (serial,
-        parallel) above the margins."""
+    def check_pose(self, pose: np.ndarray | None, singularity=None, reference=None) -> str | None:
+        """The estimate inside the workspace box, its singularity measures (serial, parallel)
+        above the margins, and (with a tracking bound) within it of the cycle's reference."""
         cfg = self.config
         if cfg.workspace is not None:
             if pose is None:
@@ -447,7 +471,12 @@ class Safety:
             reason = check_workspace(pose, cfg.workspace)
             if reason is not None:
                 return reason
-        return self.check_singularity(singularity, pose)
+        reason = self.check_singularity(singularity, pose)
+        if reason is None and cfg.tracking_bound is not None:
+            if pose is None or reference is None:
+                return "a tracking bound is set but the controller state exposes no pose estimate or reference"
+            reason = check_tracking(pose, reference, cfg.tracking_bound)
+        return reason
 
     def check_singularity(self, singularity, pose=None) -> str | None:
         cfg = self.config

@@ -19,6 +19,7 @@ from hil.safety import (
     check_heartbeat,
     check_singularity,
     check_statusword,
+    check_tracking,
     check_workspace,
     clamp_torque,
 )
@@ -198,6 +199,29 @@ def test_singularity_margins_name_the_measure_its_value_the_margin_and_the_pose(
     assert safety.check_pose(pose, np.array([0.3, 0.05])).startswith("parallel singularity measure 0.0500 below")
     assert Safety(SafetyConfig(workspace=BOX, parallel_margin=0.06), NODES, 1e-3, DriveUnits()).check_pose(
         np.array([0.3, 0.0, -0.45, 0.0]), np.array([0.3, 0.5])).startswith("pose x = 0.3000 outside")
+
+
+def test_tracking_error_beyond_the_bound_trips_naming_the_axis_and_phi_wraps():
+    bound = (0.002, 0.002, 0.005, 0.02)
+    ref = np.array([0.01, -0.02, -0.45, 3.13])
+    assert check_tracking(ref + [0.0019, -0.0019, 0.0049, 0.0199], ref, bound) is None
+    assert check_tracking(ref + [0.0, 0.0021, 0.0, 0.0], ref, bound) == (
+        "tracking error y +2.10 mm beyond the bound 2 mm (estimate [0.01, -0.0179, -0.45, 3.13], reference "
+        "[0.01, -0.02, -0.45, 3.13])")
+    assert check_tracking(ref - [0.0, 0.0, 0.0051, 0.0], ref, bound).startswith("tracking error z -5.10 mm beyond")
+    wrapped = ref.copy()
+    wrapped[3] = 3.13 + 0.015 - 2 * np.pi  # 15 mrad from the reference across +-pi
+    assert check_tracking(wrapped, ref, bound) is None
+    assert check_tracking(ref + [0.0, 0.0, 0.0, 0.021], ref, bound).startswith("tracking error phi +21.00 mrad")
+    assert check_tracking(ref + [np.nan, 0, 0, 0], ref, bound).startswith("tracking error x +nan mm")
+    safety = Safety(SafetyConfig(tracking_bound=bound), NODES, 1e-3, DriveUnits())
+    assert safety.check_pose(ref, None, ref + [0.003, 0, 0, 0]).startswith("tracking error x -3.00 mm")
+    assert safety.check_pose(ref, None, ref) is None
+    assert safety.check_pose(ref, None, None) == (
+        "a tracking bound is set but the controller state exposes no pose estimate or reference")
+    assert Safety(SafetyConfig(), NODES, 1e-3, DriveUnits()).check_pose(ref, None, ref + 1.0) is None  # no bound
+    with pytest.raises(ValueError, match="tracking_bound must be 4 bounds > 0"):
+        SafetyConfig(tracking_bound=(0.01, 0.01, 0.0, 0.1))
 
 
 def test_delay_median_over_the_window_trips_and_single_late_cycles_do_not():
