@@ -1,11 +1,13 @@
 """The ragnar_jax model in the HIL: the plant behind the virtual drives, and the controller.
 
 - ``RagnarPlant`` implements ``hil.virtual.ArmPlant`` on the reduced dynamics: RK4 substeps of
-  at most ``dt_s`` (one jitted substep per parameter set), an external wrench, theta = IK of the
-  pose. A step that leaves the reachable set (an arm at full stretch) raises
+  at most ``dt_s`` (one jitted substep per parameter set), an external wrench and optionally a
+  compliant object under the tool (``ragnar_jax.contact``), theta = IK of the pose. A step that leaves the reachable set (an arm at full stretch) raises
   ``PlantLeftReachableSet`` and keeps the last valid state.
 - ``make_controller`` builds the ``(init_state, control_step)`` pair that ``hil.loop.Runner``
-  takes: ragnar_jax's ``control_update`` with B = 1, jitted once, its state carried explicitly.
+  takes: ragnar_jax's ``control_update`` with B = 1, jitted once, its state carried explicitly,
+  holding a reference; ``make_tracking_controller`` the same streaming a ``Schedule`` (reference,
+  its velocity, feedforward and gains per cycle, arguments of one jitted cycle).
 
 With VirtualRagnar in lockstep, a run is the offline ``simulate`` with control_period = period_s,
 dt = the plant's substep, no delays and quantise=True (see ``hil.virtual``).
@@ -26,9 +28,10 @@ import numpy as np
 
 import ragnar_jax as rj
 from ragnar_jax import soa_model
+from ragnar_jax.contact import Contact, check_contact, contact_wrench, wrench_components
 from ragnar_jax.controller import ControllerConfig, ControllerState, Gains, control_update, home_masses
 from ragnar_jax.controller import init_state as controller_init_state
-from ragnar_jax.integrate import plant_step
+from ragnar_jax.integrate import plant_step, rk4
 from ragnar_jax.io import params_digest
 from ragnar_jax.kinematics import explain_unreachable, singularity_from_blocks
 from ragnar_jax.types import RobotParams
@@ -87,18 +90,45 @@ def _at_rest(params: RobotParams, z, zd):
     return jnp.concatenate([z[:, 0], zd[:, 0], theta, theta_dot, jnp.ones(1, z.dtype)])
 
 
+def _contact_substep(params: RobotParams, contact: Contact, z, zd, tau, wrench, h):
+    """``_substep`` with the compliant object of ``ragnar_jax.contact`` pressing on the tool: its
+    wrench (a function of the pose and its rate) is added to ``wrench`` in every RK4 stage.
+    Returns (z, zd, packed (18,)): ``_substep``'s 17 and the object's normal force (N) after the step."""
+    ar = soa_model.arms(params)
+
+    def deriv(x):
+        pushed = wrench_components(params, contact, x[0], x[1])
+        total = tuple(wrench[k] + pushed[k] for k in range(4))
+        acc, disc = soa_model.acceleration(params, ar, x[0], x[1], tau, total)
+        return (x[1], acc), disc
+
+    (z1, zd1), discs = rk4(deriv, (tuple(z), tuple(zd)), h)
+    force = wrench_components(params, contact, z1, zd1)[2]
+    z1, zd1 = jnp.stack(z1), jnp.stack(zd1)
+    theta, theta_dot = _joint_state(params, ar, z1, zd1)
+    ok = (jnp.min(discs) >= 0) & jnp.all(jnp.isfinite(z1)) & jnp.all(jnp.isfinite(zd1))
+    return z1, zd1, jnp.concatenate([z1[:, 0], zd1[:, 0], theta, theta_dot, ok[None].astype(z1.dtype), force])
+
+
 _at_rest_jit = jax.jit(_at_rest)
-_SUBSTEPS: dict[str, Callable] = {}
+_SUBSTEPS: dict[tuple, Callable] = {}
 
 
-def _substep_for(params: RobotParams) -> Callable:
-    """``_substep`` jitted with the parameters folded in (a pytree argument costs tens of us a
-    call), once per parameter set: plants of the same robot share it."""
-    key = params_digest(params)
+def _substep_for(params: RobotParams, contact: Contact | None = None) -> Callable:
+    """``_substep`` (``_contact_substep`` with a contact) jitted with the parameters and the
+    object folded in (a pytree argument costs tens of us a call), once per parameter set and
+    object: plants of the same robot share it."""
+    key = (params_digest(params), None if contact is None else
+           tuple(np.concatenate([np.ravel(np.asarray(x, dtype=np.float64)) for x in contact]).tolist()))
     fn = _SUBSTEPS.get(key)
     if fn is None:
         pj = jax.tree_util.tree_map(jnp.asarray, params)
-        fn = _SUBSTEPS[key] = jax.jit(lambda z, zd, tau, wrench, h: _substep(pj, z, zd, tau, wrench, h))
+        if contact is None:
+            fn = jax.jit(lambda z, zd, tau, wrench, h: _substep(pj, z, zd, tau, wrench, h))
+        else:
+            cj = jax.tree_util.tree_map(jnp.asarray, contact)
+            fn = jax.jit(lambda z, zd, tau, wrench, h: _contact_substep(pj, cj, z, zd, tau, wrench, h))
+        _SUBSTEPS[key] = fn
     return fn
 
 
@@ -108,10 +138,14 @@ class RagnarPlant:
     pose (4,) [x, y, z, phi] m/rad and pose_dot (4,) start the plant; dt_s is the largest RK4
     substep: ``step(tau, d)`` takes ceil(d / dt_s) equal substeps (d = k * dt_s gives exactly
     dt_s, as ``simulate`` does). Arrays in and out are (4,), arm side, SI units. The jitted
-    substep is compiled here (once per parameter set).
+    substep is compiled here (once per parameter set and object).
+
+    contact: a ``ragnar_jax.contact.Contact``, the compliant object under the tool; its wrench
+    acts in every RK4 stage, and ``contact_log`` holds (time s, normal force N) after every
+    substep, from (0, the force at the start) on (None without a contact).
     """
 
-    def __init__(self, params: RobotParams, pose, pose_dot=None, dt_s: float = 1e-3):
+    def __init__(self, params: RobotParams, pose, pose_dot=None, dt_s: float = 1e-3, contact: Contact | None = None):
         if not dt_s > 0:
             raise ValueError(f"dt_s must be positive, got {dt_s}")
         pose = np.asarray(pose, dtype=np.float64).reshape(4)
@@ -120,7 +154,8 @@ class RagnarPlant:
             raise ValueError(f"start pose: {reason}")
         params = rj.validate_params(params)
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
-        self._substep = _substep_for(params)
+        self.contact = None if contact is None else check_contact(contact)
+        self._substep = _substep_for(params, self.contact)
         self.dt_s = float(dt_s)
         self.time_s = 0.0
         self.error: str | None = None
@@ -128,6 +163,10 @@ class RagnarPlant:
         self._wrench = _col(np.zeros(4))
         self._unpack(np.asarray(_at_rest_jit(self.params, self._z, self._zd)))
         self._substep(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)  # compiles it, result unused
+        self.contact_log: list[tuple[float, float]] | None = None
+        if self.contact is not None:
+            force = float(np.asarray(contact_wrench(self.params, self.contact, self._pose, self._pose_dot))[2])
+            self.contact_log = [(0.0, force)]
 
     # ArmPlant
     def theta(self) -> np.ndarray:
@@ -179,6 +218,8 @@ class RagnarPlant:
             self._z, self._zd = z, zd
             self._unpack(packed)
             self.time_s += h
+            if self.contact_log is not None:
+                self.contact_log.append((self.time_s, float(packed[17])))
 
 
 # ---- controller ----------------------------------------------------------------------------
@@ -219,12 +260,18 @@ def estimate_singularity(params: RobotParams, ar: soa_model.Arms, pose):
     return jnp.stack(singularity_from_blocks(params.geometry, ja, jb))
 
 
+def _packed(pj, ar, theta, state: ControllerState, out):
+    """The cycle's host transfer (12,): tau (4), pose estimate (4), FK residual, 1.0 if the
+    estimate is good, the serial and parallel singularity measures at the estimate."""
+    flags = jnp.stack([out.fk_residual[0], out.fk_ok[0].astype(theta.dtype)])
+    return jnp.concatenate([out.tau[:, 0], state.pose[:, 0], flags, estimate_singularity(pj, ar, state.pose)])
+
+
 def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, config: ControllerConfig,
                compensated_delay_s: float = 0.0) -> Callable:
     """One control cycle jitted with the model and the gains folded in, once per robot, gains,
-    period and configuration: (state, theta (4,), reference (4, 1)) -> (state, packed (12,)) =
-    tau (4), pose estimate (4), FK residual, 1.0 if the estimate is good, the serial and parallel
-    singularity measures at the estimate."""
+    period and configuration: (state, theta (4,), reference (4, 1)) -> (state, packed (12,))
+    (``_packed``)."""
     key = (params_digest(params), tuple(np.asarray(kp).ravel()), tuple(np.asarray(zeta).ravel()), law, period, config,
            float(compensated_delay_s))
     fn = _CYCLES.get(key)
@@ -232,9 +279,26 @@ def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, con
         def cycle(state: ControllerState, theta, ref):
             state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period,
                                         compensated_delay_s)
-            flags = jnp.stack([out.fk_residual[0], out.fk_ok[0].astype(theta.dtype)])
-            return state, jnp.concatenate([out.tau[:, 0], state.pose[:, 0], flags,
-                                           estimate_singularity(pj, ar, state.pose)])
+            return state, _packed(pj, ar, theta, state, out)
+
+        fn = _CYCLES[key] = jax.jit(cycle)
+    return fn
+
+
+def _tracking_cycle_for(params, pj, ar, mass_home, law: str, period: float, config: ControllerConfig,
+                        compensated_delay_s: float = 0.0) -> Callable:
+    """One tracking cycle jitted with the model folded in, once per robot, law, period and
+    configuration; the cycle's reference, reference velocity, feedforward force and gains are
+    arguments, so a schedule never recompiles it: (state, theta (4,), reference, velocity,
+    feedforward, kp, zeta (4, 1) each) -> (state, packed (12,)) (``_packed``)."""
+    key = ("tracking", params_digest(params), law, period, config, float(compensated_delay_s))
+    fn = _CYCLES.get(key)
+    if fn is None:
+        def cycle(state: ControllerState, theta, ref, ref_velocity, feedforward, kp, zeta):
+            state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period,
+                                        compensated_delay_s, reference_velocity=ref_velocity,
+                                        feedforward=feedforward)
+            return state, _packed(pj, ar, theta, state, out)
 
         fn = _CYCLES[key] = jax.jit(cycle)
     return fn
@@ -339,11 +403,86 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
 
     def control_step(state: HilControllerState, theta: np.ndarray, t_s: float):
         ctrl, packed = cycle_jit(state.ctrl, theta, state.reference)
-        packed = np.asarray(packed)
-        if packed[9] != 1.0:
-            raise EstimateLost(f"forward kinematics lost the pose at t = {t_s:.4f} s: residual {packed[8]:.3g} m "
-                               f"(tolerance {config.fk_tolerance:g} m) for theta {np.round(theta, 5).tolist()} rad, "
-                               f"or the torque {np.round(packed[:4], 4).tolist()} N·m is not finite")
+        packed = _checked(np.asarray(packed), theta, t_s, config)
         return HilControllerState(ctrl, packed[4:8], float(packed[8]), state.reference, packed[10:12]), packed[:4]
+
+    return init_state, control_step
+
+
+def _checked(packed: np.ndarray, theta, t_s: float, config: ControllerConfig) -> np.ndarray:
+    """``packed`` of a cycle whose estimate is good; EstimateLost otherwise."""
+    if packed[9] != 1.0:
+        raise EstimateLost(f"forward kinematics lost the pose at t = {t_s:.4f} s: residual {packed[8]:.3g} m "
+                           f"(tolerance {config.fk_tolerance:g} m) for theta {np.round(theta, 5).tolist()} rad, "
+                           f"or the torque {np.round(packed[:4], 4).tolist()} N·m is not finite")
+    return packed
+
+
+class Schedule(NamedTuple):
+    """A reference streamed one row per control cycle (``make_tracking_controller``), host arrays:
+    pose, velocity (N, 4) the reference z_ref and z_dot_ref; feedforward (N, 4) the task-space
+    force replacing the model compensation h_hat + g_hat; kp, zeta (N, 4) the gains of each cycle."""
+
+    pose: np.ndarray
+    velocity: np.ndarray
+    feedforward: np.ndarray
+    kp: np.ndarray
+    zeta: np.ndarray
+
+
+def check_schedule(schedule: Schedule) -> Schedule:
+    """The schedule as float64 (N, 4) arrays of one length N >= 1, finite, gains > 0; a
+    ValueError naming the field otherwise."""
+    out = {}
+    n = None
+    for name in Schedule._fields:
+        arr = np.asarray(getattr(schedule, name), dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[1] != 4 or arr.shape[0] < 1 or (n is not None and arr.shape[0] != n):
+            raise ValueError(f"schedule.{name}: expected shape (N, 4) with N = {n or 'the length'} >= 1, got "
+                             f"{arr.shape}")
+        n = arr.shape[0]
+        bad = np.flatnonzero(~np.all(np.isfinite(arr), axis=1))
+        if len(bad):
+            raise ValueError(f"schedule.{name}: row {int(bad[0])} is not finite: {arr[bad[0]].tolist()}")
+        if name in ("kp", "zeta") and not np.all(arr > 0):
+            raise ValueError(f"schedule.{name}: expected gains > 0, got a row {arr[np.argmin(arr.min(axis=1))].tolist()}")
+        out[name] = arr
+    return Schedule(**out)
+
+
+def make_tracking_controller(params: RobotParams, law: str, period_s: float, schedule: Schedule,
+                             config: ControllerConfig = ControllerConfig(),
+                             compensated_delay_s: float = 0.0) -> tuple[InitState, ControlStep]:
+    """ragnar_jax's impedance controller tracking a streamed reference, as ``(init_state,
+    control_step)`` for ``hil.loop.Runner``.
+
+    Cycle k (t_s = k * period_s) sends row k of ``schedule`` (the last row after its end) to
+    ``control_update``: reference pose and velocity, feedforward force, kp and zeta; its state's
+    ``reference`` is that pose (``hil.loop.reference_from_state``). init_state(theta0): the pose
+    estimate by forward kinematics warm-started from the first reference pose (as
+    ``make_controller`` with a reference). The cycle is jitted once per robot, law, period and
+    config (the schedule's rows are its arguments); the first call compiles it.
+    """
+    schedule = check_schedule(schedule)
+    if not period_s > 0:
+        raise ValueError(f"period_s must be positive, got {period_s}")
+    if not (math.isfinite(compensated_delay_s) and compensated_delay_s >= 0):
+        raise ValueError(f"compensated_delay_s must be a delay >= 0 s, got {compensated_delay_s}")
+    start = schedule.pose[0]
+    init_state, _ = make_controller(params, Gains(schedule.kp[0], schedule.zeta[0], law), period_s,
+                                    reference=start, config=config, compensated_delay_s=compensated_delay_s)
+    params = rj.validate_params(params)
+    pj = jax.tree_util.tree_map(jnp.asarray, params)
+    ar = soa_model.arms(pj)
+    cycle_jit = _tracking_cycle_for(params, pj, ar, home_masses(pj)[:, None], law, float(period_s), config,
+                                    compensated_delay_s)
+    rows = [tuple(np.ascontiguousarray(a[k].reshape(4, 1)) for a in schedule) for k in range(len(schedule.pose))]
+    period = float(period_s)
+
+    def control_step(state: HilControllerState, theta: np.ndarray, t_s: float):
+        pose, velocity, feedforward, kp, zeta = rows[min(max(int(round(t_s / period)), 0), len(rows) - 1)]
+        ctrl, packed = cycle_jit(state.ctrl, theta, pose, velocity, feedforward, kp, zeta)
+        packed = _checked(np.asarray(packed), theta, t_s, config)
+        return HilControllerState(ctrl, packed[4:8], float(packed[8]), pose, packed[10:12]), packed[:4]
 
     return init_state, control_step
