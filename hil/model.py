@@ -1,8 +1,9 @@
 """The ragnar_jax model in the HIL: the plant behind the virtual drives, and the controller.
 
 - ``RagnarPlant`` implements ``hil.virtual.ArmPlant`` on the reduced dynamics: RK4 substeps of
-  at most ``dt_s`` (one jitted substep per parameter set), an external wrench and optionally a
-  compliant object under the tool (``ragnar_jax.contact``), theta = IK of the pose. A step that leaves the reachable set (an arm at full stretch) raises
+  at most ``dt_s`` (one jitted substep per parameter set), an external wrench, optionally a
+  compliant object under the tool (``ragnar_jax.contact``) and a carried part, theta = IK of the
+  pose. A step that leaves the reachable set (an arm at full stretch) raises
   ``PlantLeftReachableSet`` and keeps the last valid state.
 - ``make_controller`` builds the ``(init_state, control_step)`` pair that ``hil.loop.Runner``
   takes: ragnar_jax's ``control_update`` with B = 1, jitted once, its state carried explicitly,
@@ -28,10 +29,10 @@ import numpy as np
 
 import ragnar_jax as rj
 from ragnar_jax import soa_model
-from ragnar_jax.contact import Contact, check_contact, contact_wrench, wrench_components
+from ragnar_jax.contact import Contact, check_contact, wrench_components
 from ragnar_jax.controller import ControllerConfig, ControllerState, Gains, control_update, home_masses
 from ragnar_jax.controller import init_state as controller_init_state
-from ragnar_jax.integrate import plant_step, rk4
+from ragnar_jax.integrate import plant_step
 from ragnar_jax.io import params_digest
 from ragnar_jax.kinematics import explain_unreachable, singularity_from_blocks
 from ragnar_jax.types import RobotParams
@@ -91,23 +92,13 @@ def _at_rest(params: RobotParams, z, zd):
 
 
 def _contact_substep(params: RobotParams, contact: Contact, z, zd, tau, wrench, h):
-    """``_substep`` with the compliant object of ``ragnar_jax.contact`` pressing on the tool: its
-    wrench (a function of the pose and its rate) is added to ``wrench`` in every RK4 stage.
-    Returns (z, zd, packed (18,)): ``_substep``'s 17 and the object's normal force (N) after the step."""
-    ar = soa_model.arms(params)
-
-    def deriv(x):
-        pushed = wrench_components(params, contact, x[0], x[1])
-        total = tuple(wrench[k] + pushed[k] for k in range(4))
-        acc, disc = soa_model.acceleration(params, ar, x[0], x[1], tau, total)
-        return (x[1], acc), disc
-
-    (z1, zd1), discs = rk4(deriv, (tuple(z), tuple(zd)), h)
-    force = wrench_components(params, contact, z1, zd1)[2]
-    z1, zd1 = jnp.stack(z1), jnp.stack(zd1)
-    theta, theta_dot = _joint_state(params, ar, z1, zd1)
-    ok = (jnp.min(discs) >= 0) & jnp.all(jnp.isfinite(z1)) & jnp.all(jnp.isfinite(zd1))
-    return z1, zd1, jnp.concatenate([z1[:, 0], zd1[:, 0], theta, theta_dot, ok[None].astype(z1.dtype), force])
+    """``_substep`` with the compliant object of ``ragnar_jax.contact`` under the tool: its wrench
+    at the step's start is added to ``wrench`` and held over the step (as ``ragnar_jax.tracking``
+    steps its plant). Returns (z, zd, packed (18,)): ``_substep``'s 17 and the object's normal
+    force (N) over the step."""
+    pushed = wrench_components(params, contact, tuple(z), tuple(zd))
+    z1, zd1, packed = _substep(params, z, zd, tau, jnp.stack([wrench[k] + pushed[k] for k in range(4)]), h)
+    return z1, zd1, jnp.concatenate([packed, pushed[2]])
 
 
 _at_rest_jit = jax.jit(_at_rest)
@@ -132,6 +123,21 @@ def _substep_for(params: RobotParams, contact: Contact | None = None) -> Callabl
     return fn
 
 
+class Carried(NamedTuple):
+    """A part the platform carries: mass_kg added to the effector mass for the substeps that
+    start in [from_s, until_s) of plant time."""
+
+    mass_kg: float
+    from_s: float
+    until_s: float
+
+
+def with_effector_mass(params: RobotParams, extra_kg) -> RobotParams:
+    """The robot with ``extra_kg`` more at the effector (a carried part, as ``simulate`` adds a payload)."""
+    inr = params.inertia
+    return params._replace(inertia=inr._replace(effector_mass=inr.effector_mass + extra_kg))
+
+
 class RagnarPlant:
     """The Ragnar as the drives see it (``hil.virtual.ArmPlant``), on ragnar_jax's dynamics.
 
@@ -140,12 +146,14 @@ class RagnarPlant:
     dt_s, as ``simulate`` does). Arrays in and out are (4,), arm side, SI units. The jitted
     substep is compiled here (once per parameter set and object).
 
-    contact: a ``ragnar_jax.contact.Contact``, the compliant object under the tool; its wrench
-    acts in every RK4 stage, and ``contact_log`` holds (time s, normal force N) after every
-    substep, from (0, the force at the start) on (None without a contact).
+    contact: a ``ragnar_jax.contact.Contact``, the compliant object under the tool; its wrench at
+    the start of every substep acts over it, and ``contact_log`` holds (start time s, normal
+    force N) of every substep (None without a contact). carried: a ``Carried`` part (a second
+    substep, compiled here too, runs while it is held).
     """
 
-    def __init__(self, params: RobotParams, pose, pose_dot=None, dt_s: float = 1e-3, contact: Contact | None = None):
+    def __init__(self, params: RobotParams, pose, pose_dot=None, dt_s: float = 1e-3, contact: Contact | None = None,
+                 carried: Carried | None = None):
         if not dt_s > 0:
             raise ValueError(f"dt_s must be positive, got {dt_s}")
         pose = np.asarray(pose, dtype=np.float64).reshape(4)
@@ -163,10 +171,13 @@ class RagnarPlant:
         self._wrench = _col(np.zeros(4))
         self._unpack(np.asarray(_at_rest_jit(self.params, self._z, self._zd)))
         self._substep(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)  # compiles it, result unused
-        self.contact_log: list[tuple[float, float]] | None = None
-        if self.contact is not None:
-            force = float(np.asarray(contact_wrench(self.params, self.contact, self._pose, self._pose_dot))[2])
-            self.contact_log = [(0.0, force)]
+        self.contact_log: list[tuple[float, float]] | None = None if self.contact is None else []
+        self.carried, self._loaded = carried, None
+        if carried is not None:
+            if not (math.isfinite(carried.mass_kg) and carried.mass_kg >= 0 and carried.from_s <= carried.until_s):
+                raise ValueError(f"carried: expected a mass >= 0 kg over from_s <= until_s, got {carried}")
+            self._loaded = _substep_for(with_effector_mass(params, float(carried.mass_kg)), self.contact)
+            self._loaded(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)
 
     # ArmPlant
     def theta(self) -> np.ndarray:
@@ -206,7 +217,9 @@ class RagnarPlant:
     def _run(self, tau_arm, h: float, n: int) -> None:
         tau = np.asarray(tau_arm, dtype=np.float64).reshape(4, 1)
         for _ in range(n):
-            z, zd, packed = self._substep(self._z, self._zd, tau, self._wrench, h)
+            c = self.carried
+            held = c is not None and c.from_s - 1e-9 <= self.time_s < c.until_s - 1e-9
+            z, zd, packed = (self._loaded if held else self._substep)(self._z, self._zd, tau, self._wrench, h)
             packed = np.asarray(packed)
             if packed[16] != 1.0:
                 margin = np.asarray(rj.inverse_kinematics(self.params, self._pose).margin)
@@ -215,11 +228,11 @@ class RagnarPlant:
                               f"pose {np.round(self._pose, 5).tolist()} crossed an arm's full stretch (arm "
                               f"{arm + 1} was {1e3 * margin[arm]:.2f} mm inside its reach) or became non-finite")
                 raise PlantLeftReachableSet(self.error)
+            if self.contact_log is not None:
+                self.contact_log.append((self.time_s, float(packed[17])))
             self._z, self._zd = z, zd
             self._unpack(packed)
             self.time_s += h
-            if self.contact_log is not None:
-                self.contact_log.append((self.time_s, float(packed[17])))
 
 
 # ---- controller ----------------------------------------------------------------------------

@@ -97,10 +97,11 @@ class VirtualResult:
     cycles: int = 0  # SYNCs seen
     states: list[tuple[int, str, int]] = field(default_factory=list)  # (node id, CiA 402 state, target torque)
     pinned: str = ""
+    contact_log: list[tuple[float, float]] | None = None  # the plant's (time s, contact force N), with a contact
 
 
 def _drives_process(conn, ready, failed, stop, result, params, start_pose, config, dt_s, wrench, wrench_at_cycle,
-                    cpu, switch_interval_s) -> None:
+                    cpu, switch_interval_s, contact=None) -> None:
     """The virtual drives, in their own process, until ``stop`` is set."""
     pinned = pin_to_cpu(cpu) if cpu is not None else ""
     setup_process(switch_interval_s)
@@ -112,7 +113,7 @@ def _drives_process(conn, ready, failed, stop, result, params, start_pose, confi
     bus = PipeBus(conn, "drives")
     out = VirtualResult(pinned=pinned)
     try:
-        plant = RagnarPlant(params, start_pose, dt_s=dt_s)
+        plant = RagnarPlant(params, start_pose, dt_s=dt_s, contact=contact)
         robot = VirtualRagnar(bus, plant, config)
         if wrench is not None:
             robot.set_wrench(np.asarray(wrench), at_cycle=wrench_at_cycle)
@@ -125,6 +126,7 @@ def _drives_process(conn, ready, failed, stop, result, params, start_pose, confi
         out.errors, out.plant_error, out.cycles = list(robot.errors), robot.plant_error, robot.cycle + 1
         targets = robot.target_torque_permille()
         out.states = [(n, robot.state(n), int(targets[i])) for i, n in enumerate(config.node_ids)]
+        out.contact_log = plant.contact_log
     except Exception as exc:  # reported to the host, which raises it
         out.errors.append(f"virtual drives' process: {exc!r}")
         failed.set()
@@ -135,12 +137,13 @@ def _drives_process(conn, ready, failed, stop, result, params, start_pose, confi
 
 
 class VirtualRagnarProcess:
-    """``VirtualRagnar`` around ``RagnarPlant(params, start_pose, dt_s)`` in a child process;
+    """``VirtualRagnar`` around ``RagnarPlant(params, start_pose, dt_s, contact)`` in a child process;
     ``host_bus`` is the host's end of the link. ``cpu`` pins the child to that CPU (None: not
     pinned). ``stop()`` (or leaving the ``with``) ends the child and fills ``result``."""
 
     def __init__(self, params, start_pose, config, dt_s: float = 1e-3, wrench=None, wrench_at_cycle: int | None = None,
-                 cpu: int | None = None, switch_interval_s: float = 1e-4, start_timeout_s: float = 120.0):
+                 cpu: int | None = None, switch_interval_s: float = 1e-4, start_timeout_s: float = 120.0,
+                 contact=None):
         import jax
 
         params = jax.tree_util.tree_map(np.asarray, params)  # plain arrays across the process boundary
@@ -152,7 +155,7 @@ class VirtualRagnarProcess:
             args=(drives_end, self._ready, self._failed, self._stop, self._result, params,
                   np.asarray(start_pose, np.float64),
                   config, dt_s, None if wrench is None else np.asarray(wrench, np.float64), wrench_at_cycle, cpu,
-                  switch_interval_s))
+                  switch_interval_s, None if contact is None else jax.tree_util.tree_map(np.asarray, contact)))
         self._child.start()
         drives_end.close()
         self.host_bus = PipeBus(host_end, "host")

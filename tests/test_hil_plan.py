@@ -77,17 +77,74 @@ def test_the_virtual_robot_presses_on_the_plans_object(params):
     contact = object_at(params, PICK)  # its top 2 mm above the tool tip at PICK, k = 1000 N/m
     start, reference = PICK + [0.0, 0.0, 0.004, 0.0], PICK + [0.0, 0.0, -0.001, 0.0]
     plant = RagnarPlant(params, start, dt_s=PERIOD, contact=contact)
-    assert plant.contact_log == [(0.0, 0.0)]
+    assert plant.contact_log == []
     gains = Gains(np.array([400.0, 400.0, 1000.0, 5.0]), np.full(4, 0.8), "mass")
     init_state, control_step = make_controller(params, gains, PERIOD, reference=reference)
     state = init_state(plant.theta())
     for k in range(800):
         state, tau = control_step(state, plant.theta(), k * PERIOD)
         plant.step(tau, PERIOD)
+    expected = np.asarray(contact_wrench(params, contact, plant.pose(), plant.pose_dot()))
+    plant.step(tau, PERIOD)  # the force of a substep is the object's at its start
     t, force = np.asarray(plant.contact_log).T
     np.testing.assert_allclose(t, np.arange(801) * PERIOD, atol=1e-12)
+    assert force[-1] == pytest.approx(float(expected[2]), rel=1e-12)
     k_obj = float(contact.stiffness)
     assert force[0] == 0.0 and force.max() > 0.5
     assert force[-1] == pytest.approx(1000.0 * k_obj / (1000.0 + k_obj) * 0.003, rel=0.01)
-    expected = np.asarray(contact_wrench(params, contact, plant.pose(), plant.pose_dot()))
-    assert force[-1] == pytest.approx(float(expected[2]), rel=1e-9)
+
+
+def _gravity_force(params, pose):
+    """g(z) (4,): the task-space force that holds the platform at pose."""
+    tm = soa_model.terms(params, soa_model.arms(params), col(pose), np.zeros((4, 1)))
+    return np.array([float(g[0]) for g in tm.gravity])
+
+
+def _hold_schedule(params, pose, n):
+    return Schedule(pose=np.tile(pose, (n, 1)), velocity=np.zeros((n, 4)),
+                    feedforward=np.tile(_gravity_force(params, pose), (n, 1)),
+                    kp=np.tile([300.0, 300.0, 400.0, 2.0], (n, 1)), zeta=np.full((n, 4), 0.8))
+
+
+def _lockstep(params, tmp_path, init_state, control_step, start, n_cycles, bound, wrench=None, at_cycle=0,
+              contact=None, name="run"):
+    channel = f"hil-plan-{uuid.uuid4().hex}"
+    buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
+    plant = RagnarPlant(params, start, dt_s=PERIOD, contact=contact)
+    robot = VirtualRagnar(buses[0], plant, VirtualConfig(mode="lockstep", period_s=PERIOD))
+    config = RunnerConfig(period_s=PERIOD, paced=False, drive=drive_settings(),
+                          safety=SafetyConfig(tracking_bound=bound), signal_log=tmp_path / f"{name}.npz")
+    try:
+        robot.start()
+        if wrench is not None:
+            robot.set_wrench(np.asarray(wrench, dtype=np.float64), at_cycle=at_cycle)
+        report = Runner(buses[1], config, control_step, init_state, reference_of=reference_from_state).run(
+            n_cycles * PERIOD)
+    finally:
+        robot.stop()
+        for bus in buses:
+            bus.shutdown()
+    return report, np.load(tmp_path / f"{name}.npz"), plant
+
+
+def test_a_tracking_error_beyond_the_bound_trips_at_the_first_cycle_beyond_it(params, tmp_path):
+    """A 1 N push in x at cycle 20 on the virtual robot (lockstep) deflects it ~3 mm from the held
+    reference: a 1 mm bound trips, at the first logged cycle beyond it, naming x, and the drives
+    end disabled; a 10 mm bound runs to the end (the same push, the same log up to the trip)."""
+    n = 150
+    init_state, control_step = make_tracking_controller(params, "mass", PERIOD, _hold_schedule(params, PICK, n))
+    push = dict(wrench=[1.0, 0.0, 0.0, 0.0], at_cycle=20)
+    tight, log, _ = _lockstep(params, tmp_path, init_state, control_step, PICK, n, (1e-3, 1e-3, 1e-3, 0.05),
+                              name="tight", **push)
+    loose, free, _ = _lockstep(params, tmp_path, init_state, control_step, PICK, n, (1e-2, 1e-2, 1e-2, 0.5),
+                               name="loose", **push)
+    assert loose.clean and loose.trip is None and loose.cycles == n, loose.summary()
+    np.testing.assert_array_equal(free["reference"], np.tile(PICK, (n, 1)))
+    error = np.abs(free["pose"] - free["reference"])
+    assert error[:, 0].max() > 2e-3  # the push does move it beyond the tight bound
+    first = int(np.argmax(error[:, 0] > 1e-3))
+    assert tight.trip is not None and tight.trip.startswith("tracking error x +"), tight.summary()
+    assert "beyond the bound 1 mm" in tight.trip
+    assert tight.cycles == first and len(log["pose"]) == first + 1  # the tripping cycle is logged, its torque not sent
+    np.testing.assert_array_equal(log["pose"], free["pose"][:first + 1])
+    assert tight.shutdown is not None and tight.shutdown.all_power_off
