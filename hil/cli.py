@@ -1,6 +1,6 @@
 """``ragnar hil``: run designed gains on the robot's drives, or on the virtual Ragnar.
 
-    ragnar hil (--gains gains.toml | --excite excite.toml)
+    ragnar hil (--gains gains.toml | --excite excite.toml | --plan plan.toml [--tracking-bound X Y Z PHI])
                [--interface socketcan --channel can0 --bitrate 1000000 | --virtual [--virtual-params P]]
                [--duration 10] [--period-ms 1] [--dry-run] [--log run.blf] [--signals run.npz]
                [--params robot.toml] [--force] [--wrench FX FY FZ MPHI] [--wrench-at S]
@@ -21,6 +21,18 @@ pose: the spec's stiff gains follow its multi-sine from its centre, where the ro
 (the virtual one starts there), for the spec's duration; its reference is checked against the
 workspace box and the spec's singularity margins before anything is sent. ``ragnar identify``
 reads the signal log (``--signals``).
+
+``--plan PLAN`` (``schema = "ragnar-plan/1"``, from ``ragnar plan``) runs a pick-and-place cycle:
+the plan is loaded and checked (``ragnar_jax.io.load_plan``: schema, timing, workspace box,
+singularity margins) before a frame is sent, sampled at the run's period (which must be the
+plan's), and each cycle streams the reference pose and velocity, the model feedforward and the
+phase's kp and zeta to the tracking controller (``hil.plan``). The robot must stand within
+``hil.excite.START_TOLERANCE`` of the plan's first waypoint (the virtual one starts there); the
+run does not move it there. Beside the gains file's checks, the estimate more than the tracking
+bound from the cycle's reference trips (``--tracking-bound``, else from the plan file's worst
+tracking error, see ``hil.plan.tracking_bound``). The virtual robot presses on the plan's object
+and carries its part; at the end the place error and the peak contact force read from the
+signal log are printed beside the offline simulation and the plan file's own figures.
 
 Everything is checked before a frame is sent: the gains file must parse, its control period must
 equal ``--period-ms`` and its robot parameters (sha256) those of ``--params`` (``--force``
@@ -65,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     task.add_argument("--gains", help="gains file (schema ragnar-gains/2 or /1, from `ragnar tune`): hold a pose")
     task.add_argument("--excite", metavar="SPEC",
                       help="excitation spec (schema ragnar-excite/1): run an identification excitation")
+    task.add_argument("--plan", help="plan file (schema ragnar-plan/1, from `ragnar plan`): run its pick-and-place "
+                                     "cycle, streaming the reference and the impedance schedule")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--virtual", action="store_true", help="run the virtual Ragnar instead of the drives")
     where.add_argument("--interface", help="python-can interface (socketcan, pcan, kvaser, ...); default: "
@@ -105,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the pose at power on, m/rad: the pose estimate starts from it instead of the cold start "
                         "(needed where the arm angles fit two poses, near the singular band); with --virtual the "
                         "virtual robot starts there (default: cold start; the virtual robot at home 0 0 -0.45 0)")
+    p.add_argument("--tracking-bound", type=float, nargs=4, metavar=("X", "Y", "Z", "PHI"),
+                   help="with --plan: the largest |estimate - reference| per axis, m and rad, beyond which the run "
+                        "trips (default: from the plan file's worst tracking error, see hil.plan)")
     virtual = p.add_argument_group("virtual Ragnar (with --virtual)")
     virtual.add_argument("--realtime", action="store_true", help="real-time plant and paced loop (default: "
                                                                   "lockstep, deterministic)")
@@ -119,13 +136,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check_args(args: argparse.Namespace) -> None:
+    if args.plan is not None:
+        for flag, value in (("--duration", args.duration is not None), ("--wrench", args.wrench is not None)):
+            if value:
+                raise Refused(f"{flag} does not apply to --plan (the plan sets its duration; the virtual robot's load "
+                              "is the plan's object and part)")
+        if args.tracking_bound is not None and not all(math.isfinite(b) and b > 0 for b in args.tracking_bound):
+            raise Refused(f"--tracking-bound must be 4 bounds > 0 (x, y, z m, phi rad), got {args.tracking_bound}")
+    elif args.tracking_bound is not None:
+        raise Refused("--tracking-bound applies to --plan only")
     if args.excite is not None:
         for flag, value in (("--duration", args.duration is not None), ("--wrench", args.wrench is not None),
                             ("--compensated-delay-ms", args.compensated_delay_ms is not None),
                             ("--velocity-cutoff-hz", args.velocity_cutoff_hz is not None)):
             if value:
                 raise Refused(f"{flag} does not apply to --excite (the spec sets its duration and controller)")
-    elif args.duration is None:
+    elif args.duration is None and args.plan is None:
         args.duration = 10.0
     if not args.virtual:
         for flag, value in (("--realtime", args.realtime), ("--wrench", args.wrench is not None),
@@ -155,9 +181,10 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def load_inputs(args: argparse.Namespace):
-    """(params, gains file, params source), checked against the run; Refused says why not."""
+    """(params, gains file, params source), checked against the run; Refused says why not. With
+    --plan the plan file is ``args.plan_file`` and the duration its length."""
     import ragnar_jax as rj
-    from ragnar_jax.io import load_gains, load_params, params_digest
+    from ragnar_jax.io import load_gains, load_params, load_plan, params_digest
 
     from ragnar_jax.io import load_excitation
 
@@ -169,14 +196,25 @@ def load_inputs(args: argparse.Namespace):
             spec = load_excitation(args.excite)
             args.duration = spec.duration_s
             gf = excitation_gains_file(params, spec, command="ragnar hil --excite " + args.excite)
+        elif args.plan is not None:
+            from hil.plan import plan_gains_file
+
+            args.plan_file = load_plan(args.plan, params)
+            gf = plan_gains_file(params, args.plan_file, command="ragnar hil --plan " + args.plan)
         else:
             gf = load_gains(args.gains)
     except ValueError as err:
         raise Refused(str(err)) from None
     period_s = args.period_ms / 1e3
-    if args.excite is not None and abs(gf.control_period_s - period_s) > 1e-9 * period_s:
-        raise Refused(f"{args.excite} runs at a {1e3 * gf.control_period_s:g} ms control period (period_s), this run "
+    streamed = args.excite if args.excite is not None else args.plan
+    if streamed is not None and abs(gf.control_period_s - period_s) > 1e-9 * period_s:
+        field = "period_s" if args.excite is not None else "control_period_s"
+        raise Refused(f"{streamed} runs at a {1e3 * gf.control_period_s:g} ms control period ({field}), this run "
                       f"is {args.period_ms:g} ms (--period-ms): run at --period-ms {1e3 * gf.control_period_s:g}")
+    if args.plan is not None:
+        from ragnar_jax.plan import sample_times
+
+        args.duration = len(sample_times(args.plan_file.plan, period_s)) * period_s
     if abs(gf.control_period_s - period_s) > 1e-9 * period_s:
         raise Refused(
             f"{args.gains} was designed for a {1e3 * gf.control_period_s:g} ms control period, this run is "
@@ -185,7 +223,7 @@ def load_inputs(args: argparse.Namespace):
     source = "the built-in robot" if args.params is None else args.params
     digest = params_digest(params)
     if gf.params_sha256 != digest:
-        msg = (f"{args.gains} was designed for robot parameters sha256 {gf.params_sha256[:12]}..., "
+        msg = (f"{args.gains or args.plan} was designed for robot parameters sha256 {gf.params_sha256[:12]}..., "
                f"{source} has {digest[:12]}...")
         if not args.force:
             raise Refused(msg + ": give the parameter file it was designed with (--params), or --force")
@@ -255,13 +293,22 @@ def runner_config(args: argparse.Namespace, params, gf):
                                 workspace=WorkspaceBox(tuple(gf.workspace_lower), tuple(gf.workspace_upper)),
                                 serial_margin=float(gf.serial_margin), parallel_margin=float(gf.parallel_margin),
                                 delay_range_s=(float(min(gf.delays_s)), float(max(gf.delays_s))),
-                                compensated_delay_s=compensated),
+                                compensated_delay_s=compensated, tracking_bound=_tracking_bound(args)[0]),
             can_log=args.log, signal_log=args.signals,
             spin_s=args.period_ms / 1e3 if args.busy_wait else RunnerConfig.spin_s)
         config.check()
     except (ConfigError, ValueError) as err:
         raise Refused(str(err)) from None
     return config
+
+
+def _tracking_bound(args: argparse.Namespace):
+    """(bound, its source) of a --plan run, (None, None) otherwise."""
+    if args.plan is None:
+        return None, None
+    from hil.plan import tracking_bound
+
+    return tracking_bound(args.plan_file, args.tracking_bound)
 
 
 def _open_bus(args: argparse.Namespace):
@@ -330,18 +377,22 @@ def _run(args: argparse.Namespace) -> int:
 
     setup(sync_dispatch=True)
     import ragnar_jax as rj
-    from hil.loop import Runner
-    from hil.model import make_controller
+    from hil.loop import Runner, reference_from_state
+    from hil.model import EstimateLost, make_controller
 
     params, gf, source = load_inputs(args)
     config = runner_config(args, params, gf)
     period_s = config.period_s
-    spec = None
+    spec = plan_file = None
     if args.excite is not None:
         from ragnar_jax.io import load_excitation
 
         spec = load_excitation(args.excite)
-    default_start = rj.HOME_POSE if spec is None else spec.centre
+    if args.plan is not None:
+        from hil.plan import start_of
+
+        plan_file = args.plan_file
+    default_start = (rj.HOME_POSE if spec is None else spec.centre) if plan_file is None else start_of(plan_file.plan)
     start_pose = np.asarray(args.start_pose if args.start_pose is not None else default_start, dtype=np.float64)
     if args.start_pose is not None or args.virtual:
         reason = rj.explain_unreachable(params, start_pose)
@@ -352,22 +403,38 @@ def _run(args: argparse.Namespace) -> int:
     for difference in differences:
         print(f"ragnar hil: warning: this run differs from the verified design: {difference}", file=sys.stderr)
     # compile the controller (and the plant) before any frame is sent
+    sampled = None
     try:
         if spec is not None:
             from hil.excite import excitation_controller
 
             init_state, control_step, _ = excitation_controller(params, spec, controller.fk_iterations)
+        elif plan_file is not None:
+            from hil.plan import plan_controller
+
+            init_state, control_step, sampled = plan_controller(params, plan_file, period_s, controller, compensated)
         else:
             init_state, control_step = make_controller(params, gf.gains, period_s, config=controller,
                                                        start_guess=args.start_pose, compensated_delay_s=compensated)
     except ValueError as err:
         raise Refused(str(err)) from None
     theta_warm = np.asarray(rj.inverse_kinematics(params, start_pose).theta, dtype=np.float64)
-    control_step(init_state(theta_warm), theta_warm, 0.0)
+    try:
+        control_step(init_state(theta_warm), theta_warm, 0.0)
+    except EstimateLost as err:
+        if spec is None and plan_file is None:
+            raise
+        raise Refused(f"--start-pose: {err}") from None
 
     law = gf.gains.damping_law
-    what = f"gains {args.gains}" if spec is None else f"excitation {args.excite} ({spec.duration_s:g} s multi-sine)"
-    print(f"ragnar hil: {what} (kp {np.asarray(gf.gains.kp).tolist()}, zeta "
+    if plan_file is not None:
+        plan = plan_file.plan
+        what = (f"plan {args.plan} ({len(sampled.t)} cycles, {float(plan.duration):.3f} s, phases "
+                f"{', '.join(plan.phase_names)}; payload {float(plan.payload):g} kg) (first phase's")
+    else:
+        what = (f"gains {args.gains}" if spec is None else
+                f"excitation {args.excite} ({spec.duration_s:g} s multi-sine)") + " ("
+    print(f"ragnar hil: {what} kp {np.asarray(gf.gains.kp).tolist()}, zeta "
           f"{np.asarray(gf.gains.zeta).tolist()}, {law} law) on {source}; "
           f"{describe_controller(controller, compensated)}; "
           f"period {args.period_ms:g} ms, {args.duration:g} s; torque limit {config.safety.torque_limit_permille} per "
@@ -378,24 +445,34 @@ def _run(args: argparse.Namespace) -> int:
     checked = (f"checked: the median of the last {safety.delay_window_cycles} cycles" if config.paced
                else "not checked: lockstep is not paced")
     delays = f"verified delays [{1e3 * safety.delay_range_s[0]:g}, {1e3 * safety.delay_range_s[1]:g}] ms ({checked})"
-    print(f"ragnar hil: validity: workspace box, singularity margins {margins}; {delays}", flush=True)
+    bound, bound_source = _tracking_bound(args)
+    tracking = "" if bound is None else (
+        f"; tracking error bound {[round(1e3 * b, 3) for b in bound]} mm, mm, mm, mrad ({bound_source})")
+    print(f"ragnar hil: validity: workspace box, singularity margins {margins}; {delays}{tracking}", flush=True)
+    reference_of = None if plan_file is None else reference_from_state
 
     with tempfile.TemporaryDirectory(prefix="ragnar-hil-") as tmp:
-        if args.virtual and config.signal_log is None:
+        if (args.virtual or plan_file is not None) and config.signal_log is None:
             config = dataclasses.replace(config, signal_log=Path(tmp) / "signals.npz")
         if args.virtual:
             return _run_virtual(args, params, gf, controller, compensated, config, start_pose, init_state,
-                                control_step)
+                                control_step, reference_of, sampled)
         bus = _open_bus(args)
         try:
             print(f"ragnar hil: bus {bus.channel_info}; node ids {list(config.node_ids)}", flush=True)
-            report = Runner(bus, config, _announcing(control_step, args.dry_run), init_state).run(args.duration)
+            report = Runner(bus, config, _announcing(control_step, args.dry_run), init_state,
+                            reference_of=reference_of).run(args.duration)
         finally:
             bus.shutdown()
-        return _finish(report)
+        code = _finish(report)
+        if plan_file is not None and report.cycles:
+            for line in _plan_figures(params, plan_file, sampled, report.signal_log, None, None):
+                print(line)
+        return code
 
 
-def _run_virtual(args, params, gf, controller, compensated, config, start_pose, init_state, control_step) -> int:
+def _run_virtual(args, params, gf, controller, compensated, config, start_pose, init_state, control_step,
+                 reference_of=None, sampled=None) -> int:
     import can
 
     from hil.loop import Runner
@@ -405,8 +482,13 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
     period_s = config.period_s
     dt_s = period_s / math.ceil(period_s / 1e-3 - 1e-9)  # substeps of at most 1 ms that divide the period
     wrench = np.asarray(args.wrench if args.wrench is not None else DEFAULT_WRENCH, dtype=np.float64)
-    if args.excite is not None:
+    contact = carried = None
+    if args.excite is not None or args.plan is not None:
         wrench = np.zeros(4)
+    if args.plan is not None:
+        from hil.plan import carried_part
+
+        contact, carried = args.plan_file.plan.contact, carried_part(args.plan_file.plan)
     k_wrench = int(round(args.wrench_at / period_s))
     mode = "realtime" if args.realtime else "lockstep"
     plant_params = params
@@ -425,23 +507,27 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
     announce = (f"ragnar hil: virtual Ragnar ({mode}){own} at pose {start_pose.tolist()}; "
                 + ("dry run: no gravity, no wrench" if args.dry_run else
                    f"wrench {wrench.tolist()} from {k_wrench * period_s:.3f} s"))
+    if contact is not None:
+        announce += (f"; the plan's object (k {float(contact.stiffness):g} N/m, c {float(contact.damping):g} N s/m, "
+                     f"top at z {float(contact.surface_height):.4f} m) and part ({carried.mass_kg:g} kg from "
+                     f"{carried.from_s:.3f} to {carried.until_s:.3f} s)")
     if mode == "realtime":  # the drives in a second process: one interpreter lock would stall both by ms
         from hil.pipebus import VirtualRagnarProcess
 
         try:
             robot = VirtualRagnarProcess(plant_params, start_pose, virtual, dt_s=dt_s, wrench=wrench,
-                                         wrench_at_cycle=k_wrench)
+                                         wrench_at_cycle=k_wrench, contact=contact, carried=carried)
         except RuntimeError as err:
             raise Refused(str(err)) from None
         try:
             print(announce + " (drives in a second process)", flush=True)
             report = Runner(robot.host_bus, config, _announcing(control_step, args.dry_run),
-                            init_state).run(args.duration)
+                            init_state, reference_of=reference_of).run(args.duration)
         finally:
             result = robot.stop()
-        states, plant_error = result.states, result.plant_error
+        states, plant_error, contact_log = result.states, result.plant_error, result.contact_log
     else:
-        plant = RagnarPlant(plant_params, start_pose, dt_s=dt_s)
+        plant = RagnarPlant(plant_params, start_pose, dt_s=dt_s, contact=contact, carried=carried)
         channel = f"ragnar-hil-{uuid.uuid4().hex}"
         robot_bus = can.Bus(interface="virtual", channel=channel)
         host_bus = can.Bus(interface="virtual", channel=channel)
@@ -450,14 +536,15 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
             robot.start()
             robot.set_wrench(wrench, at_cycle=k_wrench)
             print(announce, flush=True)
-            report = Runner(host_bus, config, _announcing(control_step, args.dry_run), init_state).run(args.duration)
+            report = Runner(host_bus, config, _announcing(control_step, args.dry_run), init_state,
+                            reference_of=reference_of).run(args.duration)
         finally:
             robot.stop()
             targets = robot.target_torque_permille()
             states = [(n, robot.state(n), int(targets[i])) for i, n in enumerate(config.node_ids)]
             robot_bus.shutdown()
             host_bus.shutdown()
-        plant_error = robot.plant_error
+        plant_error, contact_log = robot.plant_error, plant.contact_log
     code = _finish(report)
     print("virtual drives: " + "; ".join(f"node {n} {s}, target torque {t}" for n, s, t in states))
     if plant_error:
@@ -468,7 +555,56 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
         for line in _compare(params, gf, controller, compensated, start_pose, wrench, k_wrench, period_s, dt_s,
                              report.signal_log, report.cycles):
             print(line)
+    if args.plan is not None and report.cycles:
+        offline = dict(params=plant_params, controller_params=params, controller=controller,
+                       compensated_s=compensated, dt_s=dt_s, realtime=mode == "realtime")
+        for line in _plan_figures(params, args.plan_file, sampled, report.signal_log, contact_log, offline):
+            print(line)
     return code
+
+
+def _plan_figures(params, plan_file, sampled, signals_path: Path, contact_log, offline) -> list[str]:
+    """The place error and peak contact force of the run, read from its signal log (the virtual
+    plant's contact force is added to it as ``contact_force_n``), beside the offline simulation
+    of the same run (``offline``: the virtual robot's) and the plan file's own figures."""
+    from hil.plan import contact_per_cycle, log_figures
+
+    signals = dict(np.load(signals_path))
+    n = len(signals["t_s"])
+    plan = plan_file.plan
+    if contact_log is not None:
+        signals["contact_force_n"] = contact_per_cycle(contact_log, float(signals["meta_period_s"]), n)
+        np.savez(signals_path, **signals)
+    hil = log_figures(params, plan, sampled, signals["pose"], signals.get("contact_force_n"))
+    force = ("not measured (no force sensor)" if contact_log is None else
+             f"{hil.peak_force_n:.3f} N (the virtual plant's)")
+    lines = [f"plan figures from the signal log (pose estimate; {n} cycles, {hil.release_cycles} in release): "
+             f"place error {1e3 * hil.place_error_m:.3f} mm, peak contact force {force}, largest tracking "
+             f"error {1e3 * hil.tracking_error_m:.3f} mm"]
+    if offline is not None:
+        lines.extend(_offline_plan(plan, offline, n))
+    metrics = plan_file.metrics
+    stated = [f"{label} {scale * metrics[key]:.3f} {unit}" for key, label, scale, unit in (
+        ("worst_place_error_m", "worst place error", 1e3, "mm"), ("worst_peak_force_n", "worst peak force", 1.0, "N"),
+        ("worst_tracking_error_m", "worst tracking error", 1e3, "mm")) if key in metrics]
+    lines.append("  the plan file's figures (its verification, over its held-out tasks, delays and payloads): "
+                 + ("; ".join(stated) if stated else "none stated"))
+    return lines
+
+
+def _offline_plan(plan, offline: dict, n_cycles: int) -> list[str]:
+    """The lockstep run's offline equivalent (``ragnar_jax.tracking.track``: the virtual robot's
+    parameters, no delay, quantised, the same controller, substep and cycles)."""
+    if offline["realtime"]:
+        return ["  offline simulation: compared in lockstep only (a real-time run's delay is not the offline one's)"]
+    from ragnar_jax.tracking import track
+
+    out = track(offline["params"], plan, delays=(0.0,), compensated_delay=offline["compensated_s"],
+                controller_params=offline["controller_params"], config=offline["controller"], quantise=True,
+                dt=offline["dt_s"], periods=n_cycles)
+    return [f"  offline simulation (ragnar_jax.tracking, no delay, quantised, {n_cycles} cycles): place error "
+            f"{1e3 * float(out.place_error[0]):.3f} mm (plant pose), peak contact force "
+            f"{float(out.peak_force[0]):.3f} N" + ("; it diverged" if bool(out.diverged[0]) else "")]
 
 
 def _finish(report) -> int:

@@ -19,10 +19,19 @@ from ragnar_jax.types import RobotParams
 
 from hil.model import EstimateLost, make_controller
 
-START_TOLERANCE = (0.005, 0.005, 0.005, 0.02)  # m, m, m, rad: how far from the centre a run may start
+START_TOLERANCE = (0.005, 0.005, 0.005, 0.02)  # m, m, m, rad: how far from a streamed reference's start a run may start
 # The excitation's gains are not designed over bus delays; the runner holds it to the range
 # `ragnar tune` verifies by default.
 EXCITATION_DELAYS_S = (0.0, 0.02)
+
+
+def require_start(pose, start, what: str, where: str) -> None:
+    """EstimateLost unless the estimate ``pose`` (4,) is within START_TOLERANCE of ``start``
+    (4,), where a streamed reference begins: ``what`` says what starts there, ``where`` names it."""
+    start = np.asarray(start, dtype=np.float64)
+    if np.any(np.abs(np.asarray(pose) - start) > START_TOLERANCE):
+        raise EstimateLost(f"{what} {start.tolist()}, the robot is at {np.round(pose, 4).tolist()} (allowed "
+                           f"{list(START_TOLERANCE)} m/rad); move it to {where} first")
 
 
 def excitation_gains(spec: ExcitationSpec) -> Gains:
@@ -60,11 +69,7 @@ def excitation_controller(params: RobotParams, spec: ExcitationSpec, fk_iteratio
 
     def init_state(theta0):
         state = init_inner(theta0)
-        off = np.abs(state.pose - centre)
-        if np.any(off > START_TOLERANCE):
-            raise EstimateLost(f"the excitation starts at its centre {centre.tolist()}, the robot is at "
-                               f"{np.round(state.pose, 4).tolist()} (allowed {list(START_TOLERANCE)} m/rad); "
-                               "move it to the centre first")
+        require_start(state.pose, centre, "the excitation starts at its centre", "the centre")
         return state
 
     def control_step(state, theta, t_s):

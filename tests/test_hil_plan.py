@@ -5,7 +5,10 @@ a full cycle on the virtual robot matches the offline simulation's place error."
 
 import logging
 import os
+import re
 import sys
+import time
+import tomllib
 import uuid
 
 import can
@@ -13,8 +16,10 @@ import jax
 import numpy as np
 import pytest
 
+import tomli_w
+
 import ragnar_jax as rj
-from ragnar_jax import soa_model
+from ragnar_jax import contact as ct, io, plan as pl, soa_model, trajectory as tr
 from ragnar_jax.contact import contact_wrench, object_at
 from ragnar_jax.controller import ControllerConfig, Gains, control_update, home_masses
 from ragnar_jax.controller import init_state as controller_init_state
@@ -22,12 +27,16 @@ from ragnar_jax.controller import init_state as controller_init_state
 sys.path.insert(0, os.path.dirname(__file__))
 from hil_rig import drive_settings  # noqa: E402
 
+from hil.cli import main  # noqa: E402
 from hil.loop import Runner, RunnerConfig, reference_from_state  # noqa: E402
 from hil.model import RagnarPlant, Schedule, make_controller, make_tracking_controller  # noqa: E402
 from hil.safety import SafetyConfig  # noqa: E402
 from hil.virtual import VirtualConfig, VirtualRagnar  # noqa: E402
 
 PICK = np.array([-0.13, -0.10, -0.45, 0.0])
+# A short cycle that stays well clear of the singular surface (a count moves phi < 3 mrad at
+# both ends), so the quantised runs stay comparable to the end.
+PLACE = np.array([-0.12, 0.0, -0.45, 0.0])
 PERIOD = 1e-3
 col = lambda x: np.asarray(x, dtype=np.float64).reshape(4, 1)  # noqa: E731
 
@@ -148,3 +157,116 @@ def test_a_tracking_error_beyond_the_bound_trips_at_the_first_cycle_beyond_it(pa
     assert tight.cycles == first and len(log["pose"]) == first + 1  # the tripping cycle is logged, its torque not sent
     np.testing.assert_array_equal(log["pose"], free["pose"][:first + 1])
     assert tight.shutdown is not None and tight.shutdown.all_power_off
+
+
+# ---- ragnar hil --plan ----------------------------------------------------------------------
+
+PLAN_PERIOD = 2e-3
+
+
+@pytest.fixture(scope="module")
+def plan_path(params, tmp_path_factory):
+    cycle = tr.pick_and_place(PICK, PLACE, params=params)
+    plan = pl.build(cycle, ct.object_at(params, PICK),
+                    kp={"default": [400.0, 400.0, 400.0, 20.0], "contact": [80.0, 80.0, 60.0, 10.0]},
+                    zeta=0.7, payload=0.1, control_period=PLAN_PERIOD)
+    pf = io.PlanFile(plan, (0.0, 0.01, 0.02), (0.0, 0.5), io.params_digest(params), rj.__version__,
+                     "2026-12-16T00:00:00Z", "test", {"worst_place_error_m": 8e-4, "worst_peak_force_n": 4.0,
+                                                      "worst_tracking_error_m": 4e-3},
+                     ControllerConfig(cutoff_hz=60.0), 0.0)
+    path = tmp_path_factory.mktemp("plan") / "plan.toml"
+    io.save_plan(path, pf)
+    return path
+
+
+def _edited(plan_path, tmp_path, edit):
+    data = tomllib.loads(plan_path.read_text())
+    edit(data)
+    out = tmp_path / "bad.toml"
+    out.write_text(tomli_w.dumps(data))
+    return out
+
+
+def _across(d):  # the place on the other side of the parallel-singular surface
+    for k in (5, 6, 7):
+        d["waypoints"]["pose"][k][0] = 0.10
+
+
+PLAN_REFUSALS = {
+    "bad schema": (lambda d: d.update(schema="ragnar-plan/0"), "schema must be 'ragnar-plan/1'"),
+    "non-monotonic time": (lambda d: d["timing"]["phase_start_s"].__setitem__(3, 0.0), "is not monotonic"),
+    "nan": (lambda d: d["waypoints"]["pose"][3].__setitem__(0, float("nan")), "not finite"),
+    "out of the box": (lambda d: d["waypoints"]["pose"][5].__setitem__(0, 0.5), "outside the workspace box"),
+    "through a singularity": (_across, "crosses the parallel-singular surface"),
+}
+
+
+def _sniffed(argv):
+    """main(argv + a virtual bus) and every frame a sniffer on that bus saw."""
+    channel = f"hil-plan-{uuid.uuid4().hex}"
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    try:
+        code = main([*argv, "--interface", "virtual", "--channel", channel])
+        time.sleep(0.1)
+        seen = []
+        while (msg := sniffer.recv(0)) is not None:
+            seen.append(msg)
+    finally:
+        sniffer.shutdown()
+    return code, seen
+
+
+@pytest.mark.parametrize("case", list(PLAN_REFUSALS))
+def test_a_malformed_plan_is_refused_before_any_frame(plan_path, tmp_path, capsys, case):
+    edit, reason = PLAN_REFUSALS[case]
+    code, seen = _sniffed(["--plan", str(_edited(plan_path, tmp_path, edit)), "--period-ms", "2"])
+    err = capsys.readouterr().err
+    assert code == 2 and reason in err and "nothing was sent" in err, err
+    assert seen == []
+
+
+def test_a_plan_run_at_another_period_or_away_from_its_start_is_refused(plan_path, capsys):
+    code, seen = _sniffed(["--plan", str(plan_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and seen == [] and "runs at a 2 ms control period (control_period_s)" in err, err
+    start = np.asarray(tr.pick_and_place(PICK, PLACE).motion.waypoints[0])
+    away = [str(v) for v in start + [0.01, 0.0, 0.0, 0.0]]
+    assert main(["--plan", str(plan_path), "--period-ms", "2", "--virtual", "--start-pose", *away]) == 2
+    err = capsys.readouterr().err
+    assert f"the plan starts at its first waypoint {start.tolist()}" in err and "nothing was sent" in err
+    assert main(["--plan", str(plan_path), "--period-ms", "2", "--virtual", "--duration", "1"]) == 2
+    assert "--duration does not apply to --plan" in capsys.readouterr().err
+
+
+FIGURES = re.compile(r"place error (\d+\.\d+) mm, peak contact force (\d+\.\d+) N \(the virtual plant's\)")
+
+
+def test_a_full_cycle_on_the_virtual_robot_matches_the_offline_simulation(params, plan_path, tmp_path, capsys):
+    """`ragnar hil --plan --virtual` (lockstep) runs the whole cycle; its log holds the streamed
+    reference and the plant's contact force, and the place error read from it is within 0.2 mm
+    of the offline simulation of the same run."""
+    signals = tmp_path / "run.npz"
+    code = main(["--plan", str(plan_path), "--period-ms", "2", "--virtual", "--signals", str(signals)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    pf = io.load_plan(plan_path)
+    sampled = pl.sample(pf.plan, PLAN_PERIOD)
+    log = np.load(signals)
+    n = len(sampled.t)
+    assert len(log["pose"]) == n and str(log["meta_trip"]) == ""
+    np.testing.assert_array_equal(log["reference"], sampled.pose)  # no compensated delay: the plan's pose
+    force = log["contact_force_n"]
+    assert np.all(np.isfinite(force)) and force.max() > 1.0  # it pressed on the object
+    picking = np.asarray(sampled.phase) == pf.plan.phase_index("contact")
+    assert force[picking].min() > 0.5 and force[~picking].max() < force[picking].max()
+    place, peak = (float(v) for v in FIGURES.search(out).groups())
+    offline = re.search(r"offline simulation \(ragnar_jax.tracking, no delay, quantised, \d+ cycles\): place error "
+                        r"(\d+\.\d+) mm \(plant pose\), peak contact force (\d+\.\d+) N", out)
+    assert offline is not None, out
+    off_place, off_peak = (float(v) for v in offline.groups())
+    print(f"place error: HIL log {place:.3f} mm, offline {off_place:.3f} mm; peak force: HIL {peak:.3f} N, "
+          f"offline {off_peak:.3f} N")
+    assert abs(place - off_place) <= 0.2
+    assert peak == pytest.approx(off_peak, rel=0.1)
+    assert "the plan file's figures (its verification, over its held-out tasks, delays and payloads): worst place " \
+           "error 0.800 mm; worst peak force 4.000 N; worst tracking error 4.000 mm" in out
