@@ -488,7 +488,7 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
     if args.plan is not None:
         from hil.plan import carried_part
 
-        contact, carried = args.plan_file.plan.contact, carried_part(args.plan_file.plan)
+        contact, carried = args.plan_file.plan.contact, carried_part(args.plan_file.plan, sampled)
     k_wrench = int(round(args.wrench_at / period_s))
     mode = "realtime" if args.realtime else "lockstep"
     plant_params = params
@@ -575,9 +575,10 @@ def _plan_figures(params, plan_file, sampled, signals_path: Path, contact_log, o
     if contact_log is not None:
         signals["contact_force_n"] = contact_per_cycle(contact_log, float(signals["meta_period_s"]), n)
         np.savez(signals_path, **signals)
-    hil = log_figures(params, plan, sampled, signals["pose"], signals.get("contact_force_n"))
+    forces = None if contact_log is None else np.asarray(contact_log, dtype=np.float64).reshape(-1, 2)[:, 1]
+    hil = log_figures(params, plan, sampled, signals["pose"], forces)
     force = ("not measured (no force sensor)" if contact_log is None else
-             f"{hil.peak_force_n:.3f} N (the virtual plant's)")
+             f"{hil.peak_force_n:.3f} N (the virtual plant's, over its {len(forces)} substeps)")
     lines = [f"plan figures from the signal log (pose estimate; {n} cycles, {hil.release_cycles} in release): "
              f"place error {1e3 * hil.place_error_m:.3f} mm, peak contact force {force}, largest tracking "
              f"error {1e3 * hil.tracking_error_m:.3f} mm"]

@@ -95,10 +95,18 @@ def _contact_substep(params: RobotParams, contact: Contact, z, zd, tau, wrench, 
     """``_substep`` with the compliant object of ``ragnar_jax.contact`` under the tool: its wrench
     at the step's start is added to ``wrench`` and held over the step (as ``ragnar_jax.tracking``
     steps its plant). Returns (z, zd, packed (18,)): ``_substep``'s 17 and the object's normal
-    force (N) over the step."""
+    force (N) at the step's end, the one the next step holds."""
     pushed = wrench_components(params, contact, tuple(z), tuple(zd))
     z1, zd1, packed = _substep(params, z, zd, tau, jnp.stack([wrench[k] + pushed[k] for k in range(4)]), h)
-    return z1, zd1, jnp.concatenate([packed, pushed[2]])
+    return z1, zd1, jnp.concatenate([packed, wrench_components(params, contact, tuple(z1), tuple(zd1))[2]])
+
+
+def _contact_force(params: RobotParams, contact: Contact, z, zd):
+    """The object's normal force (N) at the pose z and rate zd (4, 1)."""
+    return wrench_components(params, contact, tuple(z), tuple(zd))[2][0]
+
+
+_contact_force_jit = jax.jit(_contact_force)
 
 
 _at_rest_jit = jax.jit(_at_rest)
@@ -147,9 +155,10 @@ class RagnarPlant:
     substep is compiled here (once per parameter set and object).
 
     contact: a ``ragnar_jax.contact.Contact``, the compliant object under the tool; its wrench at
-    the start of every substep acts over it, and ``contact_log`` holds (start time s, normal
-    force N) of every substep (None without a contact). carried: a ``Carried`` part (a second
-    substep, compiled here too, runs while it is held).
+    the start of every substep acts over it, and ``contact_log`` holds (time s, normal force N)
+    at the start and after every substep (None without a contact): each force but the last is
+    the one the next substep holds. carried: a ``Carried`` part (a second substep, compiled here
+    too, runs while it is held).
     """
 
     def __init__(self, params: RobotParams, pose, pose_dot=None, dt_s: float = 1e-3, contact: Contact | None = None,
@@ -171,7 +180,10 @@ class RagnarPlant:
         self._wrench = _col(np.zeros(4))
         self._unpack(np.asarray(_at_rest_jit(self.params, self._z, self._zd)))
         self._substep(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)  # compiles it, result unused
-        self.contact_log: list[tuple[float, float]] | None = None if self.contact is None else []
+        self.contact_log: list[tuple[float, float]] | None = None
+        if self.contact is not None:
+            cj = jax.tree_util.tree_map(jnp.asarray, self.contact)
+            self.contact_log = [(0.0, float(_contact_force_jit(self.params, cj, self._z, self._zd)))]
         self.carried, self._loaded = carried, None
         if carried is not None:
             if not (math.isfinite(carried.mass_kg) and carried.mass_kg >= 0 and carried.from_s <= carried.until_s):
@@ -228,11 +240,11 @@ class RagnarPlant:
                               f"pose {np.round(self._pose, 5).tolist()} crossed an arm's full stretch (arm "
                               f"{arm + 1} was {1e3 * margin[arm]:.2f} mm inside its reach) or became non-finite")
                 raise PlantLeftReachableSet(self.error)
-            if self.contact_log is not None:
-                self.contact_log.append((self.time_s, float(packed[17])))
             self._z, self._zd = z, zd
             self._unpack(packed)
             self.time_s += h
+            if self.contact_log is not None:
+                self.contact_log.append((self.time_s, float(packed[17])))
 
 
 # ---- controller ----------------------------------------------------------------------------

@@ -1,9 +1,10 @@
 """A pick-and-place plan on the drives (``ragnar hil --plan``): the plan's reference streamed
 to the tracking impedance controller, one row per cycle, with its impedance schedule.
 
-``plan_controller`` samples the plan (``ragnar_jax.plan``) at the run's period, precomputes the
-model feedforward of every cycle (with the part's mass while it is carried) and wraps
-``hil.model.make_tracking_controller``: ``init_state`` refuses to start unless the robot stands
+``plan_controller`` samples the plan at the run's period and precomputes every cycle's
+controller inputs (``ragnar_jax.plan.cycle_inputs``: reference, its velocity, the model
+feedforward with the part while it is carried, kp and zeta; the stream the offline
+``ragnar_jax.tracking`` feeds its controller) and wraps ``hil.model.make_tracking_controller``: ``init_state`` refuses to start unless the robot stands
 within ``hil.excite.START_TOLERANCE`` of the plan's first waypoint (the run never moves it
 there itself), and cycle k sends row k (the last row, the end at rest, after the end).
 ``plan_gains_file`` states what the runner enforces, as a gains file would: the plan's
@@ -21,11 +22,11 @@ import numpy as np
 from ragnar_jax.contact import tool_tip
 from ragnar_jax.controller import ControllerConfig
 from ragnar_jax.io import GainsFile, PlanFile
-from ragnar_jax.plan import Plan, Sampled, carrying, feedforward_forces, sample
+from ragnar_jax.plan import Plan, Sampled, carrying, cycle_inputs, sample
 from ragnar_jax.types import RobotParams
 
 from hil.excite import require_start
-from hil.model import Carried, Schedule, make_tracking_controller, with_effector_mass
+from hil.model import Carried, Schedule, make_tracking_controller
 
 # The tracking-error bound (m, m, m, rad) when neither --tracking-bound nor the plan file's
 # worst tracking error gives one; from the file it is TRACKING_BOUND_FACTOR times that error on
@@ -62,28 +63,28 @@ def tracking_bound(pf: PlanFile, override=None) -> tuple[tuple[float, float, flo
         f"{TRACKING_BOUND_FACTOR:g} x the plan file's worst tracking error {1e3 * float(worst):.2f} mm")
 
 
-def carried_part(plan: Plan) -> Carried:
-    """The part as the plant carries it: the plan's payload from the end of the contact phase to
-    the end of release (``ragnar_jax.plan.carrying``), in plant time."""
-    starts = np.asarray(plan.phase_starts, dtype=np.float64)
-    names = plan.phase_names
-    if "contact" not in names or "release" not in names:
+def carried_part(plan: Plan, sampled: Sampled) -> Carried:
+    """The part as the plant carries it: the plan's payload over the cycles that start while it
+    is held (``ragnar_jax.plan.carrying``: from the end of the contact phase to the end of
+    release), as ``ragnar_jax.tracking`` carries it, in plant time."""
+    held = np.flatnonzero(np.asarray(carrying(plan, np.asarray(sampled.phase))))
+    if not len(held):
         return Carried(0.0, 0.0, 0.0)
-    return Carried(float(plan.payload), float(starts[names.index("contact") + 1]),
-                   float(starts[names.index("release") + 1]))
+    t = np.asarray(sampled.t, dtype=np.float64)
+    period = float(t[1] - t[0]) if len(t) > 1 else float(plan.control_period)
+    return Carried(float(plan.payload), float(t[held[0]]), float(t[held[-1]]) + period)
 
 
-def plan_schedule(params: RobotParams, plan: Plan, period_s: float) -> tuple[Sampled, Schedule]:
-    """The plan every ``period_s`` (``ragnar_jax.plan.sample``) and the controller's stream: the
-    reference and its velocity, the feedforward M z_ddot_d + h + g of the controller's model
-    (``params``, with the part's mass while it is carried) and the scheduled kp, zeta."""
+def plan_schedule(params: RobotParams, plan: Plan, period_s: float,
+                  compensated_delay_s: float = 0.0) -> tuple[Sampled, Schedule]:
+    """The plan every ``period_s`` (``ragnar_jax.plan.sample``: the reference and phase at each
+    cycle's time) and the controller's stream, the one ``ragnar_jax.tracking`` simulates
+    (``ragnar_jax.plan.cycle_inputs``: the reference and its velocity at the compensated
+    instants, the model feedforward of the controller's model ``params`` with the part while it
+    is carried and the object's push, the scheduled kp and zeta)."""
     sampled = sample(plan, period_s)
-    ff = feedforward_forces(params, sampled)
-    if float(plan.payload) > 0:
-        held = np.asarray(carrying(plan, np.asarray(sampled.phase)))
-        loaded = feedforward_forces(with_effector_mass(params, float(plan.payload)), sampled)
-        ff = np.where(held[:, None], loaded, ff)
-    return sampled, Schedule(sampled.pose, sampled.velocity, ff, sampled.kp, sampled.zeta)
+    _, cin = cycle_inputs(params, plan, compensated_delay_s, period_s=period_s)
+    return sampled, Schedule(cin.reference, cin.reference_velocity, cin.feedforward, cin.kp, cin.zeta)
 
 
 def plan_controller(params: RobotParams, pf: PlanFile, period_s: float,
@@ -94,7 +95,7 @@ def plan_controller(params: RobotParams, pf: PlanFile, period_s: float,
     plan = pf.plan
     config = pf.controller if config is None else config
     compensated = float(pf.compensated_delay_s if compensated_delay_s is None else compensated_delay_s)
-    sampled, schedule = plan_schedule(params, plan, period_s)
+    sampled, schedule = plan_schedule(params, plan, period_s, compensated)
     init_inner, control_step = make_tracking_controller(params, plan.damping_law, period_s, schedule, config,
                                                         compensated)
     first = start_of(plan)
@@ -111,7 +112,7 @@ class LogFigures(NamedTuple):
     """A run's figures from its signal log."""
 
     place_error_m: float  # the tool tip's largest distance from the reference's during release (nan: none logged)
-    peak_force_n: float  # the largest contact force logged (nan: no force in the log)
+    peak_force_n: float  # the largest contact force logged (nan: none in the log)
     tracking_error_m: float  # the largest |p_hat - p_d| over the logged cycles
     release_cycles: int  # logged cycles in the release phase
 
@@ -134,7 +135,8 @@ def log_figures(params: RobotParams, plan: Plan, sampled: Sampled, pose, contact
     """Place error (the tool tip of the logged pose estimate against the tool tip of the plan's
     pose at the same cycle, largest over the release phase, as ``ragnar_jax.tracking`` measures
     it offline), the peak of the logged contact force and the largest position tracking error.
-    pose (n, 4): the log's rows, cycle k at t = k * period; contact_force (n,) or None."""
+    pose (n, 4): the log's rows, cycle k at t = k * period; contact_force: the logged forces
+    (any number, e.g. the virtual plant's of every substep) or None."""
     pose = np.asarray(pose, dtype=np.float64)
     n = min(len(pose), len(sampled.t))
     pose, ref = pose[:n], np.asarray(sampled.pose[:n], dtype=np.float64)

@@ -86,17 +86,16 @@ def test_the_virtual_robot_presses_on_the_plans_object(params):
     contact = object_at(params, PICK)  # its top 2 mm above the tool tip at PICK, k = 1000 N/m
     start, reference = PICK + [0.0, 0.0, 0.004, 0.0], PICK + [0.0, 0.0, -0.001, 0.0]
     plant = RagnarPlant(params, start, dt_s=PERIOD, contact=contact)
-    assert plant.contact_log == []
+    assert plant.contact_log == [(0.0, 0.0)]
     gains = Gains(np.array([400.0, 400.0, 1000.0, 5.0]), np.full(4, 0.8), "mass")
     init_state, control_step = make_controller(params, gains, PERIOD, reference=reference)
     state = init_state(plant.theta())
     for k in range(800):
         state, tau = control_step(state, plant.theta(), k * PERIOD)
         plant.step(tau, PERIOD)
-    expected = np.asarray(contact_wrench(params, contact, plant.pose(), plant.pose_dot()))
-    plant.step(tau, PERIOD)  # the force of a substep is the object's at its start
     t, force = np.asarray(plant.contact_log).T
     np.testing.assert_allclose(t, np.arange(801) * PERIOD, atol=1e-12)
+    expected = np.asarray(contact_wrench(params, contact, plant.pose(), plant.pose_dot()))
     assert force[-1] == pytest.approx(float(expected[2]), rel=1e-12)
     k_obj = float(contact.stiffness)
     assert force[0] == 0.0 and force.max() > 0.5
@@ -238,7 +237,7 @@ def test_a_plan_run_at_another_period_or_away_from_its_start_is_refused(plan_pat
     assert "--duration does not apply to --plan" in capsys.readouterr().err
 
 
-FIGURES = re.compile(r"place error (\d+\.\d+) mm, peak contact force (\d+\.\d+) N \(the virtual plant's\)")
+FIGURES = re.compile(r"place error (\d+\.\d+) mm, peak contact force (\d+\.\d+) N \(the virtual plant's, over")
 
 
 def test_a_full_cycle_on_the_virtual_robot_matches_the_offline_simulation(params, plan_path, tmp_path, capsys):
@@ -254,11 +253,12 @@ def test_a_full_cycle_on_the_virtual_robot_matches_the_offline_simulation(params
     log = np.load(signals)
     n = len(sampled.t)
     assert len(log["pose"]) == n and str(log["meta_trip"]) == ""
-    np.testing.assert_array_equal(log["reference"], sampled.pose)  # no compensated delay: the plan's pose
+    np.testing.assert_allclose(log["reference"], sampled.pose, rtol=0, atol=1e-12)  # tau_c = 0: the plan's pose
     force = log["contact_force_n"]
     assert np.all(np.isfinite(force)) and force.max() > 1.0  # it pressed on the object
-    picking = np.asarray(sampled.phase) == pf.plan.phase_index("contact")
-    assert force[picking].min() > 0.5 and force[~picking].max() < force[picking].max()
+    phase = np.asarray(sampled.phase)
+    assert force[phase == pf.plan.phase_index("contact")].min() > 0.5  # held on the object while picking
+    assert np.all(force[phase >= pf.plan.phase_index("transfer")] == 0.0)  # and away from it after
     place, peak = (float(v) for v in FIGURES.search(out).groups())
     offline = re.search(r"offline simulation \(ragnar_jax.tracking, no delay, quantised, \d+ cycles\): place error "
                         r"(\d+\.\d+) mm \(plant pose\), peak contact force (\d+\.\d+) N", out)
