@@ -570,18 +570,22 @@ def _plan_figures(params, plan_file, sampled, signals_path: Path, contact_log, o
     from hil.plan import contact_per_cycle, log_figures
 
     signals = dict(np.load(signals_path))
-    n = len(signals["t_s"])
+    n, period = len(signals["t_s"]), float(signals["meta_period_s"])
     plan = plan_file.plan
+    forces = None
     if contact_log is not None:
-        signals["contact_force_n"] = contact_per_cycle(contact_log, float(signals["meta_period_s"]), n)
+        signals["contact_force_n"] = contact_per_cycle(contact_log, period, n)
         np.savez(signals_path, **signals)
-    forces = None if contact_log is None else np.asarray(contact_log, dtype=np.float64).reshape(-1, 2)[:, 1]
+        log = np.asarray(contact_log, dtype=np.float64).reshape(-1, 2)
+        forces = log[log[:, 0] <= n * period + 1e-9, 1]  # while the run lasted: a real-time plant runs on
     hil = log_figures(params, plan, sampled, signals["pose"], forces)
-    force = ("not measured (no force sensor)" if contact_log is None else
+    force = ("not measured (no force sensor)" if forces is None else
              f"{hil.peak_force_n:.3f} N (the virtual plant's, over its {len(forces)} substeps)")
+    place = ("not reached (the run ended before the release phase)" if not hil.release_cycles else
+             f"{1e3 * hil.place_error_m:.3f} mm")
     lines = [f"plan figures from the signal log (pose estimate; {n} cycles, {hil.release_cycles} in release): "
-             f"place error {1e3 * hil.place_error_m:.3f} mm, peak contact force {force}, largest tracking "
-             f"error {1e3 * hil.tracking_error_m:.3f} mm"]
+             f"place error {place}, peak contact force {force}, largest tracking error "
+             f"{1e3 * hil.tracking_error_m:.3f} mm"]
     if offline is not None:
         lines.extend(_offline_plan(plan, offline, n))
     metrics = plan_file.metrics

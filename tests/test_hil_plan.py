@@ -224,6 +224,16 @@ def test_a_malformed_plan_is_refused_before_any_frame(plan_path, tmp_path, capsy
     assert seen == []
 
 
+def test_a_good_plan_on_the_same_bus_starts_bring_up(plan_path, capsys):
+    """The positive control of the refusals: the unedited plan is accepted and bring-up starts
+    (no drive answers on this bus, so it stops with an SDO error, exit 1, before any SYNC)."""
+    code, seen = _sniffed(["--plan", str(plan_path), "--period-ms", "2"])
+    err = capsys.readouterr().err
+    assert code == 1 and "DriveSdoError" in err, err
+    assert (seen[0].arbitration_id, bytes(seen[0].data)) == (0x000, bytes([0x80, 1]))  # NMT pre-operational
+    assert not any(m.arbitration_id == 0x080 for m in seen)
+
+
 def test_a_plan_run_at_another_period_or_away_from_its_start_is_refused(plan_path, capsys):
     code, seen = _sniffed(["--plan", str(plan_path)])
     err = capsys.readouterr().err
