@@ -470,7 +470,8 @@ def check_schedule(schedule: Schedule) -> Schedule:
         if len(bad):
             raise ValueError(f"schedule.{name}: row {int(bad[0])} is not finite: {arr[bad[0]].tolist()}")
         if name in ("kp", "zeta") and not np.all(arr > 0):
-            raise ValueError(f"schedule.{name}: expected gains > 0, got a row {arr[np.argmin(arr.min(axis=1))].tolist()}")
+            row = int(np.argmin(arr.min(axis=1)))
+            raise ValueError(f"schedule.{name}: expected gains > 0, got row {row}: {arr[row].tolist()}")
         out[name] = arr
     return Schedule(**out)
 

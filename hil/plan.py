@@ -2,15 +2,15 @@
 to the tracking impedance controller, one row per cycle, with its impedance schedule.
 
 ``plan_controller`` samples the plan at the run's period and precomputes every cycle's
-controller inputs (``ragnar_jax.plan.cycle_inputs``: reference, its velocity, the model
+controller inputs (``ragnar_jax.plan.cycle_inputs``: the reference, its velocity, the model
 feedforward with the part while it is carried, kp and zeta; the stream the offline
-``ragnar_jax.tracking`` feeds its controller) and wraps ``hil.model.make_tracking_controller``: ``init_state`` refuses to start unless the robot stands
-within ``hil.excite.START_TOLERANCE`` of the plan's first waypoint (the run never moves it
-there itself), and cycle k sends row k (the last row, the end at rest, after the end).
-``plan_gains_file`` states what the runner enforces, as a gains file would: the plan's
-controller, its verified delays, its singularity margins and the robot's workspace box.
-``log_figures`` reads the place error and the peak contact force back from a run's signal log,
-as ``ragnar_jax.tracking`` defines them offline.
+``ragnar_jax.tracking`` feeds its controller). It wraps ``hil.model.make_tracking_controller``:
+``init_state`` refuses to start unless the robot stands within ``hil.excite.START_TOLERANCE``
+of the plan's first waypoint (the run never moves it there itself), and cycle k sends row k
+(the last row, the end at rest, after the end). ``plan_gains_file`` states what the runner
+enforces, as a gains file would: the plan's controller, its verified delays, its singularity
+margins and the robot's workspace box. ``log_figures`` reads the place error and the peak
+contact force back from a run's signal log, as ``ragnar_jax.tracking`` defines them offline.
 """
 
 from __future__ import annotations
