@@ -27,8 +27,8 @@ the plan is loaded and checked (``ragnar_jax.io.load_plan``: schema, timing, wor
 singularity margins) before a frame is sent, sampled at the run's period (which must be the
 plan's), and each cycle streams the reference pose and velocity, the model feedforward and the
 phase's kp and zeta to the tracking controller (``hil.plan``). The robot must stand within
-``hil.excite.START_TOLERANCE`` of the plan's first waypoint (the virtual one starts there); the
-run does not move it there. Beside the gains file's checks, the estimate more than the tracking
+``hil.excite.START_TOLERANCE`` (and the tracking bound) of the plan's first waypoint (the virtual
+one starts there); the run does not move it there. Beside the gains file's checks, the estimate more than the tracking
 bound from the cycle's reference trips (``--tracking-bound``, else from the plan file's worst
 tracking error, see ``hil.plan.tracking_bound``). The virtual robot presses on the plan's object
 and carries its part; at the end the place error and the peak contact force read from the
@@ -412,7 +412,8 @@ def _run(args: argparse.Namespace) -> int:
         elif plan_file is not None:
             from hil.plan import plan_controller
 
-            init_state, control_step, sampled = plan_controller(params, plan_file, period_s, controller, compensated)
+            init_state, control_step, sampled = plan_controller(params, plan_file, period_s, controller, compensated,
+                                                                config.safety.tracking_bound)
         else:
             init_state, control_step = make_controller(params, gf.gains, period_s, config=controller,
                                                        start_guess=args.start_pose, compensated_delay_s=compensated)

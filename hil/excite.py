@@ -25,13 +25,14 @@ START_TOLERANCE = (0.005, 0.005, 0.005, 0.02)  # m, m, m, rad: how far from a st
 EXCITATION_DELAYS_S = (0.0, 0.02)
 
 
-def require_start(pose, start, what: str, where: str) -> None:
-    """EstimateLost unless the estimate ``pose`` (4,) is within START_TOLERANCE of ``start``
-    (4,), where a streamed reference begins: ``what`` says what starts there, ``where`` names it."""
+def require_start(pose, start, what: str, where: str, tolerance=START_TOLERANCE) -> None:
+    """EstimateLost unless the estimate ``pose`` (4,) is within ``tolerance`` (4,) m, m, m, rad
+    of ``start`` (4,), where a streamed reference begins: ``what`` says what starts there,
+    ``where`` names it."""
     start = np.asarray(start, dtype=np.float64)
-    if np.any(np.abs(np.asarray(pose) - start) > START_TOLERANCE):
+    if np.any(np.abs(np.asarray(pose) - start) > np.asarray(tolerance)):
         raise EstimateLost(f"{what} {start.tolist()}, the robot is at {np.round(pose, 4).tolist()} (allowed "
-                           f"{list(START_TOLERANCE)} m/rad); move it to {where} first")
+                           f"{[float(t) for t in tolerance]} m/rad); move it to {where} first")
 
 
 def excitation_gains(spec: ExcitationSpec) -> Gains:

@@ -6,7 +6,7 @@ controller inputs (``ragnar_jax.plan.cycle_inputs``: the reference, its velocity
 feedforward with the part while it is carried, kp and zeta; the stream the offline
 ``ragnar_jax.tracking`` feeds its controller). It wraps ``hil.model.make_tracking_controller``:
 ``init_state`` refuses to start unless the robot stands within ``hil.excite.START_TOLERANCE``
-of the plan's first waypoint (the run never moves it there itself), and cycle k sends row k
+(and the tracking bound) of the plan's first waypoint (the run never moves it there itself), and cycle k sends row k
 (the last row, the end at rest, after the end). ``plan_gains_file`` states what the runner
 enforces, as a gains file would: the plan's controller, its verified delays, its singularity
 margins and the robot's workspace box. ``log_figures`` reads the place error and the peak
@@ -25,7 +25,7 @@ from ragnar_jax.io import GainsFile, PlanFile
 from ragnar_jax.plan import Plan, Sampled, carrying, cycle_inputs, sample
 from ragnar_jax.types import RobotParams
 
-from hil.excite import require_start
+from hil.excite import START_TOLERANCE, require_start
 from hil.model import Carried, Schedule, make_tracking_controller
 
 # The tracking-error bound (m, m, m, rad) when neither --tracking-bound nor the plan file's
@@ -88,10 +88,13 @@ def plan_schedule(params: RobotParams, plan: Plan, period_s: float,
 
 
 def plan_controller(params: RobotParams, pf: PlanFile, period_s: float,
-                    config: ControllerConfig | None = None, compensated_delay_s: float | None = None):
+                    config: ControllerConfig | None = None, compensated_delay_s: float | None = None,
+                    tracking_bound=None):
     """``(init_state, control_step, sampled)`` for ``hil.loop.Runner`` (with
     ``reference_of=hil.loop.reference_from_state``); config and compensated_delay_s default to
-    the plan file's. ValueError if the plan cannot be streamed."""
+    the plan file's. The start must lie within START_TOLERANCE of the first waypoint, and within
+    ``tracking_bound`` (4,) if given (its first cycle would trip otherwise). ValueError if the
+    plan cannot be streamed."""
     plan = pf.plan
     config = pf.controller if config is None else config
     compensated = float(pf.compensated_delay_s if compensated_delay_s is None else compensated_delay_s)
@@ -99,10 +102,12 @@ def plan_controller(params: RobotParams, pf: PlanFile, period_s: float,
     init_inner, control_step = make_tracking_controller(params, plan.damping_law, period_s, schedule, config,
                                                         compensated)
     first = start_of(plan)
+    tolerance = START_TOLERANCE if tracking_bound is None else tuple(
+        min(a, float(b)) for a, b in zip(START_TOLERANCE, tracking_bound))
 
     def init_state(theta0):
         state = init_inner(theta0)
-        require_start(state.pose, first, "the plan starts at its first waypoint", "the first waypoint")
+        require_start(state.pose, first, "the plan starts at its first waypoint", "the first waypoint", tolerance)
         return state
 
     return init_state, control_step, sampled

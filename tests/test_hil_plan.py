@@ -243,6 +243,10 @@ def test_a_plan_run_at_another_period_or_away_from_its_start_is_refused(plan_pat
     assert main(["--plan", str(plan_path), "--period-ms", "2", "--virtual", "--start-pose", *away]) == 2
     err = capsys.readouterr().err
     assert f"the plan starts at its first waypoint {start.tolist()}" in err and "nothing was sent" in err
+    near = [str(v) for v in start + [0.003, 0.0, 0.0, 0.0]]  # inside 5 mm, outside a 2 mm tracking bound
+    assert main(["--plan", str(plan_path), "--period-ms", "2", "--virtual", "--start-pose", *near,
+                 "--tracking-bound", "0.002", "0.002", "0.002", "0.1"]) == 2
+    assert "(allowed [0.002, 0.002, 0.002, 0.02] m/rad)" in capsys.readouterr().err
     assert main(["--plan", str(plan_path), "--period-ms", "2", "--virtual", "--duration", "1"]) == 2
     assert "--duration does not apply to --plan" in capsys.readouterr().err
 
