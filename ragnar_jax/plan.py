@@ -174,7 +174,8 @@ def retarget(params: RobotParams, ar: soa_model.Arms, at, to, force):
 
 
 def cycle_inputs_core(params: RobotParams, ar: soa_model.Arms, plan: Plan, t,
-                      compensated_delay, payload_known, contact_feedforward: bool = True):
+                      compensated_delay, payload_known, contact_feedforward: bool = True,
+                      dynamic: bool = True):
     """`CycleInputs` of one plan (no batch axes) at control times t (N,), traceable.
 
     Timing (MODEL.md section 6): the measurement is compensated_delay tau_c old and the
@@ -196,7 +197,11 @@ def cycle_inputs_core(params: RobotParams, ar: soa_model.Arms, plan: Plan, t,
     model = params._replace(inertia=inr._replace(
         effector_mass=inr.effector_mass + jnp.where(held, payload_known, 0.0)))
     cols = lambda a: [a[..., k] for k in range(4)]  # noqa: E731
-    force = feedforward_soa(model, ar, cols(mid.pose), cols(mid.velocity), cols(mid.acceleration))
+    if dynamic:
+        force = feedforward_soa(model, ar, cols(mid.pose), cols(mid.velocity), cols(mid.acceleration))
+    else:  # gravity at the reference only (a baseline)
+        zero = [jnp.zeros_like(a) for a in cols(mid.pose)]
+        force = feedforward_soa(model, ar, cols(fb.pose), zero, zero)
     if contact_feedforward:  # the object's push along the reference, from the plan's contact model
         w = wrench_components(params, plan.contact, cols(mid.pose), cols(mid.velocity))
         force = [f - wk for f, wk in zip(force, w)]

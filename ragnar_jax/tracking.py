@@ -31,7 +31,7 @@ from .contact import Contact, tool_tip, wrench_components
 from .controller import ControllerConfig, control_update, home_masses, init_state
 from .integrate import has_friction, plant_step
 from .params import arm_torque_limit
-from .plan import Plan, cycle_inputs_core
+from .plan import CycleInputs, Plan, carrying, cycle_inputs_core
 from .simulate import Status
 from .types import Array, RobotParams
 
@@ -72,25 +72,54 @@ def _with_mass(params: RobotParams, extra):
     return params._replace(inertia=inr._replace(effector_mass=inr.effector_mass + extra))
 
 
-def track_core(params: RobotParams, cparams: RobotParams, plan: Plan, setup: Setup,
-               config: ControllerConfig, *, periods: int, dt: float = 1e-3,
-               quantise: bool = False, max_delay: float = 0.02, trip_error: float = 0.02,
-               friction: bool = True, feedforward: bool = True,
-               contact_feedforward: bool = True) -> Outcome:
-    """The batched closed loop, traceable. plan: motion leaves and contact leaves with a
-    leading batch axis B (one task each), kp and zeta (P, 4) or (B, P, 4), phase names shared;
-    setup leaves (B,). Static: periods, dt, quantise, max_delay, trip_error, friction,
-    feedforward (off: the report's compensation h_hat + g_hat, the reference still tracked)."""
-    period = float(plan.control_period)
-    n_sub = int(round(period / dt))
+class Stream(NamedTuple):
+    """The per-cycle inputs of a batch, (R, 4, B) or (R, B): what the loop reads each period."""
+
+    inputs: CycleInputs  # reference, reference_velocity, feedforward, kp, zeta (R, 4, B); phase (R, B)
+    pose: Array  # (R, 4, B) z_d(t_k), for the records and the tracking error
+    held: Array  # (R, B) bool, the part is carried (the plant's payload)
+
+
+def stream_core(cparams: RobotParams, plan: Plan, setup: Setup, periods: int,
+                contact_feedforward: bool = True, dynamic: bool = True) -> Stream:
+    """The controller inputs of every period of a batch (plan leaves with a leading axis B;
+    kp, zeta (P, 4) or (B, P, 4)), traceable. dynamic=False feeds forward only gravity (and
+    the contact) at the reference, without M z_ddot + h: the baseline the tests compare with."""
     motion = plan.motion
     batch = jnp.shape(motion.waypoints)[0]
     dtype = jnp.asarray(motion.waypoints).dtype
     kp_all = jnp.broadcast_to(jnp.asarray(plan.kp, dtype), (batch,) + jnp.shape(plan.kp)[-2:])
-    zeta_all = jnp.broadcast_to(jnp.asarray(plan.zeta, dtype), kp_all.shape)
-    names = plan.phase_names
-    k_contact, k_release = names.index("contact"), names.index("release")
-    starts = jax.vmap(tr.segment_starts)(motion)  # (B, P + 1)
+    per_task = plan.replace(kp=kp_all, zeta=jnp.broadcast_to(jnp.asarray(plan.zeta, dtype),
+                                                             kp_all.shape),
+                            payload=jnp.zeros(batch, dtype))
+    t = jnp.arange(periods, dtype=dtype) * plan.control_period
+    ar_c = soa_model.arms(cparams)
+
+    def one(p, tc, m):
+        cin = cycle_inputs_core(cparams, ar_c, p, t, tc, m, contact_feedforward, dynamic)
+        return cin, tr.evaluate_core(p.motion, t).pose, carrying(p, cin.phase)
+
+    cin, pose, held = jax.vmap(one)(per_task, jnp.asarray(setup.compensated_delay, dtype),
+                                    jnp.asarray(setup.payload_known, dtype))
+    lanes = lambda a: jnp.moveaxis(a, 0, -1)  # noqa: E731  (B, R, ...) -> (R, ..., B)
+    return Stream(CycleInputs(*(lanes(x) for x in cin)), lanes(pose), lanes(held))
+
+
+def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Stream,
+              setup: Setup, config: ControllerConfig, *, dt: float = 1e-3,
+              quantise: bool = False, max_delay: float = 0.02, trip_error: float = 0.02,
+              friction: bool = True, feedforward: bool = True) -> Outcome:
+    """The batched closed loop on a precomputed `Stream`, traceable. plan: its motion's first
+    waypoint, the contact (leaves with a leading axis B), the phase names, the damping law and
+    the control period are read here. Static: dt, quantise, max_delay, trip_error, friction,
+    feedforward (off: the report's compensation h_hat + g_hat, the reference still tracked)."""
+    period = float(plan.control_period)
+    n_sub = int(round(period / dt))
+    periods = stream.held.shape[0]
+    motion = plan.motion
+    batch = jnp.shape(motion.waypoints)[0]
+    dtype = jnp.asarray(motion.waypoints).dtype
+    k_release = plan.phase_names.index("release")
     ar_p, ar_c = soa_model.arms(params), soa_model.arms(cparams)
     m_home = home_masses(cparams)[:, None]
     limit = arm_torque_limit(params)
@@ -102,20 +131,6 @@ def track_core(params: RobotParams, cparams: RobotParams, plan: Plan, setup: Set
     n_line = int(np.ceil(max_delay / dt - 1e-9)) + 2
     d_meas = jnp.asarray(setup.measurement_delay, dtype) / dt
     drive = params.drive
-
-    per_task = plan.replace(kp=kp_all, zeta=zeta_all, payload=jnp.zeros(batch, dtype))
-
-    def inputs(t):
-        one = lambda p, tc, m: cycle_inputs_core(cparams, ar_c, p, t, tc, m,  # noqa: E731
-                                                 contact_feedforward)
-        return jax.vmap(one)(per_task, jnp.asarray(setup.compensated_delay, dtype),
-                             jnp.asarray(setup.payload_known, dtype))
-
-    def reference(t):
-        ref = jax.vmap(lambda m: tr.evaluate_core(m, t))(motion)
-        phase = jnp.clip(jax.vmap(lambda s: jnp.searchsorted(s, t, side="right") - 1)(starts),
-                         0, len(names) - 1)
-        return ref.pose, phase, (phase > k_contact) & (phase <= k_release)
 
     def measure(z):
         kin = soa_model.kinematics(params, ar_p, z)
@@ -131,17 +146,14 @@ def track_core(params: RobotParams, cparams: RobotParams, plan: Plan, setup: Set
     carry0 = (start, zero4, ctrl0, sampled.delay_line(n_line, theta0) if delayed else None,
               jnp.zeros(batch, jnp.int32), zeros, zeros, zeros, jnp.zeros((), jnp.int32))
 
-    def period_step(c, _):
+    def period_step(c, xs):
         z, zd, ctrl, meas, status, peak_f, peak_tau, err_max, k = c
-        t = k.astype(dtype) * period
-        pose_now, phase, held = reference(t)
-        rp = _rows(pose_now)
-        cin = inputs(t)
+        cin, rp, held = xs
         theta_m = sampled.delay_read(meas, d_meas) if delayed else measure(z)
         ctrl_new, out = control_update(
-            cparams, ar_c, plan.damping_law, _rows(cin.kp), _rows(cin.zeta), m_home, config, ctrl,
-            theta_m, _rows(cin.reference), period, 0.0, reference_velocity=_rows(cin.reference_velocity),
-            feedforward=_rows(cin.feedforward) if feedforward else None)
+            cparams, ar_c, plan.damping_law, cin.kp, cin.zeta, m_home, config, ctrl, theta_m,
+            cin.reference, period, 0.0, reference_velocity=cin.reference_velocity,
+            feedforward=cin.feedforward if feedforward else None)
         ok = status == 0
         status = jnp.where(ok & ~out.fk_ok, int(Status.ESTIMATE_LOST), status)
         running = status == 0
@@ -174,10 +186,11 @@ def track_core(params: RobotParams, cparams: RobotParams, plan: Plan, setup: Set
         (z1, zd1, meas, status, peak_f), _ = jax.lax.scan(
             substep, (z, zd, meas, status, peak_f), None, length=n_sub)
         new = (z1, zd1, ctrl, meas, status, peak_f, peak_tau, err_max, k + 1)
-        return new, (z, rp, out.tau, fz0, phase)
+        return new, (z, out.tau, fz0)
 
     step = jax.checkpoint(period_step)
-    carry, (zs, refs, taus, forces, phases) = jax.lax.scan(step, carry0, None, length=periods)
+    carry, (zs, taus, forces) = jax.lax.scan(step, carry0, stream, length=periods)
+    refs, phases = stream.pose, stream.inputs.phase
     _, _, _, _, status, peak_f, peak_tau, err_max, _ = carry
     rows = lambda a: a.transpose(2, 0, 1)  # noqa: E731  (R, 4, B) -> (B, R, 4)
     pose, refp = rows(zs), rows(refs)
@@ -192,9 +205,17 @@ def track_core(params: RobotParams, cparams: RobotParams, plan: Plan, setup: Set
                    forces.T, phases.T)
 
 
-_track = jax.jit(track_core, static_argnames=("config", "periods", "dt", "quantise", "max_delay",
-                                              "trip_error", "friction", "feedforward",
-                                              "contact_feedforward"))
+def track_core(params: RobotParams, cparams: RobotParams, plan: Plan, setup: Setup,
+               config: ControllerConfig, *, periods: int, contact_feedforward: bool = True,
+               **static) -> Outcome:
+    """`stream_core` then `loop_core`, traceable (the optimiser's objective)."""
+    stream = stream_core(cparams, plan, setup, periods, contact_feedforward)
+    return loop_core(params, cparams, plan, stream, setup, config, **static)
+
+
+_stream = jax.jit(stream_core, static_argnames=("periods", "contact_feedforward", "dynamic"))
+_loop = jax.jit(loop_core, static_argnames=("config", "dt", "quantise", "max_delay", "trip_error",
+                                            "friction", "feedforward"))
 
 
 def stack_plans(plans) -> Plan:
@@ -220,7 +241,7 @@ def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, know
           controller_params: RobotParams | None = None,
           config: ControllerConfig = ControllerConfig(), quantise: bool = False,
           dt: float = 1e-3, settle: float = 0.1, trip_error: float = 0.02,
-          feedforward: bool = True, contact_feedforward: bool = True,
+          feedforward: bool = True, contact_feedforward: bool = True, dynamic: bool = True,
           periods: int | None = None) -> Outcome:
     """Every task of a plan (one Plan, or a batched one from `stack_plans`) x every delay x
     every payload (default: the plan's), in one run. payloads: true part masses (kg);
@@ -250,7 +271,9 @@ def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, know
                            kp=sched(plan.kp), zeta=sched(plan.zeta))
     n = periods if periods is not None else horizon(plan, settle)
     cparams = params if controller_params is None else controller_params
-    return _track(params, cparams, batched, Setup(d, m, known, comp), config, periods=n, dt=dt,
-                  quantise=quantise, max_delay=float(max(delays.max(), dt)), trip_error=trip_error,
-                  friction=has_friction(params), feedforward=feedforward,
-                  contact_feedforward=contact_feedforward)
+    setup = Setup(d, m, known, comp)
+    stream = _stream(cparams, batched, setup, periods=n, contact_feedforward=contact_feedforward,
+                     dynamic=dynamic)
+    return _loop(params, cparams, batched, stream, setup, config, dt=dt, quantise=quantise,
+                 max_delay=float(max(delays.max(), dt)), trip_error=trip_error,
+                 friction=has_friction(params), feedforward=feedforward)

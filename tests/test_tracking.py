@@ -1,0 +1,49 @@
+"""ragnar_jax.tracking: with the model feedforward and no delay a slow move is tracked to well
+within 0.1 mm (the feedforward is right); with a wrong model of the carried part it is not.
+One compilation of the stream and one of the loop for the whole file."""
+
+import numpy as np
+import pytest
+
+from ragnar_jax import contact as ct, plan as pl, tracking as tk, trajectory as tr
+
+PICK = np.array([-0.10, -0.05, -0.45, 0.0])
+PLACE = np.array([-0.06, 0.00, -0.45, 0.0])
+
+
+@pytest.fixture(scope="module")
+def slow(params):
+    lim = tr.default_limits()
+    lim = tr.Limits(lim.velocity * 0.3, lim.acceleration * 0.09, lim.jerk * 0.027)
+    cycle = tr.pick_and_place(PICK, PLACE, approach_height=0.01, dwell_pick=0.02,
+                              dwell_place=0.02, limits=lim, params=params)
+    return pl.check_plan(params, pl.build(cycle, ct.object_at(params, PICK), kp=[20, 20, 20, 0.4],
+                                          zeta=0.7, payload=0.3))
+
+
+def test_slow_move_is_tracked_with_feedforward(params, slow):
+    out = tk.track(params, slow, delays=[0.0], payloads=[0.0, 0.3])
+    err = np.asarray(out.tracking_error)
+    print(f"tracking error {err} m, place error {np.asarray(out.place_error)} m")
+    assert np.all(err < 1e-4), err  # measured about 1e-6 m
+    assert np.all(np.asarray(out.place_error) < 1e-4)
+    assert not np.any(np.asarray(out.diverged))
+    force = np.asarray(out.peak_force)
+    assert np.all(force > 0.5) and np.all(force < 5.0), force  # the object was pressed, gently
+    # the records: the contact phase presses, the transfer does not
+    ph = np.asarray(out.phase[0])
+    f = np.asarray(out.force[0])
+    assert f[ph == slow.phase_index("contact")].min() > 0.5
+    assert f[ph == slow.phase_index("transfer")].max() == 0.0
+    assert np.all(np.asarray(out.peak_torque_ratio) < 1.0)
+    # a feedforward that does not know the 0.3 kg part: the same move misses by millimetres
+    wrong = tk.track(params, slow, delays=[0.0], payloads=[0.0, 0.3], known_payload=0.0)
+    err = np.asarray(wrong.tracking_error)
+    assert err[0] < 1e-4 < 1e-3 < err[1], err
+
+
+def test_bad_input(params, slow):
+    with pytest.raises(ValueError, match="delays"):
+        tk.track(params, slow, delays=[-0.01])
+    with pytest.raises(ValueError, match="lack 'contact'"):
+        tk.track(params, slow.replace(phase_names=("a",) * 9))
