@@ -127,6 +127,15 @@ def cmd_identify(args) -> int:
     return 0
 
 
+def cmd_plan(args) -> int:
+    from design.plan_workflow import load_spec, run_plan
+
+    spec = load_spec(args.spec)
+    run_plan(_load_params(args.params), spec, args.out,
+             command="ragnar " + " ".join(sys.argv[1:]) if sys.argv[1:] else "ragnar plan")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ragnar_jax.controller import DAMPING_LAWS
 
@@ -181,6 +190,11 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--max-rel-se", type=float, default=0.1,
                        help="largest relative standard error of a fitted parameter (default 0.1)")
     ident.set_defaults(func=cmd_identify)
+    plan = sub.add_parser("plan", help="design a pick-and-place plan; write plan.toml and plots")
+    plan.add_argument("--spec", help="plan spec TOML (default: the built-in spec, the issue's cycle)")
+    plan.add_argument("--out", default="out/plan", help="output folder (default out/plan)")
+    plan.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
+    plan.set_defaults(func=cmd_plan)
     sub.add_parser("hil", help="run the controller on the drives (see `ragnar hil --help`)",
                    add_help=False)
     return parser

@@ -1,0 +1,80 @@
+"""`ragnar plan`: design a pick-and-place plan (design.planning), verify it on held-out pairs
+with the deployed sensor chain, compare it with toppra's torque-limited bound, write the plan
+file (ragnar-plan/1) and the plots."""
+
+from __future__ import annotations
+
+import datetime
+import time
+from pathlib import Path
+
+import numpy as np
+
+import ragnar_jax as rj
+from design import planning as dp
+from ragnar_jax import io, regions, trajectory as tr
+from ragnar_jax.types import RobotParams
+
+
+def load_spec(path) -> dp.PlanSpec:
+    if path is None:
+        return dp.PlanSpec()
+    return dp.PlanSpec.from_dict(io.read_toml(path), source=str(path))
+
+
+def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ragnar plan",
+             log=print, plots: bool = True) -> dict:
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    own = dp.make_task(params, spec, spec.pick, spec.place)
+    n_vias = len(own.cycle.names) - 9
+    train = [own] + dp.random_tasks(params, spec, spec.train_pairs - 1, spec.seed, n_vias)
+    log(f"training on {len(train)} pairs x {len(spec.delays_s)} delays x "
+        f"{len(spec.payloads_kg)} payloads")
+    design = dp.optimise(params, spec, train, log)
+    held = dp.random_tasks(params, spec, spec.held_out_pairs, spec.seed + 7919, n_vias)
+    ver = dp.verify(params, spec, design, [own] + held)
+    o = ver.outcome
+    per = len(dp.held_out_delays(spec)) * len(spec.held_out_payloads_kg)
+    rest = slice(per, None)  # the held-out pairs (the spec's own pair comes first)
+    f = lambda x: float(np.max(np.asarray(x)[rest]))  # noqa: E731
+    metrics = {"cycle_time_s": float(design.plan.duration),
+               "worst_place_error_m": f(o.place_error), "worst_peak_force_n": f(o.peak_force),
+               "peak_torque_over_limit": f(o.peak_torque_ratio),
+               "worst_tracking_error_m": f(o.tracking_error),
+               "divergences": int(np.sum(np.asarray(o.diverged)[rest])),
+               "held_out_pairs": len(held), "force_limit_n": spec.force_limit_n,
+               "place_error_limit_m": spec.place_error_m}
+    try:
+        from design.plan import torque_limited_bound
+
+        bound = torque_limited_bound(params, design.plan.motion, spec.payload_kg)
+        metrics["bound_time_s"] = bound.duration
+        metrics["bound_ratio"] = metrics["cycle_time_s"] / bound.duration
+    except ImportError:  # toppra not installed
+        bound = None
+    pf = io.PlanFile(design.plan, tuple(float(d) for d in dp.held_out_delays(spec)),
+                     tuple(float(m) for m in spec.held_out_payloads_kg), io.params_digest(params),
+                     rj.__version__, datetime.datetime.now(datetime.timezone.utc).isoformat(
+                         timespec="seconds"), command, metrics)
+    io.save_plan(out / "plan.toml", pf, params)
+    files = [out / "plan.toml"]
+    if plots:
+        from design.plan_plots import path_figure, time_figure
+
+        files.append(path_figure(params, design.plan, out / "path.png"))
+        files.append(time_figure(params, design.plan, o, spec, out / "cycle.png", per))
+    seconds = time.perf_counter() - t0
+    log(f"cycle {metrics['cycle_time_s']:.3f} s"
+        + (f", toppra bound {metrics['bound_time_s']:.3f} s (ratio {metrics['bound_ratio']:.2f})"
+           if bound is not None else ""))
+    log(f"held out ({len(held)} pairs x {len(dp.held_out_delays(spec))} delays x "
+        f"{len(spec.held_out_payloads_kg)} payloads, quantised): worst place error "
+        f"{metrics['worst_place_error_m'] * 1e3:.3f} mm (limit {spec.place_error_m * 1e3:g}), "
+        f"worst peak force {metrics['worst_peak_force_n']:.2f} N (limit {spec.force_limit_n:g}), "
+        f"peak torque {metrics['peak_torque_over_limit']:.2f} of the limit, "
+        f"{metrics['divergences']} diverged")
+    log(f"wrote {', '.join(str(p) for p in files)} in {seconds:.0f} s")
+    return dict(metrics=metrics, design=design, verification=ver, bound=bound, files=files,
+                seconds=seconds, train=train, held=held)
