@@ -33,13 +33,14 @@ def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ra
     log(f"training on {len(train)} pairs x {len(spec.delays_s)} delays x "
         f"{len(spec.payloads_kg)} payloads")
     design = dp.optimise(params, spec, train, log)
+    plan = dp.fit_to_torque(params, spec, [own], design.scale, design.kp, design.zeta)[0]
     held = dp.random_tasks(params, spec, spec.held_out_pairs, spec.seed + 7919, n_vias)
     ver = dp.verify(params, spec, design, [own] + held)
     o = ver.outcome
     per = len(dp.held_out_delays(spec)) * len(spec.held_out_payloads_kg)
     rest = slice(per, None)  # the held-out pairs (the spec's own pair comes first)
     f = lambda x: float(np.max(np.asarray(x)[rest]))  # noqa: E731
-    metrics = {"cycle_time_s": float(design.plan.duration),
+    metrics = {"cycle_time_s": float(plan.duration),
                "worst_place_error_m": f(o.place_error), "worst_peak_force_n": f(o.peak_force),
                "peak_torque_over_limit": f(o.peak_torque_ratio),
                "worst_tracking_error_m": f(o.tracking_error),
@@ -49,12 +50,12 @@ def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ra
     try:
         from design.plan import torque_limited_bound
 
-        bound = torque_limited_bound(params, design.plan.motion, spec.payload_kg)
+        bound = torque_limited_bound(params, plan.motion, spec.payload_kg)
         metrics["bound_time_s"] = bound.duration
         metrics["bound_ratio"] = metrics["cycle_time_s"] / bound.duration
     except ImportError:  # toppra not installed
         bound = None
-    pf = io.PlanFile(design.plan, tuple(float(d) for d in dp.held_out_delays(spec)),
+    pf = io.PlanFile(plan, tuple(float(d) for d in dp.held_out_delays(spec)),
                      tuple(float(m) for m in spec.held_out_payloads_kg), io.params_digest(params),
                      rj.__version__, datetime.datetime.now(datetime.timezone.utc).isoformat(
                          timespec="seconds"), command, metrics)
@@ -63,8 +64,8 @@ def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ra
     if plots:
         from design.plan_plots import path_figure, time_figure
 
-        files.append(path_figure(params, design.plan, out / "path.png"))
-        files.append(time_figure(params, design.plan, o, spec, out / "cycle.png", per))
+        files.append(path_figure(params, plan, out / "path.png"))
+        files.append(time_figure(params, plan, o, spec, out / "cycle.png", per))
     seconds = time.perf_counter() - t0
     log(f"cycle {metrics['cycle_time_s']:.3f} s"
         + (f", toppra bound {metrics['bound_time_s']:.3f} s (ratio {metrics['bound_ratio']:.2f})"
@@ -76,5 +77,5 @@ def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ra
         f"peak torque {metrics['peak_torque_over_limit']:.2f} of the limit, "
         f"{metrics['divergences']} diverged")
     log(f"wrote {', '.join(str(p) for p in files)} in {seconds:.0f} s")
-    return dict(metrics=metrics, design=design, verification=ver, bound=bound, files=files,
+    return dict(metrics=metrics, plan=plan, design=design, verification=ver, bound=bound, files=files,
                 seconds=seconds, train=train, held=held)

@@ -52,8 +52,8 @@ class PlanSpec:
     held_out_payloads_kg: tuple = (0.0, 0.25, 0.5)
     region_box_lower: tuple = (-0.16, -0.12, -0.47, -0.1)  # where random pairs are drawn
     region_box_upper: tuple = (0.0, 0.12, -0.42, 0.1)
-    kp_transfer: tuple = (60.0, 60.0, 60.0, 1.0)  # the schedule's start: stiff in transfer
-    kp_contact: tuple = (15.0, 15.0, 15.0, 0.3)  # soft at contact
+    kp_transfer: tuple = (60.0, 60.0, 60.0, 0.4)  # the schedule's start: stiff in transfer
+    kp_contact: tuple = (15.0, 15.0, 15.0, 0.15)  # soft at contact
     zeta: float = 0.7
     damping_law: str = "mass"
     steps: int = 40
@@ -269,23 +269,19 @@ def optimise_timing(params: RobotParams, spec: PlanSpec, tasks, log=print):
 
 
 def candidate_schedules(spec: PlanSpec, names):
-    """The schedules `choose_schedule` compares: stiffness levels of the transfer and of the
-    contact phases (around the spec's), the spec's damping ratio and one lower and higher."""
+    """The schedules `choose_schedule` compares: the spec's, and its translational and its
+    rotational stiffness halved (the light phi mode is the first to suffer from quantised
+    encoders under delay), in every phase."""
+    kp0, zeta = default_schedule(spec, names)
     out = []
-    for ft in (1.0, 2.0):
-        for fc in (1.0, 2.0):
-            for z in (spec.zeta,):
-                kp, zeta = default_schedule(spec.__class__(**{**spec.__dict__,
-                                                              "kp_transfer": tuple(np.multiply(spec.kp_transfer, ft)),
-                                                              "kp_contact": tuple(np.multiply(spec.kp_contact, fc)),
-                                                              "zeta": z}), names)
-                out.append((f"transfer x{ft:g}, contact x{fc:g}, zeta {z:g}", kp, zeta))
+    for fx, fphi in ((1.0, 1.0), (0.5, 1.0), (1.0, 0.5), (0.5, 0.5)):
+        out.append((f"kp x{fx:g}, kp_phi x{fphi:g}", kp0 * np.array([fx, fx, fx, fphi]), zeta))
     return out
 
 
 def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print):
-    """Each candidate schedule in closed loop (forward, batched) over the training pairs x
-    delays x payloads; the one with the largest margin to every limit (the least worst ratio
+    """Each candidate schedule in closed loop (forward, batched, with the deployed quantised
+    sensor chain) over the training pairs x delays x payloads; the one with the largest margin to every limit (the least worst ratio
     of place error, peak force and torque to their limits) and no divergence."""
     names = tasks[0].cycle.names
     cands = candidate_schedules(spec, names)
@@ -293,7 +289,7 @@ def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print
     batch = tk.stack_plans(plans).replace(kp=np.stack([p.kp for p in plans]),
                                           zeta=np.stack([p.zeta for p in plans]))
     out = tk.track(params, batch, delays=spec.delays_s, payloads=spec.payloads_kg, dt=spec.dt_s,
-                   settle=0.15)
+                   settle=0.15, quantise=True)
     per = len(tasks) * len(spec.delays_s) * len(spec.payloads_kg)
     rows = []
     for k, (label, kp, zeta) in enumerate(cands):
@@ -303,7 +299,8 @@ def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print
         div = int(np.sum(np.asarray(out.diverged)[sl]))
         worst = max(f["place_error"] / spec.place_error_m, f["peak_force"] / spec.force_limit_n,
                     f["peak_torque_ratio"] / spec.torque_fraction)
-        rows.append((div > 0, worst, label, kp, zeta, f, div))
+        rows.append((div > 0, worst, label, kp, zeta, f, div,
+                     f["peak_torque_ratio"] / spec.torque_fraction))
         log(f"schedule {label}: place {f['place_error'] * 1e3:.3f} mm, force "
             f"{f['peak_force']:.2f} N, torque {f['peak_torque_ratio']:.2f}, {div} diverged")
     rows.sort(key=lambda r: (r[0], round(r[1], 2), r[5]["place_error"]))  # then the best place
@@ -311,18 +308,21 @@ def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print
 
 
 def optimise(params: RobotParams, spec: PlanSpec, tasks, log=print) -> Design:
-    """The timing by gradient, then the schedule by closed-loop comparison; the result checked
-    in closed loop on the training set, the timing backed off 5 % at a time until every
-    constraint holds there."""
+    """The timing by gradient, then the schedule by closed-loop comparison (quantised); the
+    timing backed off (by the torque's excess, at least 5 %) until every constraint holds on
+    the training set."""
     t0 = time.perf_counter()
     scale, history, _ = optimise_timing(params, spec, tasks, log)
     for attempt in range(8):
-        div, worst, label, kp, zeta, figs, n_div = choose_schedule(params, spec, tasks, scale, log)
+        div, worst, label, kp, zeta, figs, n_div, torque = choose_schedule(params, spec, tasks,
+                                                                           scale, log)
         if not div and worst <= 1.0:
             break
+        # accelerations go as 1 / scale^2: back off by the torque's excess, at least 5 %
+        factor = max(1.05, float(np.sqrt(max(torque, 1.0))))
         log(f"closed loop misses a limit (worst ratio {worst:.2f}, {n_div} diverged): timing "
-            f"backed off 5 %")
-        scale = scale * np.where(scale < 1.2, 1.05, 1.0)
+            f"backed off by {factor:.3f}")
+        scale = np.minimum(scale * factor, 1.2)
     else:
         raise ValueError("no schedule met the constraints in closed loop on the training set")
     log(f"chosen schedule: {label}")
@@ -347,11 +347,45 @@ def held_out_delays(spec: PlanSpec) -> list:
     return sorted(set(d) | {0.5 * (a + b) for a, b in zip(d[:-1], d[1:])})
 
 
+FIT_HORIZON_S = 2.5  # the reference figures of `fit_to_torque` cover this long (one compile)
+
+
+@jax.jit
+def _peak_torque(params, plans, payloads):
+    periods = int(np.ceil(FIT_HORIZON_S / plans.control_period))
+    limit = arm_torque_limit(params)
+
+    def one(plan, mass):
+        tau, _ = reference_figures(params, plan, periods, mass)
+        return jnp.max(jnp.abs(tau)) / limit
+
+    return jax.vmap(lambda mass: jax.vmap(lambda p: one(p, mass))(plans))(payloads).max(axis=0)
+
+
+def fit_to_torque(params: RobotParams, spec: PlanSpec, tasks, scale, kp, zeta) -> list:
+    """Plans for tasks with the designed scale, each slowed down (its moving segments by one
+    common factor) until the feedforward's peak arm torque at the heaviest payload is within
+    the training margin of the limit: the timing generalises to a pair of other masses."""
+    target = spec.constraint_margin * spec.torque_fraction
+    factors = np.ones(len(tasks))
+    for _ in range(4):
+        plans = [build_plan(spec, t, np.minimum(scale * f, 4.0), kp, zeta)
+                 for t, f in zip(tasks, factors)]
+        ratio = np.asarray(_peak_torque(params, tk.stack_plans(plans),
+                                        jnp.asarray(spec.payloads_kg, float)))
+        over = ratio > target * 1.001
+        if not np.any(over):
+            break
+        factors = np.where(over, factors * np.sqrt(ratio / target) * 1.01, factors)
+    return plans
+
+
 def verify(params: RobotParams, spec: PlanSpec, design: Design, tasks, *, delays=None,
            payloads=None, quantise: bool = True, compensated_delay=None) -> Verification:
-    """The design on tasks (held out) x delays x payloads, with the deployed sensor chain."""
-    plans = tk.stack_plans([build_plan(spec, t, design.scale, design.kp, design.zeta)
-                            for t in tasks])
+    """The design on tasks (held out) x delays x payloads, with the deployed sensor chain;
+    each pair's plan fitted to the torque limit (`fit_to_torque`)."""
+    plans = tk.stack_plans(fit_to_torque(params, spec, tasks, design.scale, design.kp,
+                                         design.zeta))
     out = tk.track(params, plans, delays=held_out_delays(spec) if delays is None else delays,
                    payloads=spec.held_out_payloads_kg if payloads is None else payloads,
                    quantise=quantise, dt=spec.dt_s, settle=0.15,
