@@ -48,3 +48,12 @@ def test_schedule_and_scales(params):
     ref = tr.segment_peaks(base)
     k = names.index("transfer")
     np.testing.assert_allclose(np.asarray(peaks.acceleration)[k], 4 * np.asarray(ref.acceleration)[k])
+
+
+def test_cli_refuses_a_bad_spec(tmp_path, capsys):
+    from design.cli import main
+
+    spec = tmp_path / "plan.toml"
+    spec.write_text("force_limit_n = -1.0\n")
+    assert main(["plan", "--spec", str(spec), "--out", str(tmp_path / "out")]) == 2
+    assert "force_limit_n must be > 0" in capsys.readouterr().err
