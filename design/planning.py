@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ragnar_jax import contact as ct, plan as pl, regions, soa_model, tracking as tk, trajectory as tr
+from ragnar_jax import contact as ct, plan as pl, regions, sampled, soa_model, tracking as tk, trajectory as tr
 from ragnar_jax.params import arm_torque_limit
 from ragnar_jax.types import RobotParams
 
@@ -61,6 +61,8 @@ class PlanSpec:
     min_scale: float = 0.15
     control_period_s: float = 2e-3
     dt_s: float = 1e-3
+    # the drives' torque slope (0x6087) the deployed chain is verified with; ragnar hil writes it
+    torque_slope_permille_per_s: float = float(sampled.TORQUE_SLOPE_PERMILLE_PER_S)
     serial_margin: float = regions.Margins().serial
     parallel_margin: float = regions.Margins().parallel
     seed: int = 0
@@ -289,7 +291,7 @@ def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print
     batch = tk.stack_plans(plans).replace(kp=np.stack([p.kp for p in plans]),
                                           zeta=np.stack([p.zeta for p in plans]))
     out = tk.track(params, batch, delays=spec.delays_s, payloads=spec.payloads_kg, dt=spec.dt_s,
-                   settle=0.15, quantise=True)
+                   settle=0.15, quantise=True, torque_slope=spec.torque_slope_permille_per_s)
     per = len(tasks) * len(spec.delays_s) * len(spec.payloads_kg)
     rows = []
     for k, (label, kp, zeta) in enumerate(cands):
@@ -389,7 +391,8 @@ def verify(params: RobotParams, spec: PlanSpec, design: Design, tasks, *, delays
     out = tk.track(params, plans, delays=held_out_delays(spec) if delays is None else delays,
                    payloads=spec.held_out_payloads_kg if payloads is None else payloads,
                    quantise=quantise, dt=spec.dt_s, settle=0.15,
-                   compensated_delay=compensated_delay)
+                   compensated_delay=compensated_delay,
+                   torque_slope=spec.torque_slope_permille_per_s if quantise else None)
     f = lambda x: float(np.max(np.asarray(x)))  # noqa: E731
     return Verification(f(out.place_error), f(out.peak_force), f(out.peak_torque_ratio),
                         f(out.tracking_error), int(np.sum(np.asarray(out.diverged))),

@@ -558,7 +558,8 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
             print(line)
     if args.plan is not None and report.cycles:
         offline = dict(params=plant_params, controller_params=params, controller=controller,
-                       compensated_s=compensated, dt_s=dt_s, realtime=mode == "realtime")
+                       compensated_s=compensated, dt_s=dt_s, realtime=mode == "realtime",
+                       torque_slope=config.drive.torque_slope_permille_per_s)
         for line in _plan_figures(params, args.plan_file, sampled, report.signal_log, contact_log, offline):
             print(line)
     return code
@@ -600,15 +601,17 @@ def _plan_figures(params, plan_file, sampled, signals_path: Path, contact_log, o
 
 def _offline_plan(plan, offline: dict, n_cycles: int) -> list[str]:
     """The lockstep run's offline equivalent (``ragnar_jax.tracking.track``: the virtual robot's
-    parameters, no delay, quantised, the same controller, substep and cycles)."""
+    parameters, no delay, quantised, the drives' torque slope, the same controller, substep and
+    cycles)."""
     if offline["realtime"]:
         return ["  offline simulation: compared in lockstep only (a real-time run's delay is not the offline one's)"]
     from ragnar_jax.tracking import track
 
     out = track(offline["params"], plan, delays=(0.0,), compensated_delay=offline["compensated_s"],
                 controller_params=offline["controller_params"], config=offline["controller"], quantise=True,
-                dt=offline["dt_s"], periods=n_cycles)
-    return [f"  offline simulation (ragnar_jax.tracking, no delay, quantised, {n_cycles} cycles): place error "
+                dt=offline["dt_s"], periods=n_cycles, torque_slope=offline["torque_slope"])
+    return [f"  offline simulation (ragnar_jax.tracking, no delay, quantised, the drives' torque slope "
+            f"{offline['torque_slope']} per mille/s, {n_cycles} cycles): place error "
             f"{1e3 * float(out.place_error[0]):.3f} mm (plant pose), peak contact force "
             f"{float(out.peak_force[0]):.3f} N" + ("; it diverged" if bool(out.diverged[0]) else "")]
 

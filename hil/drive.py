@@ -84,6 +84,7 @@ from hil.objects import (
     build_object_dictionary,
     mapping_entry,
 )
+from ragnar_jax.sampled import TORQUE_SLOPE_PERMILLE_PER_S
 
 
 # --------------------------------------------------------------------------------------------
@@ -95,7 +96,7 @@ class DriveSettings:
     """What bring-up writes to each drive, and how long each confirmation may take."""
 
     max_torque_permille: int = 1000  # 0x6072, per mille of rated motor torque
-    torque_slope_permille_per_s: int = 100_000  # 0x6087
+    torque_slope_permille_per_s: int = TORQUE_SLOPE_PERMILLE_PER_S  # 0x6087
     heartbeat_ms: int = 100  # 0x1017
     # TPDO2 (statusword) transmission type: 255 = on change plus event timer; 1..240 = every
     # n-th SYNC (1 every cycle: it then no longer fits 1 ms at 1 Mbit/s, see bustime).

@@ -48,6 +48,24 @@ def torque_command(drive: Drive, tau, quantise: bool):
     return jnp.clip(permille, -limit, limit) * step
 
 
+# The torque slope (0x6087) the runner writes at bring-up, per mille of rated torque per second:
+# full rated torque in 10 ms. `hil.drive` takes its default from here.
+TORQUE_SLOPE_PERMILLE_PER_S = 100_000
+
+
+def slope_step(drive: Drive, slope_permille_per_s, period: float):
+    """The largest change (arm N m) of the applied torque over one control period at a slope
+    of `slope_permille_per_s` (0x6087)."""
+    return slope_permille_per_s * period * arm_nm_per_permille(drive.rated_torque, drive.belt_ratio)
+
+
+def slew(applied, command, max_step):
+    """The torque a drive applies over the next period: the command (arm N m, after
+    `torque_command`), reached from `applied` by at most `max_step` (`slope_step`), as the
+    drives (and hil's virtual drives) move toward a new target once per SYNC."""
+    return applied + jnp.clip(command - applied, -max_step, max_step)
+
+
 class DelayLine(NamedTuple):
     """Ring buffer of the last N samples of a (4, B) signal, one sample per plant step."""
 

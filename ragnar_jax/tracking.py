@@ -108,11 +108,14 @@ def stream_core(cparams: RobotParams, plan: Plan, setup: Setup, periods: int,
 def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Stream,
               setup: Setup, config: ControllerConfig, *, dt: float = 1e-3,
               quantise: bool = False, max_delay: float = 0.02, trip_error: float = 0.02,
-              friction: bool = True, feedforward: bool = True) -> Outcome:
+              friction: bool = True, feedforward: bool = True,
+              torque_slope: float | None = None) -> Outcome:
     """The batched closed loop on a precomputed `Stream`, traceable. plan: its motion's first
     waypoint, the contact (leaves with a leading axis B), the phase names, the damping law and
     the control period are read here. Static: dt, quantise, max_delay, trip_error, friction,
-    feedforward (off: the report's compensation h_hat + g_hat, the reference still tracked)."""
+    feedforward (off: the report's compensation h_hat + g_hat, the reference still tracked),
+    torque_slope (per mille of rated torque per s, 0x6087: the applied torque moves toward each
+    command by at most slope x period, from the first command on; None: at once)."""
     period = float(plan.control_period)
     n_sub = int(round(period / dt))
     periods = stream.held.shape[0]
@@ -144,10 +147,11 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
     zero4 = jnp.zeros_like(start)
     zeros = jnp.zeros(batch, dtype)
     carry0 = (start, zero4, ctrl0, sampled.delay_line(n_line, theta0) if delayed else None,
-              jnp.zeros(batch, jnp.int32), zeros, zeros, zeros, jnp.zeros((), jnp.int32))
+              jnp.zeros(batch, jnp.int32), zeros, zeros, zeros, jnp.zeros((), jnp.int32), zero4)
+    max_step = None if torque_slope is None else sampled.slope_step(drive, torque_slope, period)
 
     def period_step(c, xs):
-        z, zd, ctrl, meas, status, peak_f, peak_tau, err_max, k = c
+        z, zd, ctrl, meas, status, peak_f, peak_tau, err_max, k, applied = c
         cin, rp, held = xs
         theta_m = sampled.delay_read(meas, d_meas) if delayed else measure(z)
         ctrl_new, out = control_update(
@@ -158,6 +162,8 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
         status = jnp.where(ok & ~out.fk_ok, int(Status.ESTIMATE_LOST), status)
         running = status == 0
         cmd = jnp.where(running, sampled.torque_command(drive, out.tau, quantise), 0.0)
+        if max_step is not None:  # the robot is held at the start: the first command at once
+            cmd = jnp.where(k == 0, cmd, sampled.slew(applied, cmd, max_step))
         ctrl = jax.tree_util.tree_map(lambda n, o: jnp.where(running, n, o), ctrl_new, ctrl)
         peak_tau = jnp.maximum(peak_tau, jnp.where(running, jnp.max(jnp.abs(out.tau), 0), 0.0))
         err = jnp.sqrt(jnp.sum((z[:3] - rp[:3]) ** 2, axis=0))
@@ -185,13 +191,13 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
 
         (z1, zd1, meas, status, peak_f), _ = jax.lax.scan(
             substep, (z, zd, meas, status, peak_f), None, length=n_sub)
-        new = (z1, zd1, ctrl, meas, status, peak_f, peak_tau, err_max, k + 1)
+        new = (z1, zd1, ctrl, meas, status, peak_f, peak_tau, err_max, k + 1, cmd)
         return new, (z, out.tau, fz0)
 
     step = jax.checkpoint(period_step)
     carry, (zs, taus, forces) = jax.lax.scan(step, carry0, stream, length=periods)
     refs, phases = stream.pose, stream.inputs.phase
-    _, _, _, _, status, peak_f, peak_tau, err_max, _ = carry
+    _, _, _, _, status, peak_f, peak_tau, err_max, _, _ = carry
     rows = lambda a: a.transpose(2, 0, 1)  # noqa: E731  (R, 4, B) -> (B, R, 4)
     pose, refp = rows(zs), rows(refs)
     tip = jnp.stack(tool_tip(params, *[pose[..., i] for i in range(4)])[0], -1)
@@ -215,7 +221,7 @@ def track_core(params: RobotParams, cparams: RobotParams, plan: Plan, setup: Set
 
 _stream = jax.jit(stream_core, static_argnames=("periods", "contact_feedforward", "dynamic"))
 _loop = jax.jit(loop_core, static_argnames=("config", "dt", "quantise", "max_delay", "trip_error",
-                                            "friction", "feedforward"))
+                                            "friction", "feedforward", "torque_slope"))
 
 
 def stack_plans(plans) -> Plan:
@@ -242,12 +248,14 @@ def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, know
           config: ControllerConfig = ControllerConfig(), quantise: bool = False,
           dt: float = 1e-3, settle: float = 0.1, trip_error: float = 0.02,
           feedforward: bool = True, contact_feedforward: bool = True, dynamic: bool = True,
-          periods: int | None = None) -> Outcome:
+          periods: int | None = None, torque_slope: float | None = None) -> Outcome:
     """Every task of a plan (one Plan, or a batched one from `stack_plans`) x every delay x
     every payload (default: the plan's), in one run. payloads: true part masses (kg);
     known_payload: the mass the controller's feedforward carries (default: the true one, the
     part's stated mass); compensated_delay: the delay the reference timing assumes (default:
-    the true one of each scenario, a runner that measures its delay). Returns an Outcome with leading axis B = tasks x delays x payloads,
+    the true one of each scenario, a runner that measures its delay); torque_slope: the drives'
+    0x6087 (per mille/s; `sampled.TORQUE_SLOPE_PERMILLE_PER_S` is what the runner writes),
+    None: torque applied at once. Returns an Outcome with leading axis B = tasks x delays x payloads,
     in that order (C order)."""
     if np.ndim(plan.motion.waypoints) == 2:
         plan = stack_plans([plan])
@@ -276,4 +284,5 @@ def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, know
                      dynamic=dynamic)
     return _loop(params, cparams, batched, stream, setup, config, dt=dt, quantise=quantise,
                  max_delay=float(max(delays.max(), dt)), trip_error=trip_error,
-                 friction=has_friction(params), feedforward=feedforward)
+                 friction=has_friction(params), feedforward=feedforward,
+                 torque_slope=None if torque_slope is None else float(torque_slope))

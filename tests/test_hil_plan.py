@@ -274,7 +274,8 @@ def test_a_full_cycle_on_the_virtual_robot_matches_the_offline_simulation(params
     assert force[phase == pf.plan.phase_index("contact")].min() > 0.5  # held on the object while picking
     assert np.all(force[phase >= pf.plan.phase_index("transfer")] == 0.0)  # and away from it after
     place, peak = (float(v) for v in FIGURES.search(out).groups())
-    offline = re.search(r"offline simulation \(ragnar_jax.tracking, no delay, quantised, \d+ cycles\): place error "
+    offline = re.search(r"offline simulation \(ragnar_jax.tracking, no delay, quantised, the drives' torque slope \d+ "
+                        r"per mille/s, \d+ cycles\): place error "
                         r"(\d+\.\d+) mm \(plant pose\), peak contact force (\d+\.\d+) N", out)
     assert offline is not None, out
     off_place, off_peak = (float(v) for v in offline.groups())

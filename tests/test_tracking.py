@@ -47,3 +47,23 @@ def test_bad_input(params, slow):
         tk.track(params, slow, delays=[-0.01])
     with pytest.raises(ValueError, match="lack 'contact'"):
         tk.track(params, slow.replace(phase_names=("a",) * 9))
+
+
+def test_the_drives_torque_slope_limits_the_applied_torque(params, slow):
+    import jax.numpy as jnp
+
+    from ragnar_jax import sampled
+
+    # the stage: at most slope x period per cycle, exactly as hil's virtual drives ramp
+    step = sampled.slope_step(params.drive, 100_000, 0.002)
+    np.testing.assert_allclose(step, 200 * sampled.arm_nm_per_permille(
+        params.drive.rated_torque, params.drive.belt_ratio))
+    got = sampled.slew(jnp.array([0.0, 1.0]), jnp.array([10.0, 1.0 - 0.5 * step]), step)
+    np.testing.assert_allclose(got, [step, 1.0 - 0.5 * step])
+    # the loop: a slope the runner writes leaves the slow move as it was; one 500 times smaller
+    # (full torque in 5 s) cannot follow the carried part's weight at once, and the move sags
+    fast = tk.track(params, slow, delays=[0.0], payloads=[0.3],
+                    torque_slope=sampled.TORQUE_SLOPE_PERMILLE_PER_S)
+    slow_drive = tk.track(params, slow, delays=[0.0], payloads=[0.3], torque_slope=200)
+    assert float(fast.tracking_error[0]) < 1e-4
+    assert float(slow_drive.tracking_error[0]) > 1e-3, np.asarray(slow_drive.tracking_error)
