@@ -13,7 +13,7 @@ import numpy as np
 
 from ragnar_jax import trajectory as tr
 from ragnar_jax.feedforward import feedforward
-from ragnar_jax.params import arm_torque_limit
+from ragnar_jax.params import arm_torque_limit, with_payload
 from ragnar_jax.types import RobotParams
 
 
@@ -25,14 +25,6 @@ class Bound(NamedTuple):
     velocity: np.ndarray  # (n, 4)
     acceleration: np.ndarray  # (n, 4)
     torque: np.ndarray  # (n, 4) N m, the feedforward along it (at the limit somewhere)
-
-
-def with_payload(params: RobotParams, payload: float) -> RobotParams:
-    """The robot carrying `payload` kg at the effector (as `simulate` adds it)."""
-    if not (np.isfinite(payload) and payload >= 0):
-        raise ValueError(f"payload: expected a finite mass >= 0 kg, got {payload}")
-    inr = params.inertia
-    return params._replace(inertia=inr._replace(effector_mass=inr.effector_mass + payload))
 
 
 def segment_bound(params: RobotParams, start, goal, gridpoints: int = 201):

@@ -35,6 +35,7 @@ from ragnar_jax.controller import init_state as controller_init_state
 from ragnar_jax.integrate import plant_step
 from ragnar_jax.io import params_digest
 from ragnar_jax.kinematics import explain_unreachable, singularity_from_blocks
+from ragnar_jax.params import with_payload
 from ragnar_jax.types import RobotParams
 
 
@@ -140,12 +141,6 @@ class Carried(NamedTuple):
     until_s: float
 
 
-def with_effector_mass(params: RobotParams, extra_kg) -> RobotParams:
-    """The robot with ``extra_kg`` more at the effector (a carried part, as ``simulate`` adds a payload)."""
-    inr = params.inertia
-    return params._replace(inertia=inr._replace(effector_mass=inr.effector_mass + extra_kg))
-
-
 class RagnarPlant:
     """The Ragnar as the drives see it (``hil.virtual.ArmPlant``), on ragnar_jax's dynamics.
 
@@ -188,7 +183,7 @@ class RagnarPlant:
         if carried is not None:
             if not (math.isfinite(carried.mass_kg) and carried.mass_kg >= 0 and carried.from_s <= carried.until_s):
                 raise ValueError(f"carried: expected a mass >= 0 kg over from_s <= until_s, got {carried}")
-            self._loaded = _substep_for(with_effector_mass(params, float(carried.mass_kg)), self.contact)
+            self._loaded = _substep_for(with_payload(params, float(carried.mass_kg)), self.contact)
             self._loaded(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)
 
     # ArmPlant

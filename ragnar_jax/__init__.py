@@ -18,7 +18,8 @@ global JAX setting.
 """
 
 from .types import Drive, Friction, Geometry, Inertia, RobotParams, Workspace
-from .params import HOME_POSE, arm_torque_limit, default_params, validate_params, with_report_friction
+from .params import (HOME_POSE, arm_torque_limit, default_params, validate_params, with_payload,
+                     with_report_friction)
 from .kinematics import (ColdStart, FKResult, IKResult, check_reachable, cold_start, constraint_residual,
                          explain_unreachable, forward_kinematics, forward_kinematics_cold,
                          inverse_kinematics, link_points, passive_angles, singularity_measures,

@@ -50,6 +50,19 @@ def with_report_friction(params: RobotParams) -> RobotParams:
     return params._replace(friction=friction)
 
 
+def with_payload(params: RobotParams, mass) -> RobotParams:
+    """The robot carrying `mass` kg more at the effector (a payload or a carried part); mass may
+    be traced or batched. A concrete mass must be finite and >= 0 (ValueError)."""
+    from .batching import is_traced
+
+    if not is_traced(mass):
+        m = np.asarray(mass, dtype=np.float64)
+        if not (np.all(np.isfinite(m)) and np.all(m >= 0)):
+            raise ValueError(f"payload: expected a finite mass >= 0 kg, got {m.tolist()}")
+    inr = params.inertia
+    return params._replace(inertia=inr._replace(effector_mass=inr.effector_mass + mass))
+
+
 def arm_torque_limit(params: RobotParams):
     """Largest arm-side torque the drive delivers (N m): rated * max per mille / 1000 * K."""
     d = params.drive

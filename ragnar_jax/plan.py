@@ -21,6 +21,7 @@ import numpy as np
 
 from . import soa_model, trajectory as tr
 from .contact import Contact, check_contact, wrench_components
+from .params import with_payload
 from .controller import DAMPING_LAWS, Gains
 from .regions import Margins, check_margins, check_path, outside_box
 from .types import Array, RobotParams
@@ -193,9 +194,7 @@ def cycle_inputs_core(params: RobotParams, ar: soa_model.Arms, plan: Plan, t,
     fbv = tr.evaluate_core(plan.motion, t - compensated_delay - 0.5 * period)
     mid = tr.evaluate_core(plan.motion, t + MIDSHIFT * period)
     held = carrying(plan, now.phase)
-    inr = params.inertia
-    model = params._replace(inertia=inr._replace(
-        effector_mass=inr.effector_mass + jnp.where(held, payload_known, 0.0)))
+    model = with_payload(params, jnp.where(held, payload_known, 0.0))
     cols = lambda a: [a[..., k] for k in range(4)]  # noqa: E731
     if dynamic:
         force = feedforward_soa(model, ar, cols(mid.pose), cols(mid.velocity), cols(mid.acceleration))

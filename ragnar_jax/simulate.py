@@ -22,6 +22,7 @@ from . import sampled, soa_model
 from .batching import as_batch, is_traced
 from .controller import ControllerConfig, Gains, control_update, home_masses, init_state
 from .integrate import has_friction, plant_step
+from .params import with_payload
 from .types import Array, RobotParams
 
 
@@ -212,8 +213,7 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
     kp = col(jnp.broadcast_to(gains.kp, (batch, 4)))
     zeta = col(jnp.broadcast_to(gains.zeta, (batch, 4)))
     law = gains.damping_law
-    plant = params._replace(inertia=params.inertia._replace(
-        effector_mass=params.inertia.effector_mass + jnp.asarray(scn.payload, dtype)))
+    plant = with_payload(params, jnp.asarray(scn.payload, dtype))
     ar_p, ar_c = soa_model.arms(params), soa_model.arms(cparams)
     m_home = home_masses(cparams)[:, None]
     margin = jnp.asarray([scn.margin_m] * 3 + [scn.margin_rad], dtype)[:, None]

@@ -30,7 +30,7 @@ from . import sampled, soa_model, trajectory as tr
 from .contact import Contact, tool_tip, wrench_components
 from .controller import ControllerConfig, control_update, home_masses, init_state
 from .integrate import has_friction, plant_step
-from .params import arm_torque_limit
+from .params import arm_torque_limit, with_payload
 from .plan import CycleInputs, Plan, carrying, cycle_inputs_core
 from .simulate import Status
 from .types import Array, RobotParams
@@ -65,11 +65,6 @@ class Setup(NamedTuple):
 
 def _rows(x):
     return jnp.asarray(x).T  # (B, 4) -> (4, B)
-
-
-def _with_mass(params: RobotParams, extra):
-    inr = params.inertia
-    return params._replace(inertia=inr._replace(effector_mass=inr.effector_mass + extra))
 
 
 class Stream(NamedTuple):
@@ -168,7 +163,7 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
         peak_tau = jnp.maximum(peak_tau, jnp.where(running, jnp.max(jnp.abs(out.tau), 0), 0.0))
         err = jnp.sqrt(jnp.sum((z[:3] - rp[:3]) ** 2, axis=0))
         err_max = jnp.maximum(err_max, jnp.where(running, err, 0.0))
-        plant = _with_mass(params, jnp.where(held, setup.payload, 0.0))
+        plant = with_payload(params, jnp.where(held, setup.payload, 0.0))
         fz0 = wrench_components(params, con, z, zd)[2]
 
         def substep(sc, _):

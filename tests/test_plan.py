@@ -8,7 +8,8 @@ import ragnar_jax as rj
 from ragnar_jax import trajectory as tr
 
 pytest.importorskip("toppra")
-from design.plan import torque_limited_bound, with_payload  # noqa: E402
+from design.plan import torque_limited_bound  # noqa: E402
+from ragnar_jax.params import with_payload  # noqa: E402
 
 PICK = np.array([-0.13, -0.10, -0.45, 0.0])
 PLACE = np.array([-0.02, 0.10, -0.45, 0.0])
