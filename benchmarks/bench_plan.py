@@ -26,7 +26,6 @@ import ragnar_jax as rj  # noqa: E402
 from design import planning as dp  # noqa: E402
 from design.plan_workflow import run_plan  # noqa: E402
 from ragnar_jax import contact as ct, plan as pl, soa_model, tracking as tk  # noqa: E402
-from ragnar_jax.controller import ControllerConfig  # noqa: E402
 
 
 def bound_stream(params, plan: pl.Plan, bound, delay: float, payload: float, periods: int):
@@ -90,10 +89,12 @@ def main() -> None:
     batched = tk.stack_plans([plan])
     rows = {}
     for name, quantise in (("ideal sensors", False), ("quantised", True)):
-        o = tk.loop_core(params, params, batched, stream, setup_, ControllerConfig(),
-                         dt=spec.dt_s, quantise=quantise, max_delay=delay)
+        slope = spec.torque_slope if quantise else None  # the deployed chain: the drives' slope too
+        o = tk.loop_core(params, params, batched, stream, setup_, spec.controller_config(),
+                         dt=spec.dt_s, quantise=quantise, max_delay=delay, torque_slope=slope)
         mine = tk.track(params, plan, delays=[delay], payloads=[spec.payload_kg],
-                        quantise=quantise, dt=spec.dt_s, settle=0.15)
+                        quantise=quantise, dt=spec.dt_s, settle=0.15, torque_slope=slope,
+                        config=spec.controller_config())
         rows[name] = (o, mine)
     for name, (o, mine) in rows.items():
         for label, r in (("toppra bound's trajectory", o), ("optimised cycle", mine)):

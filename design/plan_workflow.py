@@ -58,7 +58,8 @@ def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ra
     pf = io.PlanFile(plan, tuple(float(d) for d in dp.held_out_delays(spec)),
                      tuple(float(m) for m in spec.held_out_payloads_kg), io.params_digest(params),
                      rj.__version__, datetime.datetime.now(datetime.timezone.utc).isoformat(
-                         timespec="seconds"), command, metrics)
+                         timespec="seconds"), command, metrics,
+                     controller=spec.controller_config())
     io.save_plan(out / "plan.toml", pf, params)
     files = [out / "plan.toml"]
     if plots:

@@ -24,6 +24,7 @@ import numpy as np
 import optax
 
 from ragnar_jax import contact as ct, plan as pl, regions, sampled, soa_model, tracking as tk, trajectory as tr
+from ragnar_jax.controller import ControllerConfig
 from ragnar_jax.params import arm_torque_limit
 from ragnar_jax.types import RobotParams
 
@@ -63,6 +64,10 @@ class PlanSpec:
     dt_s: float = 1e-3
     # the drives' torque slope (0x6087) the deployed chain is verified with; ragnar hil writes it
     torque_slope_permille_per_s: float = float(sampled.TORQUE_SLOPE_PERMILLE_PER_S)
+    # the velocity estimate's low-pass (Hz; 0: off), written to the plan file for ragnar hil:
+    # the raw difference of quantised encoders, through J^T near the singular band, makes
+    # torque steps the drives' slope cannot follow
+    velocity_cutoff_hz: float = 25.0
     serial_margin: float = regions.Margins().serial
     parallel_margin: float = regions.Margins().parallel
     seed: int = 0
@@ -112,6 +117,18 @@ class PlanSpec:
             raise ValueError(f"{source}: delays_s and payloads_kg must be non-empty lists >= 0")
         if self.train_pairs < 1:
             raise ValueError(f"{source}: train_pairs must be >= 1")
+        for key in ("torque_slope_permille_per_s", "velocity_cutoff_hz"):
+            if not getattr(self, key) >= 0:
+                raise ValueError(f"{source}: {key} must be >= 0 (0: off), got {getattr(self, key)}")
+
+    def controller_config(self) -> ControllerConfig:
+        """The controller the plan is verified with and its file records."""
+        return ControllerConfig(cutoff_hz=self.velocity_cutoff_hz or None)
+
+    @property
+    def torque_slope(self) -> float | None:
+        """The drives' torque slope of the deployed chain (None: off)."""
+        return self.torque_slope_permille_per_s or None
 
     @property
     def margins(self) -> regions.Margins:
@@ -291,7 +308,8 @@ def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print
     batch = tk.stack_plans(plans).replace(kp=np.stack([p.kp for p in plans]),
                                           zeta=np.stack([p.zeta for p in plans]))
     out = tk.track(params, batch, delays=spec.delays_s, payloads=spec.payloads_kg, dt=spec.dt_s,
-                   settle=0.15, quantise=True, torque_slope=spec.torque_slope_permille_per_s)
+                   settle=0.15, quantise=True, torque_slope=spec.torque_slope,
+                   config=spec.controller_config())
     per = len(tasks) * len(spec.delays_s) * len(spec.payloads_kg)
     rows = []
     for k, (label, kp, zeta) in enumerate(cands):
@@ -312,12 +330,16 @@ def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print
 def optimise(params: RobotParams, spec: PlanSpec, tasks, log=print) -> Design:
     """The timing by gradient, then the schedule by closed-loop comparison (quantised); the
     timing backed off (by the torque's excess, at least 5 %) until every constraint holds on
-    the training set."""
+    the training set. If none does within 8 tries, the try with the least worst ratio and no
+    divergence is kept, with a warning naming the limit it misses (ValueError if every try
+    diverged)."""
     t0 = time.perf_counter()
     scale, history, _ = optimise_timing(params, spec, tasks, log)
+    tries = []
     for attempt in range(8):
-        div, worst, label, kp, zeta, figs, n_div, torque = choose_schedule(params, spec, tasks,
-                                                                           scale, log)
+        row = choose_schedule(params, spec, tasks, scale, log)
+        div, worst, label, kp, zeta, figs, n_div, torque = row
+        tries.append((div, worst, attempt, scale, row))
         if not div and worst <= 1.0:
             break
         # accelerations go as 1 / scale^2: back off by the torque's excess, at least 5 %
@@ -326,7 +348,15 @@ def optimise(params: RobotParams, spec: PlanSpec, tasks, log=print) -> Design:
             f"backed off by {factor:.3f}")
         scale = np.minimum(scale * factor, 1.2)
     else:
-        raise ValueError("no schedule met the constraints in closed loop on the training set")
+        div, worst, _, scale, row = min(tries, key=lambda t: (t[0], t[1], t[2]))
+        if div:
+            raise ValueError("every schedule diverged in closed loop on the training set")
+        div, worst, label, kp, zeta, figs, n_div, torque = row
+        log(f"warning: no schedule met every limit on the training set; kept the closest "
+            f"(worst ratio {worst:.2f}: place error {1e3 * figs['place_error']:.2f} mm against "
+            f"{1e3 * spec.place_error_m:.2f} mm, peak force {figs['peak_force']:.2f} N against "
+            f"{spec.force_limit_n:.2f} N, torque {figs['peak_torque_ratio']:.2f} against "
+            f"{spec.torque_fraction:.2f} of the limit)")
     log(f"chosen schedule: {label}")
     plan = build_plan(spec, tasks[0], scale, kp, zeta)
     return Design(plan, scale, kp, zeta, history, dict(figs, divergences=n_div),
@@ -392,7 +422,8 @@ def verify(params: RobotParams, spec: PlanSpec, design: Design, tasks, *, delays
                    payloads=spec.held_out_payloads_kg if payloads is None else payloads,
                    quantise=quantise, dt=spec.dt_s, settle=0.15,
                    compensated_delay=compensated_delay,
-                   torque_slope=spec.torque_slope_permille_per_s if quantise else None)
+                   torque_slope=spec.torque_slope if quantise else None,
+                   config=spec.controller_config())
     f = lambda x: float(np.max(np.asarray(x)))  # noqa: E731
     return Verification(f(out.place_error), f(out.peak_force), f(out.peak_torque_ratio),
                         f(out.tracking_error), int(np.sum(np.asarray(out.diverged))),
