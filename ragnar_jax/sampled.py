@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from .types import Array, Drive
@@ -21,12 +22,32 @@ def counts_per_arm_rad(counts_per_rev, belt_ratio):
     return counts_per_rev * belt_ratio / (2.0 * math.pi)
 
 
-def encoder_theta(drive: Drive, theta, quantise: bool):
-    """What the encoders report, as arm angles (rad): rounded to whole counts if `quantise`."""
+@jax.custom_jvp
+def round_straight_through(x):
+    """jnp.round(x) in value; its tangent is the input's (a straight-through estimator), so
+    forward-mode gradients pass through quantisation that jnp.round would stop (tangent 0)."""
+    return jnp.round(x)
+
+
+@round_straight_through.defjvp
+def _round_straight_through_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    return jnp.round(x), t
+
+
+def quantiser(straight_through: bool):
+    """The rounding of the quantised chain: exact (`jnp.round`, tangent 0), or with the
+    straight-through tangent for training (same values)."""
+    return round_straight_through if straight_through else jnp.round
+
+
+def encoder_theta(drive: Drive, theta, quantise: bool, straight_through: bool = False):
+    """What the encoders report, as arm angles (rad): rounded to whole counts if `quantise`
+    (with the straight-through tangent if `straight_through`, see `quantiser`)."""
     if not quantise:
         return theta
     scale = counts_per_arm_rad(drive.counts_per_rev, drive.belt_ratio)
-    return jnp.round(theta * scale) / scale
+    return quantiser(straight_through)(theta * scale) / scale
 
 
 def arm_nm_per_permille(rated_torque_nm, belt_ratio):
@@ -34,16 +55,17 @@ def arm_nm_per_permille(rated_torque_nm, belt_ratio):
     return rated_torque_nm * belt_ratio / 1000.0
 
 
-def torque_command(drive: Drive, tau, quantise: bool):
+def torque_command(drive: Drive, tau, quantise: bool, straight_through: bool = False):
     """Arm torque the drive delivers for a request tau (N m): saturated at 0x6072, and
     rounded to whole per-mille steps of rated torque (0x6071 is INT16) if `quantise`.
 
     Saturation is on the per-mille value, as in the drive; returns arm torques (N m).
+    straight_through: the rounding's tangent is 1 (see `quantiser`).
     """
     step = arm_nm_per_permille(drive.rated_torque, drive.belt_ratio)
     permille = tau / step
     if quantise:
-        permille = jnp.round(permille)
+        permille = quantiser(straight_through)(permille)
     limit = drive.max_torque_permille
     return jnp.clip(permille, -limit, limit) * step
 

@@ -51,8 +51,9 @@ class Scenario:
       compensated_delay (s, None: 0) the delay a predicting controller structure makes up for.
     Static fields set the computation: dt and control_period (s, a whole multiple of dt),
     duration (s, a whole number of control periods), quantise (encoder counts and per-mille
-    torque steps), max_delay (s, sizes the delay lines), record_every (control periods per
-    recorded sample), margin_m / margin_rad (how far outside the workspace box counts as
+    torque steps), straight_through (with quantise: the same values, but the rounding passes
+    tangents through unchanged, for forward-mode training; `sampled.quantiser`), max_delay
+    (s, sizes the delay lines), record_every (control periods per recorded sample), margin_m / margin_rad (how far outside the workspace box counts as
     divergence).
     A delay that is not a whole number of plant steps interpolates linearly between the two
     nearest samples (so it has a gradient); with quantise on, the controller then sees a
@@ -71,6 +72,7 @@ class Scenario:
     control_period: float = field(default=2e-3, metadata=_static)
     duration: float = field(default=2.0, metadata=_static)
     quantise: bool = field(default=False, metadata=_static)
+    straight_through: bool = field(default=False, metadata=_static)
     max_delay: float = field(default=0.0, metadata=_static)
     record_every: int = field(default=1, metadata=_static)
     margin_m: float = field(default=0.05, metadata=_static)
@@ -192,9 +194,10 @@ class _Carry(NamedTuple):
     k: Array
 
 
-def _measure(params, ar, z, quantise):
+def _measure(params, ar, z, quantise, straight_through=False):
     kin = soa_model.kinematics(params, ar, z)
-    return sampled.encoder_theta(params.drive, soa_model.joint_angles(kin), quantise)
+    return sampled.encoder_theta(params.drive, soa_model.joint_angles(kin), quantise,
+                                 straight_through)
 
 
 def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
@@ -246,7 +249,7 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
         if delayed:
             theta_m = sampled.delay_read(c.meas, d_meas)
         else:
-            theta_m = _measure(params, ar_p, c.z, scn.quantise)
+            theta_m = _measure(params, ar_p, c.z, scn.quantise, scn.straight_through)
         ctrl, out = control_update(cparams, ar_c, law, kp, zeta, m_home, config, c.ctrl, theta_m, ref,
                                    period, tau_c)
         ok = c.status == 0
@@ -254,7 +257,8 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
         t_now = c.k.astype(dtype) * period
         t_div = jnp.where(ok & (status != 0), t_now, c.t_div)
         running = status == 0
-        cmd = jnp.where(running, sampled.torque_command(drive, out.tau, scn.quantise), 0.0)
+        sent = sampled.torque_command(drive, out.tau, scn.quantise, scn.straight_through)
+        cmd = jnp.where(running, sent, 0.0)
         ctrl = jax.tree_util.tree_map(lambda new, old: jnp.where(running, new, old), ctrl, c.ctrl)
 
         def substep(sc, j):
@@ -286,7 +290,8 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
             dz_max, dz_min = jnp.maximum(dz_max, dz), jnp.minimum(dz_min, dz)
             peak = jnp.maximum(peak, jnp.where(keep, jnp.abs(tau), 0.0))
             if delayed:
-                meas = sampled.delay_push(meas, _measure(params, ar_p, z, scn.quantise))
+                meas = sampled.delay_push(meas, _measure(params, ar_p, z, scn.quantise,
+                                                         scn.straight_through))
             return (z, zd, meas, act, status, t_div, dz_max, dz_min, peak), None
 
         sub = (c.z, c.zd, c.meas, c.act, status, t_div, c.dz_max, c.dz_min, c.peak_tau)

@@ -88,6 +88,34 @@ def test_quantisation_and_saturation(params):
     assert np.abs(np.asarray(tr.tau)).max() <= limit + 1e-12
 
 
+def test_straight_through_rounding_has_the_exact_values_and_a_unit_tangent(params):
+    """The training surrogate of quantisation: the same values as jnp.round (so a quantised
+    run is the same run), the input's tangent instead of 0 (so forward-mode gradients pass)."""
+    from ragnar_jax import sampled
+
+    x = jnp.asarray(np.concatenate([np.random.default_rng(0).normal(0, 300, 1000),
+                                    [-2.5, -1.5, -0.5, 0.5, 1.5, 2.5, 1e6 + 0.5]]))
+    st = sampled.round_straight_through
+    np.testing.assert_array_equal(np.asarray(st(x)), np.asarray(jnp.round(x)))
+    _, tan = jax.jvp(st, (x,), (jnp.ones_like(x),))
+    np.testing.assert_array_equal(np.asarray(tan), 1.0)
+    _, tan0 = jax.jvp(jnp.round, (x,), (jnp.ones_like(x),))
+    assert not np.any(np.asarray(tan0))  # what the surrogate replaces
+    tau = jnp.array([[0.0074], [0.0076], [20.0], [-3.3]])
+    drive = params.drive
+    np.testing.assert_array_equal(np.asarray(sampled.torque_command(drive, tau, True, True)),
+                                  np.asarray(sampled.torque_command(drive, tau, True)))
+    theta = jnp.array([[0.1], [-0.2], [1.0], [1e-5]])
+    np.testing.assert_array_equal(np.asarray(sampled.encoder_theta(drive, theta, True, True)),
+                                  np.asarray(sampled.encoder_theta(drive, theta, True)))
+    # a whole quantised closed loop (test_quantisation_and_saturation's): the same trajectory
+    s = step_scenario(POSE, [0.2, -0.2, -0.2, 0.0], duration=0.4, quantise=True)
+    exact = simulate(params, GAINS, s)
+    surrogate = simulate(params, GAINS, s.replace(straight_through=True))
+    for a, b in zip(exact, surrogate):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_known_unstable_case_is_flagged_not_nan(params):
     """MODEL.md section 5: the listing law, kp = (12, 8, 4, 4), zeta 0.8, 2 ms, no delay."""
     s = step_scenario(POSE, 0.2 * np.array([1.0, -1.0, -1.0, 1.0]), duration=2.0)
