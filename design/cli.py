@@ -85,12 +85,15 @@ def cmd_draw(args) -> int:
     return 0
 
 
-def _load_spec(args):
+def spec_from_args(args):
+    """The tuning spec of a command: --spec (or the default), with --law and --controller."""
     from design.spec import TuneSpec, load_spec
 
     spec = TuneSpec() if args.spec is None else load_spec(args.spec)
     if getattr(args, "law", None):
         spec = spec.replace(damping_law=args.law)
+    if getattr(args, "controller", None):
+        spec = spec.replace(controller=args.controller)
     return spec.check()
 
 
@@ -98,7 +101,7 @@ def cmd_tune(args) -> int:
     from design.workflow import run_tune
 
     params = _load_params(args.params)
-    spec = _load_spec(args)
+    spec = spec_from_args(args)
     run_tune(params, spec, Path(args.out), command=" ".join(["ragnar"] + sys.argv[1:]))
     return 0
 
@@ -112,8 +115,8 @@ def cmd_sweep(args) -> int:
     if gf.params_sha256 != params_digest(params):
         print(f"note: {args.gains} was designed for other robot parameters "
               f"(sha256 {gf.params_sha256[:12]}...)", file=sys.stderr)
-    spec = _load_spec(args).replace(control_period_s=gf.control_period_s)
-    score_gains_file(params, gf.gains, spec)
+    spec = spec_from_args(args).replace(control_period_s=gf.control_period_s)
+    score_gains_file(params, gf, spec)
     return 0
 
 
@@ -137,7 +140,7 @@ def cmd_plan(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ragnar_jax.controller import DAMPING_LAWS
+    from ragnar_jax.controller import DAMPING_LAWS, STRUCTURES
 
     parser = argparse.ArgumentParser(prog="ragnar", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -171,6 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--spec", help="tuning spec TOML (default: the built-in spec)")
     tune.add_argument("--law", choices=DAMPING_LAWS,
                       help="damping law (overrides the spec)")
+    tune.add_argument("--controller", choices=STRUCTURES,
+                      help="controller structure: where the law is evaluated (overrides the spec)")
     tune.add_argument("--out", default="out/tune", help="output folder (default out/tune)")
     tune.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
     tune.set_defaults(func=cmd_tune)

@@ -2,6 +2,9 @@
 
     [tune]
     damping_law = "scheduled"          # mass | scheduled | modal (report, listing also run)
+    controller = "predicted_gravity"   # estimate | predicted_gravity | predicted
+    wrench = [0.5, 0.5, 0.3, 0.02]     # the test load per axis, N, N, N, N m
+    max_deflection = [0.02, 0.02, 0.03, 0.06]  # kp >= |wrench| / max_deflection
     target_overshoot = [0.05, 0.05, 0.05, 0.05]
     delays_s = [0.0, 0.005, 0.01, 0.02]
     kp_free = [true, true, true, true]  # false keeps kp_init on that axis
@@ -18,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ragnar_jax.controller import DAMPING_LAWS
+from ragnar_jax.controller import DAMPING_LAWS, STRUCTURES, VELOCITY_SOURCES, ControllerConfig
 from ragnar_jax.io import read_toml
 
 
@@ -33,10 +36,25 @@ class TuneSpec:
     """Targets, scenario set and optimiser settings of a gain design (SI units)."""
 
     damping_law: str = "scheduled"
+    # the controller the gains are for (written to the file's [controller]): where the law is
+    # evaluated (controller.STRUCTURES) and the velocity estimate and its low-pass (None: off;
+    # 0 in a TOML file)
+    controller: str = "predicted_gravity"
+    velocity: str = "difference"
+    velocity_cutoff_hz: float | None = None
+    # every scenario compensates its own nominal delay (tau_c = d, as the runner measures it);
+    # mismatch scenarios run the actual delay d +- delay_mismatch_s (clipped at 0)
+    delay_mismatch_s: float = 0.005
+    # the delay the runner compensates when it has not measured one: one 2 ms period, what the
+    # SYNC -> TPDO -> RPDO cycle adds; the lockstep rehearsal's 0 is within the mismatch
+    compensated_delay_s: float = 0.002
+    # the deployed chain: encoder counts and per-mille torque in training (straight-through
+    # rounding) and in the held-out check (exact)
+    quantise: bool = True
     target_overshoot: tuple = (0.05, 0.05, 0.05, 0.05)
     # scenario set: workspace poses x delays x one step per axis
-    poses: int = 8
-    heldout_poses: int = 24
+    poses: int = 4
+    heldout_poses: int = 96
     sampler: str = "sobol"  # or "lhs": scrambled, from `seed`
     seed: int = 0
     serial_margin: float = 0.15
@@ -45,12 +63,22 @@ class TuneSpec:
     box_upper: tuple | None = None
     delays_s: tuple = (0.0, 0.005, 0.01, 0.02)  # measurement delay (encoder read to control)
     axes: tuple = (0, 1, 2, 3)  # which axes get a step (0 x, 1 y, 2 z, 3 phi)
-    wrench: tuple = (0.2, 0.2, 0.2, 0.01)  # step size per axis, N, N, N, N m
+    # the test load per axis (N, N, N, N m): one per-mille torque step is about 0.05 N at the
+    # platform, so a 0.2 N step is four steps and its overshoot largely quantisation; the
+    # largest deflection keeps a step off the parallel-singular band (about 0.014 of parallel
+    # measure per cm of x there) and inside the box's margin: kp >= |wrench| / max_deflection
+    wrench: tuple = (0.5, 0.5, 0.3, 0.02)
+    max_deflection: tuple = (0.02, 0.02, 0.03, 0.06)  # m, m, m, rad
+    # the smallest load that holds: load scales tried on the first `load_poses` held-out poses;
+    # "holds" is worst |OS - OS*| <= hold_tolerance on an axis and no divergence
+    load_scales: tuple = (0.1, 0.2, 0.5, 1.0)
+    load_poses: int = 8
+    hold_tolerance: float = 0.02
     horizon_s: float = 2.0
     dt: float = 0.001
     control_period_s: float = 0.002
     # decision variables
-    kp_init: tuple = (12.0, 8.0, 4.0, 0.25)
+    kp_init: tuple = (28.0, 26.0, 10.0, 0.4)
     kp_free: tuple = (True, True, True, True)
     kp_min: tuple = (0.5, 0.5, 0.5, 0.002)
     kp_max: tuple = (60.0, 60.0, 60.0, 1.0)
@@ -60,9 +88,9 @@ class TuneSpec:
     zeta_max: float = 1.5
     # optimiser
     optimizer: str = "adam"  # or "lbfgs"
-    steps: int = 30
+    steps: int = 20
     learning_rate: float = 0.1
-    patience: int = 8
+    patience: int = 6
     temperature: float = 0.004  # soft maximum over scenarios, in overshoot fraction
     divergence_weight: float = 1.0
     torque_weight: float = 1.0
@@ -75,14 +103,27 @@ class TuneSpec:
     def check(self) -> "TuneSpec":
         if self.damping_law not in DAMPING_LAWS:
             raise ValueError(f"damping_law must be one of {DAMPING_LAWS}, got {self.damping_law!r}")
-        four = ("target_overshoot", "wrench", "kp_init", "kp_free", "kp_min", "kp_max")
+        if self.controller not in STRUCTURES:
+            raise ValueError(f"controller must be one of {STRUCTURES}, got {self.controller!r}")
+        if self.velocity not in VELOCITY_SOURCES:
+            raise ValueError(f"velocity must be one of {VELOCITY_SOURCES}, got {self.velocity!r}")
+        if self.velocity_cutoff_hz is not None and not (
+                math.isfinite(self.velocity_cutoff_hz) and self.velocity_cutoff_hz > 0):
+            raise ValueError(f"velocity_cutoff_hz must be > 0 Hz (or None, 0 in TOML: off), got "
+                             f"{self.velocity_cutoff_hz!r}")
+        for name in ("delay_mismatch_s", "compensated_delay_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a delay >= 0 s, got {v!r}")
+        four = ("target_overshoot", "wrench", "kp_init", "kp_free", "kp_min", "kp_max",
+                "max_deflection")
         for name in four:
             if len(getattr(self, name)) != 4:
                 raise ValueError(f"{name} must have 4 entries (x, y, z, phi), got "
                                  f"{getattr(self, name)!r}")
         pos = lambda name, v: (_ for _ in ()).throw(  # noqa: E731
             ValueError(f"{name} must be > 0, got {v!r}"))
-        for name in ("target_overshoot", "kp_init", "kp_min", "kp_max"):
+        for name in ("target_overshoot", "kp_init", "kp_min", "kp_max", "max_deflection"):
             arr = np.asarray(getattr(self, name), dtype=float)
             if not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
                 pos(name, getattr(self, name))
@@ -107,7 +148,22 @@ class TuneSpec:
             raise ValueError(f"axes must be a non-empty subset of 0..3, got {self.axes!r}")
         if any(abs(self.wrench[a]) == 0 for a in self.axes):
             raise ValueError(f"wrench must be non-zero on every stepped axis, got {self.wrench!r}")
-        for name in ("poses", "heldout_poses", "steps", "patience"):
+        floor = self.kp_lower()
+        if np.any(floor > np.asarray(self.kp_max, float)):
+            raise ValueError(f"the load {self.wrench} over max_deflection {self.max_deflection} "
+                             f"needs kp >= {np.round(floor, 4).tolist()}, above kp_max "
+                             f"{self.kp_max}: raise kp_max or max_deflection, or lower the load")
+        fixed = ~np.asarray(self.kp_free, bool)
+        if np.any(fixed & (np.asarray(self.kp_init, float) < floor)):
+            raise ValueError(f"kp_init {self.kp_init} on a fixed axis is below |wrench| / "
+                             f"max_deflection = {np.round(floor, 4).tolist()}: the test load "
+                             f"would deflect it further than max_deflection {self.max_deflection}")
+        if not self.load_scales or any(not (math.isfinite(s) and s > 0) for s in self.load_scales):
+            raise ValueError(f"load_scales must be a non-empty list of factors > 0, got "
+                             f"{self.load_scales!r}")
+        if not (math.isfinite(self.hold_tolerance) and self.hold_tolerance > 0):
+            pos("hold_tolerance", self.hold_tolerance)
+        for name in ("poses", "heldout_poses", "steps", "patience", "load_poses"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
         for name in ("horizon_s", "dt", "control_period_s", "learning_rate", "temperature"):
@@ -123,6 +179,23 @@ class TuneSpec:
         if (self.box_lower is None) != (self.box_upper is None):
             raise ValueError("give both box_lower and box_upper, or neither")
         return self
+
+    def kp_lower(self) -> np.ndarray:
+        """The lower kp bound per axis: kp_min, raised to |wrench| / max_deflection."""
+        return np.maximum(np.asarray(self.kp_min, float),
+                          np.abs(np.asarray(self.wrench, float))
+                          / np.asarray(self.max_deflection, float))
+
+    def initial_kp(self) -> np.ndarray:
+        """kp_init, within the bounds (kp_lower, kp_max) on the free axes."""
+        k0 = np.asarray(self.kp_init, float)
+        clipped = np.clip(k0, self.kp_lower(), np.asarray(self.kp_max, float))
+        return np.where(np.asarray(self.kp_free, bool), clipped, k0)
+
+    def controller_config(self) -> ControllerConfig:
+        """The ControllerConfig the gains are designed for and the file records."""
+        return ControllerConfig(structure=self.controller, velocity=self.velocity,
+                                cutoff_hz=self.velocity_cutoff_hz)
 
     def initial_zeta(self) -> np.ndarray:
         if self.zeta_init is not None:
@@ -149,6 +222,8 @@ def spec_from_dict(data: dict, *, source: str = "spec") -> TuneSpec:
     for key in list(table):
         if key in _TUPLES and isinstance(table[key], list):
             table[key] = tuple(table[key])
+    if table.get("velocity_cutoff_hz") == 0:  # TOML has no None: 0 is off
+        table["velocity_cutoff_hz"] = None
     try:
         return TuneSpec(**table).check()
     except (TypeError, ValueError) as err:

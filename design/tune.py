@@ -15,6 +15,13 @@ parameter) costs a fixed multiple of one simulation and its memory does not grow
 horizon, where reverse mode would store every step (or need checkpointing and a second
 pass). The optimiser is optax: Adam with gradient clipping inside `apply_if_finite`, or
 L-BFGS directions (`scale_by_lbfgs`) at a fixed step.
+
+The deployed chain: training runs the loop as the drives will (encoder counts, per-mille
+torque, the spec's velocity filter and controller structure), with every scenario compensating
+its nominal delay and mismatch scenarios at the nominal delay +- delay_mismatch_s. Rounding has
+a zero derivative, so training rounds with a straight-through tangent (`sampled.quantiser`: the
+same values, tangent 1); the held-out check rounds exactly, and runs ideal sensors and the
+delay mismatch beside it.
 """
 
 from __future__ import annotations
@@ -45,7 +52,7 @@ class ScenarioSet(NamedTuple):
     axis: np.ndarray  # (S,) stepped axis
     step: np.ndarray  # (S,) signed step size on that axis (N or N m)
     pose_index: np.ndarray  # (S,)
-    delay: np.ndarray  # (S,) s
+    delay: np.ndarray  # (S,) s, the nominal delay (compensated by the predicting structures)
     poses: np.ndarray  # (P, 4)
 
 
@@ -53,9 +60,12 @@ class TuneResult(NamedTuple):
     gains: Gains
     history: list  # per step: {"loss", "worst", "mean", "kp", "zeta"}
     train_metrics: dict
-    heldout_metrics: dict
+    heldout_metrics: dict  # the deployed chain (quantised as the spec says), nominal delays
     spec: TuneSpec
     heldout: ScenarioSet
+    ideal_metrics: dict  # the same held-out set with ideal sensors
+    mismatch_metrics: dict  # the deployed chain with the actual delay off by +- the mismatch
+    smallest_load: np.ndarray  # (4,) N, N, N, N m; inf where no tried load holds
 
 
 def sample_poses(params, spec: TuneSpec, n: int, seed: int) -> np.ndarray:
@@ -87,23 +97,36 @@ def _divisor_near(n: int, x: float) -> int:
     return min((d for d in range(1, n + 1) if n % d == 0), key=lambda d: abs(d - x))
 
 
-def scenario_set(spec: TuneSpec, poses, delays, record: bool = False) -> ScenarioSet:
+def scenario_set(spec: TuneSpec, poses, delays, record: bool = False, *,
+                 quantise: bool | None = None, straight_through: bool = False, mismatch: float = 0.0,
+                 load_scale: float = 1.0) -> ScenarioSet:
     """Every pose x delay x stepped axis, one step at t = 0, reference held at the pose.
-    record=True keeps about 100 samples of every run (for plots); otherwise one."""
+    record=True keeps about 100 samples of every run (for plots); otherwise one.
+
+    Each scenario compensates its nominal delay d (tau_c = d) and runs the actual delay
+    max(d + mismatch, 0); quantise (default: the spec's) with straight-through rounding for
+    training; the step is the spec's load times load_scale. The delay lines are sized for the
+    largest delay plus the spec's mismatch, so every set of a spec has the same static fields.
+    """
     rows = [(p, d, a) for p in range(len(poses)) for d in delays for a in spec.axes]
     pidx = np.array([r[0] for r in rows])
     delay = np.array([r[1] for r in rows], dtype=float)
     axis = np.array([r[2] for r in rows])
-    step = np.asarray(REPORT_SIGNS)[axis] * np.asarray(spec.wrench, float)[axis]  # +x -y -z +phi
+    step = (np.asarray(REPORT_SIGNS)[axis] * np.asarray(spec.wrench, float)[axis]
+            * load_scale)  # +x -y -z +phi
     wrench = np.zeros((len(rows), 4))
     wrench[np.arange(len(rows)), axis] = step
     start = np.asarray(poses, float)[pidx]
     z = np.zeros(len(rows))
+    actual = np.maximum(delay + mismatch, 0.0)
     periods = int(round(spec.horizon_s / spec.control_period_s))
-    scn = Scenario(start, start, wrench, z, delay, z, z, dt=spec.dt,
+    scn = Scenario(start, start, wrench, z, actual, z, z, delay, dt=spec.dt,
                    control_period=spec.control_period_s,
-                   duration=periods * spec.control_period_s, quantise=False,
-                   max_delay=float(max(delays)), record_every=periods).check()
+                   duration=periods * spec.control_period_s,
+                   quantise=spec.quantise if quantise is None else quantise,
+                   straight_through=straight_through,
+                   max_delay=float(max(delays)) + spec.delay_mismatch_s,
+                   record_every=periods).check()
     if record:  # about 100 samples per run, for plots (the metrics need none)
         scn = scn.replace(record_every=_divisor_near(periods, periods / 100)).check()
     return ScenarioSet(scn, axis, step, pidx, delay, np.asarray(poses, float))
@@ -143,8 +166,9 @@ class Transform(NamedTuple):
 
 
 def transform_for(spec: TuneSpec) -> Transform:
-    return Transform(np.asarray(spec.kp_free, bool), np.log(np.asarray(spec.kp_min, float)),
-                     np.log(np.asarray(spec.kp_max, float)), np.asarray(spec.kp_init, float),
+    """kp within (spec.kp_lower(), kp_max): the load over the largest deflection bounds it."""
+    return Transform(np.asarray(spec.kp_free, bool), np.log(spec.kp_lower()),
+                     np.log(np.asarray(spec.kp_max, float)), spec.initial_kp(),
                      spec.zeta_min, spec.zeta_max, 1 if spec.damping_law == "modal" else 4,
                      spec.damping_law)
 
@@ -234,20 +258,31 @@ def optimizer_for(spec: TuneSpec):
 
 # ---------------------------------------------------------------- evaluation
 
+def concat_sets(sets) -> ScenarioSet:
+    """One ScenarioSet of several with the same static fields (pose indices kept per set)."""
+    cat = lambda *xs: np.concatenate([np.asarray(x) for x in xs])  # noqa: E731
+    scn = jax.tree_util.tree_map(cat, *[s.scenarios for s in sets])
+    return ScenarioSet(scn, cat(*[s.axis for s in sets]), cat(*[s.step for s in sets]),
+                       cat(*[s.pose_index for s in sets]), cat(*[s.delay for s in sets]),
+                       sets[0].poses)
+
+
 def metrics_on_set(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec,
-             config: ControllerConfig = ControllerConfig(), progress: bool = False) -> dict:
+                   config: ControllerConfig | None = None, progress: bool = False) -> dict:
     """Exact metrics of gains on a scenario set (numpy), plus summary figures; "trajectory"
-    holds the runs."""
+    holds the runs. config defaults to the spec's controller."""
     return metrics_on_sets(params, gains, [sset], spec, config, progress)[0]
 
 
 def metrics_on_sets(params, gains: Gains, sets, spec: TuneSpec,
-                  config: ControllerConfig = ControllerConfig(), progress: bool = False) -> list:
+                    config: ControllerConfig | None = None, progress: bool = False) -> list:
     """`metrics_on_set` on each of several scenario sets with the same static settings, in one
     sweep (one compilation)."""
-    scn = jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]),
-                                 *[s.scenarios for s in sets])
-    traj = sweep(params, gains, scn, config=config, progress=progress)
+    config = spec.controller_config() if config is None else config
+    scn = concat_sets(sets).scenarios
+    n = len(scn.start_pose)
+    chunk = math.ceil(n / math.ceil(n / 4096))  # the fewest chunks of at most 4096, least padding
+    traj = sweep(params, gains, scn, config=config, progress=progress, chunk=chunk)
     out, start = [], 0
     for sset in sets:
         sl = slice(start, start + len(sset.axis))
@@ -278,34 +313,160 @@ def _summary(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec, traj) -> d
     }
 
 
-def heldout_set(params, spec: TuneSpec, train_poses) -> ScenarioSet:
-    """New poses (another scramble of the sampler) and the delays plus their midpoints."""
+def merge_metrics(parts) -> dict:
+    """The summary figures over several metric dicts taken together (worst of the worsts)."""
+    over = np.concatenate([p["overshoot"] for p in parts])
+    err = np.concatenate([p["abs_error"] for p in parts])
+    final = np.concatenate([p["final_error"] for p in parts])
+    ok = np.isfinite(err)
+    return {"worst_abs_error": float(np.max(err[ok])) if ok.any() else float("inf"),
+            "mean_abs_error": float(np.mean(err[ok])) if ok.any() else float("inf"),
+            "spread": float(np.ptp(over[ok])) if ok.any() else float("inf"),
+            "divergences": int(sum(p["divergences"] for p in parts)),
+            "peak_torque_over_limit": max(p["peak_torque_over_limit"] for p in parts),
+            "settled": float(np.mean(final[ok] <= 0.02)) if ok.any() else 0.0,
+            "axis": np.concatenate([p["axis"] for p in parts]), "abs_error": err,
+            "overshoot": over, "diverged": np.concatenate([p["diverged"] for p in parts])}
+
+
+def per_axis(m: dict, spec: TuneSpec, percentiles=(50, 90, 99, 100)) -> dict:
+    """Per stepped axis: percentiles of |OS - OS*| (fraction) over the runs that did not
+    diverge, and the divergences: {axis name: {"p50": ..., "divergences": n}}."""
+    from ragnar_jax.types import AXES
+
+    out = {}
+    for a in spec.axes:
+        sel = np.asarray(m["axis"]) == a
+        err = np.asarray(m["abs_error"])[sel]
+        err = err[np.isfinite(err)]
+        row = {f"p{q}": (float(np.percentile(err, q)) if err.size else float("inf"))
+               for q in percentiles}
+        row["divergences"] = int(np.asarray(m["diverged"])[sel].sum())
+        out[AXES[a]] = row
+    return out
+
+
+def heldout_poses(params, spec: TuneSpec, train_poses) -> np.ndarray:
+    """New poses: another scramble of the sampler, none of them a training pose."""
     poses = sample_poses(params, spec, spec.heldout_poses, seed=spec.seed + 7919)
-    d = sorted(set(spec.delays_s))
-    mids = [(a + b) / 2 for a, b in zip(d[:-1], d[1:])]
     dist = np.min(np.linalg.norm(poses[:, None, :] - np.asarray(train_poses)[None], axis=-1))
     assert dist > 0, "held-out poses must differ from the training poses"
-    return scenario_set(spec, poses, sorted(d + mids), record=True)
+    return poses
+
+
+def heldout_delays(spec: TuneSpec) -> list:
+    """The training delays plus their midpoints."""
+    d = sorted(set(spec.delays_s))
+    return sorted(d + [(a + b) / 2 for a, b in zip(d[:-1], d[1:])])
+
+
+def heldout_set(params, spec: TuneSpec, train_poses, **kw) -> ScenarioSet:
+    """New poses x the delays and their midpoints (keywords: `scenario_set`'s)."""
+    return scenario_set(spec, heldout_poses(params, spec, train_poses), heldout_delays(spec),
+                        record=True, **kw)
+
+
+def training_set(spec: TuneSpec, poses) -> ScenarioSet:
+    """Nominal delays, and the actual delay off by +- delay_mismatch_s (the minus side only
+    where the nominal delay is > 0, else it repeats the nominal run); the deployed chain with
+    straight-through rounding."""
+    delays = list(spec.delays_s)
+    sets = [scenario_set(spec, poses, delays, straight_through=True)]
+    if spec.delay_mismatch_s > 0:
+        sets.append(scenario_set(spec, poses, delays, straight_through=True,
+                                 mismatch=spec.delay_mismatch_s))
+        positive = [d for d in delays if d > 0]
+        if positive:
+            sets.append(scenario_set(spec, poses, positive, straight_through=True,
+                                     mismatch=-spec.delay_mismatch_s))
+    return concat_sets(sets)
+
+
+class Verification(NamedTuple):
+    heldout: ScenarioSet
+    deployed: dict  # the spec's chain (quantised by default), nominal delays
+    ideal: dict  # ideal sensors, nominal delays
+    mismatch: dict  # the spec's chain, actual delay off by +- delay_mismatch_s (merged)
+    extra: list  # metrics of the extra sets, in order
+
+
+def verify(params, gains: Gains, spec: TuneSpec, train_poses, config=None,
+           progress: bool = False, extra=()) -> Verification:
+    """The held-out check: the deployed chain (exact rounding), ideal sensors, and the delay
+    mismatch, on the same held-out poses and delays. `extra` sets (the spec's chain, recorded,
+    as `scenario_set(..., record=True)` makes them) run in the same sweep."""
+    held = heldout_set(params, spec, train_poses)
+    sets = [held]
+    if spec.delay_mismatch_s > 0:
+        sets += [heldout_set(params, spec, train_poses, mismatch=m)
+                 for m in (spec.delay_mismatch_s, -spec.delay_mismatch_s)]
+    got = metrics_on_sets(params, gains, sets + list(extra), spec, config, progress)
+    got, more = got[:len(sets)], got[len(sets):]
+    ideal = metrics_on_set(params, gains, heldout_set(params, spec, train_poses, quantise=False),
+                           spec, config, progress) if spec.quantise else got[0]
+    mismatch = merge_metrics(got[1:]) if len(got) > 1 else merge_metrics(got[:1])
+    return Verification(held, got[0], ideal, mismatch, more)
+
+
+def load_sets(spec: TuneSpec, poses) -> tuple:
+    """The scales below or above 1 of the smallest-load search, and their scenario sets at
+    `poses` x the held-out delays (recorded, so they share the held-out sweep)."""
+    scales = [s for s in sorted(set(spec.load_scales)) if s != 1.0]
+    return scales, [scenario_set(spec, poses, heldout_delays(spec), record=True, load_scale=s)
+                    for s in scales]
+
+
+def smallest_load(spec: TuneSpec, by_scale: dict) -> np.ndarray:
+    """Per axis, the smallest load (spec.wrench times a scale of `by_scale`, {scale: metrics},
+    which must hold 1.0) at which the gains hold the target (worst |OS - OS*| <=
+    hold_tolerance and no divergence) and also at every tried scale above it up to the spec's
+    load; above 1 only if the spec's load does not hold. (4,) N, N, N, N m: inf where none
+    holds, 0 on axes not stepped."""
+    scales = sorted(by_scale)
+    load = np.zeros(4)
+    wrench = np.abs(np.asarray(spec.wrench, float))
+    for a in spec.axes:
+        holds = {}
+        for s in scales:
+            m = by_scale[s]
+            sel = np.asarray(m["axis"]) == a
+            err = np.asarray(m["abs_error"])[sel]
+            holds[s] = bool(np.all(np.isfinite(err)) and not np.asarray(m["diverged"])[sel].any()
+                            and np.max(err) <= spec.hold_tolerance)
+        below = [s for s in scales if s <= 1.0 and all(holds[t] for t in scales if s <= t <= 1.0)]
+        above = [s for s in scales if s > 1.0 and holds[s]]
+        best = min(below) if below else (min(above) if above else np.inf)
+        load[a] = best * wrench[a]
+    return load
+
+
+def first_poses(m: dict, n_rows: int) -> dict:
+    """The figures smallest_load reads, of the first n_rows runs of a metrics dict."""
+    return {k: np.asarray(m[k])[:n_rows] for k in ("axis", "abs_error", "diverged")}
 
 
 # ---------------------------------------------------------------- the tuner
 
-def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig = ControllerConfig(),
-         progress: bool = True) -> TuneResult:
-    """Find kp and zeta for uniform overshoot; verify on a held-out set with exact metrics."""
+def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig | None = None,
+         progress: bool = True, load_search: bool = True) -> TuneResult:
+    """Find kp and zeta for uniform overshoot; verify on a held-out set with exact metrics
+    (the deployed chain, ideal sensors and the delay mismatch), and find the smallest load
+    that holds (`load_search`; else inf). config defaults to the spec's controller."""
     from tqdm.auto import tqdm
 
     spec = spec.check()
+    config = spec.controller_config() if config is None else config
     train_poses = sample_poses(params, spec, spec.poses, seed=spec.seed)
-    train = scenario_set(spec, train_poses, list(spec.delays_s))
+    train = training_set(spec, train_poses)
     tr = transform_for(spec)
     value_and_grad = make_objective(params, spec, train, config)
-    u = jnp.asarray(tr.inverse(spec.kp_init, spec.initial_zeta()))
+    u = jnp.asarray(tr.inverse(spec.initial_kp(), spec.initial_zeta()))
     opt = optimizer_for(spec)
     state = opt.init(u)
     history, best = [], (np.inf, u)
     stale = 0
-    bar = tqdm(range(spec.steps), desc=f"tune {spec.damping_law}", disable=not progress)
+    bar = tqdm(range(spec.steps), desc=f"tune {spec.damping_law}/{config.structure}",
+               disable=not progress)
     for step in bar:
         val, (worst, mean, ndiv), grad = value_and_grad(u)
         val = float(val)
@@ -326,11 +487,19 @@ def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig = Cont
     bar.close()
     g = tr.gains(best[1])
     gains = Gains(np.asarray(g.kp, np.float64), np.asarray(g.zeta, np.float64), spec.damping_law)
-    held = heldout_set(params, spec, train_poses)
     train_rec = scenario_set(spec, train_poses, list(spec.delays_s), record=True)
-    train_metrics, heldout_metrics = metrics_on_sets(params, gains, [train_rec, held], spec, config,
-                                                   progress=progress)
-    return TuneResult(gains, history, train_metrics, heldout_metrics, spec, held)
+    sub = heldout_poses(params, spec, train_poses)[: spec.load_poses]
+    scales, loads = load_sets(spec, sub) if load_search else ([], [])
+    check = verify(params, gains, spec, train_poses, config, progress, [train_rec] + loads)
+    train_metrics = check.extra[0]
+    load = np.full(4, np.inf)
+    if load_search:
+        rows = len(sub) * len(heldout_delays(spec)) * len(spec.axes)
+        by_scale = dict(zip(scales, check.extra[1:]))
+        by_scale[1.0] = first_poses(check.deployed, rows)  # the held-out poses come first
+        load = smallest_load(spec, by_scale)
+    return TuneResult(gains, history, train_metrics, check.deployed, spec, check.heldout,
+                      check.ideal, check.mismatch, load)
 
 
 def summary_row(name: str, gains: Gains, m: dict) -> dict:
@@ -343,13 +512,13 @@ def summary_row(name: str, gains: Gains, m: dict) -> dict:
 
 
 def format_table(rows) -> str:
-    head = (f"{'gains':12s} {'law':10s} {'kp':>30s} {'zeta':>22s} {'worst':>8s} {'mean':>7s} "
+    head = (f"{'gains':16s} {'law':10s} {'kp':>30s} {'zeta':>22s} {'worst':>8s} {'mean':>7s} "
             f"{'spread':>8s} {'div':>4s} {'settled':>8s}")
     lines = [head, "-" * len(head)]
     for r in rows:
         kp = "(" + ", ".join(f"{k:.3g}" for k in r["kp"]) + ")"
         zeta = "(" + ", ".join(f"{z:.2f}" for z in r["zeta"]) + ")"
-        lines.append(f"{r['gains']:12s} {r['law']:10s} {kp:>30s} {zeta:>22s} "
+        lines.append(f"{r['gains']:16s} {r['law']:10s} {kp:>30s} {zeta:>22s} "
                      f"{r['worst_pp']:7.2f}pp {r['mean_pp']:6.2f}pp {r['spread_pp']:7.2f}pp "
                      f"{r['divergences']:4d} {100 * r['settled']:7.0f}%")
     return "\n".join(lines)

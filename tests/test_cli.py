@@ -26,3 +26,17 @@ def test_importing_the_library_leaves_x64_alone():
     code = "import jax, ragnar_jax; print(jax.config.jax_enable_x64)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_tune_controller_overrides_the_spec(capsys):
+    import pytest
+
+    from design.cli import spec_from_args, build_parser
+
+    args = build_parser().parse_args(["tune", "--controller", "estimate", "--law", "modal"])
+    spec = spec_from_args(args)
+    assert (spec.controller, spec.damping_law) == ("estimate", "modal")
+    assert spec_from_args(build_parser().parse_args(["tune"])).controller == "predicted_gravity"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["tune", "--controller", "smith"])
+    assert "invalid choice: 'smith'" in capsys.readouterr().err

@@ -1,5 +1,6 @@
 """design.spec: the tuning spec and its TOML file."""
 
+import numpy as np
 import pytest
 
 from design.spec import load_spec
@@ -16,3 +17,28 @@ def test_spec_file_errors(tmp_path):
     f.write_text('[tune]\ndamping_law = "pid"\n')
     with pytest.raises(ValueError, match="damping_law must be one of"):
         load_spec(f)
+
+
+def test_spec_controller_load_and_stiffness(tmp_path):
+    from design.spec import TuneSpec
+
+    f = tmp_path / "spec.toml"
+    f.write_text('[tune]\ncontroller = "smith"\n')
+    with pytest.raises(ValueError, match="controller must be one of"):
+        load_spec(f)
+    f.write_text("[tune]\nvelocity_cutoff_hz = 0\n")  # TOML has no None: 0 is off
+    assert load_spec(f).velocity_cutoff_hz is None
+    f.write_text('[tune]\nvelocity_cutoff_hz = 25.0\nvelocity = "jacobian"\n')
+    cfg = load_spec(f).controller_config()
+    assert (cfg.cutoff_hz, cfg.velocity, cfg.structure) == (25.0, "jacobian", "predicted_gravity")
+    f.write_text("[tune]\nwrench = [0.5, 0.5, 3.0, 0.02]\n")  # 3 N / 0.03 m = 100 N/m > 60
+    with pytest.raises(ValueError, match=r"needs kp >= \[25.0, 25.0, 100.0, 0.3333\]"):
+        load_spec(f)
+    spec = TuneSpec()
+    np.testing.assert_allclose(spec.kp_lower(), np.abs(spec.wrench) / np.asarray(spec.max_deflection))
+    assert np.all(spec.initial_kp() >= spec.kp_lower())
+    with pytest.raises(ValueError, match="on a fixed axis is below"):
+        TuneSpec(kp_free=(True, True, False, True), kp_init=(28.0, 26.0, 5.0, 0.4)).check()
+    with pytest.raises(ValueError, match="delay_mismatch_s must be a delay >= 0"):
+        TuneSpec(delay_mismatch_s=-0.001).check()
+    assert TuneSpec().check().heldout_poses >= 96
