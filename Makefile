@@ -15,12 +15,12 @@ $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
-# The rehearsal starts off home: home's parallel-singularity measure (0.057) is below the 0.06
-# margin the gains are verified above, and the runner holds to the file's margins.
+# The rehearsal steps the design's x load at a pose inside the file's singularity margins (home,
+# parallel measure 0.057, is below the 0.06 the gains were verified with).
 demo: $(STAMP)
 	$(BIN)/ragnar tune --out out/tune
 	$(BIN)/ragnar hil --gains out/tune/gains.toml --virtual --period-ms 2 --duration 2 \
-		--start-pose -0.05 0 -0.45 0
+		--start-pose -0.05 0 -0.45 0 --wrench 0.5 0 0 0
 
 # The model tests mostly wait for XLA, which compiles on one thread: two worker processes, each
 # taking whole files (a module's fixtures are built once). The HIL tests run after them, on two

@@ -10,32 +10,45 @@ from pathlib import Path
 import numpy as np
 
 import ragnar_jax as rj
-from ragnar_jax.controller import Gains
+from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.io import GainsFile, params_digest, save_gains
+from ragnar_jax.types import AXES
 
 from . import tune_plots
 from .spec import TuneSpec
-from .tune import (ScenarioSet, format_table, heldout_set, metrics_on_set, sample_poses, summary_row,
-                   tune)
+from .tune import (ScenarioSet, format_table, heldout_delays, heldout_set, metrics_on_set,
+                   per_axis, sample_poses, summary_row, tune)
 
 
-def gains_file(params, spec: TuneSpec, gains: Gains, heldout: dict, delays, command: str):
+def gains_file(params, spec: TuneSpec, gains: Gains, heldout: dict, delays, command: str,
+               ideal: dict | None = None, mismatch: dict | None = None, smallest_load=None):
+    """The gains file of a design: the spec's controller, its compensated delay, and where it
+    was verified (box, delays, singularity margins, test load); [metrics] holds the held-out
+    figures of the deployed chain, with ideal sensors and the delay mismatch beside them."""
     lo = spec.box_lower if spec.box_lower is not None else params.workspace.lower
     hi = spec.box_upper if spec.box_upper is not None else params.workspace.upper
+    metrics = {"target_overshoot": np.asarray(spec.target_overshoot, float),
+               "worst_abs_error": heldout["worst_abs_error"],
+               "mean_abs_error": heldout["mean_abs_error"], "spread": heldout["spread"],
+               "divergences": heldout["divergences"],
+               "peak_torque_over_limit": heldout["peak_torque_over_limit"]}
+    if ideal is not None:
+        metrics["ideal_worst_abs_error"] = ideal["worst_abs_error"]
+        metrics["ideal_divergences"] = ideal["divergences"]
+    if mismatch is not None:
+        metrics["mismatch_worst_abs_error"] = mismatch["worst_abs_error"]
+    if smallest_load is not None and np.all(np.isfinite(smallest_load)):
+        metrics["smallest_load"] = np.asarray(smallest_load, float)
     return GainsFile(
         gains=gains, control_period_s=spec.control_period_s, delays_s=tuple(delays),
         workspace_lower=tuple(np.asarray(lo, float).tolist()),
         workspace_upper=tuple(np.asarray(hi, float).tolist()),
         params_sha256=params_digest(params), tool_version=rj.__version__,
         created=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), command=command,
-        # the held-out poses were drawn above these margins, with this load: the runner holds to them
-        serial_margin=float(spec.serial_margin), parallel_margin=float(spec.parallel_margin),
-        test_load=tuple(abs(float(w)) for w in spec.wrench) if all(spec.wrench) else None,
-        metrics={"target_overshoot": np.asarray(spec.target_overshoot, float),
-                 "worst_abs_error": heldout["worst_abs_error"],
-                 "mean_abs_error": heldout["mean_abs_error"], "spread": heldout["spread"],
-                 "divergences": heldout["divergences"],
-                 "peak_torque_over_limit": heldout["peak_torque_over_limit"]})
+        metrics={k: v for k, v in metrics.items() if np.all(np.isfinite(v))},
+        controller=spec.controller_config(), compensated_delay_s=spec.compensated_delay_s,
+        serial_margin=spec.serial_margin, parallel_margin=spec.parallel_margin,
+        test_load=tuple(float(abs(w)) for w in spec.wrench))
 
 
 def _responses(gains: Gains, held: ScenarioSet, m: dict):
@@ -56,16 +69,55 @@ def _responses(gains: Gains, held: ScenarioSet, m: dict):
     return np.asarray(traj.t), runs
 
 
+def region_text(spec: TuneSpec, params, delays, config: ControllerConfig) -> str:
+    """Where gains were checked: box, margins, delays, load, controller and sensor chain."""
+    lo = spec.box_lower if spec.box_lower is not None else params.workspace.lower
+    hi = spec.box_upper if spec.box_upper is not None else params.workspace.upper
+    r = lambda v: np.round(np.asarray(v, float), 4).tolist()  # noqa: E731
+    comp = "each run's nominal delay" if config.structure != "estimate" else "nothing"
+    cutoff = "off" if config.cutoff_hz is None else f"{config.cutoff_hz:g} Hz"
+    chain = "quantised (encoder counts, per-mille torque)" if spec.quantise else "ideal sensors"
+    return (f"region: box {r(lo)} .. {r(hi)}; serial measure >= {spec.serial_margin}, parallel "
+            f">= {spec.parallel_margin}; delays {[round(1e3 * d, 1) for d in delays]} ms, actual "
+            f"+- {1e3 * spec.delay_mismatch_s:g} ms checked too; load {r(np.abs(spec.wrench))} "
+            f"(N, N, N, N m)\ncontroller: {config.structure} (compensating {comp}), velocity "
+            f"{config.velocity}, low-pass {cutoff}; {chain}")
+
+
+def axis_table(rows: dict) -> str:
+    """Per-axis percentiles of |OS - OS*| (pp), one line per (name, per_axis dict)."""
+    lines = [f"{'':22s} {'axis':>4s} {'p50':>7s} {'p90':>7s} {'p99':>7s} {'max':>7s} {'div':>4s}"]
+    for name, table in rows.items():
+        for ax, row in table.items():
+            lines.append(f"{name:22s} {ax:>4s} " + " ".join(
+                f"{100 * row[k]:6.2f}p" for k in ("p50", "p90", "p99", "p100"))
+                + f" {row['divergences']:4d}")
+    return "\n".join(lines)
+
+
 def run_tune(params, spec: TuneSpec, out: Path, command: str, progress: bool = True) -> dict:
+    """`ragnar tune`: design, verify, write gains.toml, tune.json and the plots, print the
+    tables; returns the summary written to tune.json."""
+    return tune_and_write(params, spec, out, command, progress)[0]
+
+
+def tune_and_write(params, spec: TuneSpec, out: Path, command: str, progress: bool = True):
+    """`run_tune`, returning (the summary, the TuneResult)."""
     out.mkdir(parents=True, exist_ok=True)
     res = tune(params, spec, progress=progress)
     report = Gains.report()
-    base = metrics_on_set(params, report, res.heldout, spec)
-    rows = [summary_row("report", report, base), summary_row("tuned", res.gains, res.heldout_metrics)]
+    # the report's gains under today's controller, on the same held-out chain
+    base = metrics_on_set(params, report, res.heldout, spec, ControllerConfig())
+    rows = [summary_row("report", report, base),
+            summary_row("tuned", res.gains, res.heldout_metrics),
+            summary_row("tuned, ideal", res.gains, res.ideal_metrics),
+            summary_row(f"tuned, +-{1e3 * spec.delay_mismatch_s:g} ms", res.gains,
+                        res.mismatch_metrics)]
     delays = sorted(set(res.heldout.delay.tolist()))
-    gf = gains_file(params, spec, res.gains, res.heldout_metrics, delays, command)
+    gf = gains_file(params, spec, res.gains, res.heldout_metrics, delays, command,
+                    res.ideal_metrics, res.mismatch_metrics, res.smallest_load)
     save_gains(gf, out / "gains.toml")
-    names = ("report gains", f"tuned ({spec.damping_law})")
+    names = ("report gains", f"tuned ({spec.damping_law}, {spec.controller})")
     target = np.asarray(spec.target_overshoot)
     tune_plots.heatmaps(res.heldout.poses, base, res.heldout_metrics, names, target,
                         out / "heatmap_overshoot.png")
@@ -75,21 +127,49 @@ def run_tune(params, spec: TuneSpec, out: Path, command: str, progress: bool = T
                                   out / "overshoot_vs_delay.png")
     t, runs = _responses(res.gains, res.heldout, res.heldout_metrics)
     tune_plots.step_responses(t, runs, out / "step_responses.png")
+    axes = {"tuned": per_axis(res.heldout_metrics, spec),
+            "tuned, ideal": per_axis(res.ideal_metrics, spec),
+            "tuned, delay mismatch": per_axis(res.mismatch_metrics, spec)}
+    load = np.asarray(res.smallest_load, float)
     summary = {"rows": rows, "history": res.history, "heldout_scenarios": len(res.heldout.axis),
-               "train_scenarios": len(res.train_metrics["axis"])}
+               "train_scenarios": len(res.train_metrics["axis"]), "per_axis": axes,
+               "smallest_load": load.tolist(), "controller": spec.controller,
+               "quantise": spec.quantise}
     (out / "tune.json").write_text(json.dumps(summary, indent=1, default=float))
     print(f"\nheld-out set: {len(res.heldout.axis)} scenarios ({spec.heldout_poses} new poses x "
           f"{len(delays)} delays {[round(1e3 * d, 1) for d in delays]} ms x {len(spec.axes)} axes)")
+    print(region_text(spec, params, delays, spec.controller_config()))
     print(format_table(rows))
+    print("\n|OS - OS*| per axis over the held-out runs (percentiles, pp):")
+    print(axis_table(axes))
+    print(f"\nsmallest load that holds {100 * spec.hold_tolerance:g} pp on the deployed chain "
+          f"(first {min(spec.load_poses, spec.heldout_poses)} held-out poses, scales "
+          f"{sorted(set(spec.load_scales) | {1.0})} of the load): "
+          f"{np.round(load, 4).tolist()} (N, N, N, N m)")
+    wrench = np.abs(np.asarray(spec.wrench, float))
+    for a in spec.axes:
+        if not wrench[a] >= load[a]:
+            print(f"warning: the {AXES[a]} load {wrench[a]:g} is below the smallest load that "
+                  f"holds the target there ({load[a]:g}; inf: none of the tried loads)")
     print(f"\nwrote {out / 'gains.toml'} and plots in {out}")
-    return summary
+    return summary, res
 
 
-def score_gains_file(params, gains: Gains, spec: TuneSpec, progress: bool = True) -> list:
-    """Evaluate gains (and the report's) on the spec's held-out set and print the table."""
+def score_gains_file(params, gf: GainsFile, spec: TuneSpec, progress: bool = True) -> list:
+    """Evaluate a gains file (its controller; a predicting structure compensates each
+    scenario's nominal delay) and the report's gains on the spec's held-out set, on the spec's
+    chain, and print the region and the table."""
     train_poses = sample_poses(params, spec, spec.poses, seed=spec.seed)
     held = heldout_set(params, spec, train_poses)
-    rows = [summary_row("report", Gains.report(), metrics_on_set(params, Gains.report(), held, spec)),
-            summary_row("file", gains, metrics_on_set(params, gains, held, spec, progress=progress))]
+    config = gf.controller
+    rows = [summary_row("report", Gains.report(),
+                        metrics_on_set(params, Gains.report(), held, spec, ControllerConfig())),
+            summary_row("file", gf.gains, metrics_on_set(params, gf.gains, held, spec, config,
+                                                          progress=progress))]
+    print(region_text(spec, params, heldout_delays(spec), config))
+    load = "not stated" if gf.test_load is None else np.round(gf.test_load, 4).tolist()
+    print(f"the file states: delays {[round(1e3 * d, 1) for d in gf.delays_s]} ms, serial >= "
+          f"{gf.serial_margin}, parallel >= {gf.parallel_margin}, load {load}, compensated delay "
+          f"{1e3 * gf.compensated_delay_s:g} ms")
     print(format_table(rows))
     return rows
