@@ -86,7 +86,8 @@ def test_training_set_compensates_the_nominal_delay_and_trains_the_mismatch(para
 
 
 def test_smallest_load_is_the_smallest_scale_that_holds_up_to_the_spec_load():
-    spec = TuneSpec(axes=(0, 1, 2), load_scales=(0.1, 0.2, 0.5), hold_tolerance=0.02)
+    spec = TuneSpec(axes=(0, 1, 2), load_scales=(0.1, 0.2, 0.5), hold_tolerance=0.02,
+                    wrench=(1.0, 1.0, 1.0, 0.02))
     axis = np.array([0, 1, 2])
 
     def m(errs, div=(False, False, False)):
