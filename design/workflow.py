@@ -17,7 +17,7 @@ from ragnar_jax.types import AXES
 from . import tune_plots
 from .spec import TuneSpec
 from .tune import (ScenarioSet, format_table, heldout_delays, heldout_set, metrics_on_set,
-                   per_axis, sample_poses, summary_row, tune)
+                   per_axis, sample_poses, summary_row, training_set, tune)
 
 
 def gains_file(params, spec: TuneSpec, gains: Gains, heldout: dict, delays, command: str,
@@ -132,7 +132,8 @@ def tune_and_write(params, spec: TuneSpec, out: Path, command: str, progress: bo
             "tuned, delay mismatch": per_axis(res.mismatch_metrics, spec)}
     load = np.asarray(res.smallest_load, float)
     summary = {"rows": rows, "history": res.history, "heldout_scenarios": len(res.heldout.axis),
-               "train_scenarios": len(res.train_metrics["axis"]), "per_axis": axes,
+               "train_scenarios": len(training_set(spec, sample_poses(
+                   params, spec, spec.poses, seed=spec.seed)).axis), "per_axis": axes,
                "smallest_load": load.tolist(), "controller": spec.controller,
                "quantise": spec.quantise}
     (out / "tune.json").write_text(json.dumps(summary, indent=1, default=float))
