@@ -3,10 +3,11 @@
     [tune]
     damping_law = "scheduled"          # mass | scheduled | modal (report, listing also run)
     controller = "predicted_gravity"   # estimate | predicted_gravity | predicted
-    wrench = [0.5, 0.5, 0.3, 0.02]     # the test load per axis, N, N, N, N m
-    max_deflection = [0.02, 0.02, 0.03, 0.06]  # kp >= |wrench| / max_deflection
+    wrench = [0.5, 0.5, 0.6, 0.04]     # the test load per axis, N, N, N, N m
+    max_deflection = [0.02, 0.02, 0.025, 0.12]  # kp >= |wrench| / max_deflection
     target_overshoot = [0.05, 0.05, 0.05, 0.05]
-    delays_s = [0.0, 0.005, 0.01, 0.02]
+    delays_s = [0.0, 0.01, 0.02]       # trained; the held-out set adds the midpoints
+    velocity_cutoff_hz = 25.0          # the velocity low-pass the runner uses (0: off)
     kp_free = [true, true, true, true]  # false keeps kp_init on that axis
     kp_min = [...]; kp_max = [...]
 
@@ -41,7 +42,7 @@ class TuneSpec:
     # 0 in a TOML file)
     controller: str = "predicted_gravity"
     velocity: str = "difference"
-    velocity_cutoff_hz: float | None = None
+    velocity_cutoff_hz: float | None = 25.0
     # every scenario compensates its own nominal delay (tau_c = d, as the runner measures it);
     # mismatch scenarios run the actual delay d +- delay_mismatch_s (clipped at 0)
     delay_mismatch_s: float = 0.005
@@ -53,32 +54,37 @@ class TuneSpec:
     quantise: bool = True
     target_overshoot: tuple = (0.05, 0.05, 0.05, 0.05)
     # scenario set: workspace poses x delays x one step per axis
-    poses: int = 4
+    poses: int = 8
     heldout_poses: int = 96
     sampler: str = "sobol"  # or "lhs": scrambled, from `seed`
     seed: int = 0
-    serial_margin: float = 0.15
-    parallel_margin: float = 0.06
+    # the poses the gains are verified at (and the runner holds to): a step of the test load
+    # must stay reachable (near serial measure 0.2, 17 mm of x can leave the reachable set) and
+    # off the parallel-singular band (0.014 of parallel measure per cm of x near it)
+    serial_margin: float = 0.25
+    parallel_margin: float = 0.1
     box_lower: tuple | None = None  # default: the robot's workspace box
     box_upper: tuple | None = None
-    delays_s: tuple = (0.0, 0.005, 0.01, 0.02)  # measurement delay (encoder read to control)
+    delays_s: tuple = (0.0, 0.01, 0.02)  # measurement delay (encoder read to control)
     axes: tuple = (0, 1, 2, 3)  # which axes get a step (0 x, 1 y, 2 z, 3 phi)
     # the test load per axis (N, N, N, N m): one per-mille torque step is about 0.05 N at the
     # platform, so a 0.2 N step is four steps and its overshoot largely quantisation; the
     # largest deflection keeps a step off the parallel-singular band (about 0.014 of parallel
     # measure per cm of x there) and inside the box's margin: kp >= |wrench| / max_deflection
-    wrench: tuple = (0.5, 0.5, 0.3, 0.02)
-    max_deflection: tuple = (0.02, 0.02, 0.03, 0.06)  # m, m, m, rad
+    wrench: tuple = (0.5, 0.5, 0.6, 0.04)
+    max_deflection: tuple = (0.02, 0.02, 0.025, 0.12)  # m, m, m, rad
     # the smallest load that holds: load scales tried on the first `load_poses` held-out poses;
     # "holds" is worst |OS - OS*| <= hold_tolerance on an axis and no divergence
-    load_scales: tuple = (0.1, 0.2, 0.5, 1.0)
+    load_scales: tuple = (0.25, 0.5, 1.0)
     load_poses: int = 8
     hold_tolerance: float = 0.02
-    horizon_s: float = 2.0
+    # of the held-out runs: the slowest peak (z, kp 24 N/m, M_zz up to 2.4 kg) is at about 1.4 s
+    horizon_s: float = 1.6
+    train_horizon_s: float | None = None  # of the training runs (None: horizon_s)
     dt: float = 0.001
     control_period_s: float = 0.002
     # decision variables
-    kp_init: tuple = (28.0, 26.0, 10.0, 0.4)
+    kp_init: tuple = (28.0, 26.0, 26.0, 0.4)
     kp_free: tuple = (True, True, True, True)
     kp_min: tuple = (0.5, 0.5, 0.5, 0.002)
     kp_max: tuple = (60.0, 60.0, 60.0, 1.0)
@@ -88,8 +94,11 @@ class TuneSpec:
     zeta_max: float = 1.5
     # optimiser
     optimizer: str = "adam"  # or "lbfgs"
-    steps: int = 20
-    learning_rate: float = 0.1
+    # "axis": each run's derivative along its own axis's kp and zeta only (two tangents);
+    # "full": every parameter (one tangent each, the exact gradient)
+    gradient: str = "axis"
+    steps: int = 16
+    learning_rate: float = 0.06
     patience: int = 6
     temperature: float = 0.004  # soft maximum over scenarios, in overshoot fraction
     divergence_weight: float = 1.0
@@ -172,6 +181,11 @@ class TuneSpec:
                 pos(name, v)
         if self.sampler not in ("sobol", "lhs"):
             raise ValueError(f"sampler must be 'sobol' or 'lhs', got {self.sampler!r}")
+        if self.gradient not in ("axis", "full"):
+            raise ValueError(f"gradient must be 'axis' or 'full', got {self.gradient!r}")
+        if self.train_horizon_s is not None and not (
+                math.isfinite(self.train_horizon_s) and self.train_horizon_s > 0):
+            pos("train_horizon_s", self.train_horizon_s)
         if self.optimizer not in ("adam", "lbfgs"):
             raise ValueError(f"optimizer must be 'adam' or 'lbfgs', got {self.optimizer!r}")
         if self.precision not in ("float64", "float32"):
@@ -179,6 +193,9 @@ class TuneSpec:
         if (self.box_lower is None) != (self.box_upper is None):
             raise ValueError("give both box_lower and box_upper, or neither")
         return self
+
+    def training_horizon(self) -> float:
+        return self.horizon_s if self.train_horizon_s is None else self.train_horizon_s
 
     def kp_lower(self) -> np.ndarray:
         """The lower kp bound per axis: kp_min, raised to |wrench| / max_deflection."""

@@ -10,10 +10,12 @@ scenarios (poses x delays x one step per axis) is
 with a soft maximum at `temperature`, and penalties for divergence, torque at the drive
 limit and not settling within the horizon (final error outside the 2 % band).
 
-Gradients: forward mode. There are at most eight parameters, so a batch of jvps (one per
-parameter) costs a fixed multiple of one simulation and its memory does not grow with the
-horizon, where reverse mode would store every step (or need checkpointing and a second
-pass). The optimiser is optax: Adam with gradient clipping inside `apply_if_finite`, or
+Gradients: forward mode, so the memory does not grow with the horizon, where reverse mode
+would store every step (or need checkpointing and a second pass). Every scenario runs under
+its own copy of the parameters, so a jvp gives each run its own tangent: by default
+(`gradient = "axis"`) two, the stepped axis's kp and zeta, which leaves out how a step on one
+axis depends on the other axes' gains (the diagonal law couples them only through M_z) and
+costs two tangents instead of eight; `gradient = "full"` is one tangent per parameter, exact. The optimiser is optax: Adam with gradient clipping inside `apply_if_finite`, or
 L-BFGS directions (`scale_by_lbfgs`) at a fixed step.
 
 The deployed chain: training runs the loop as the drives will (encoder counts, per-mille
@@ -68,9 +70,32 @@ class TuneResult(NamedTuple):
     smallest_load: np.ndarray  # (4,) N, N, N, N m; inf where no tried load holds
 
 
+def step_reach(spec: TuneSpec) -> np.ndarray:
+    """(A, 4) how far a step of the spec's load moves a pose on each stepped axis, in its
+    direction: max_deflection, plus 10 % for the overshoot."""
+    out = np.zeros((len(spec.axes), 4))
+    for i, a in enumerate(spec.axes):
+        out[i, a] = 1.1 * REPORT_SIGNS[a] * float(spec.max_deflection[a])
+    return out
+
+
+def _with_margins(params, spec: TuneSpec, poses) -> np.ndarray:
+    """The poses (n, 4) reachable with the spec's margins, and so each one's stepped pose."""
+    keep = np.ones(len(poses), bool)
+    for shift in np.concatenate([np.zeros((1, 4)), step_reach(spec)]):
+        moved = poses + shift
+        ok = reachable_poses(params, moved, serial_margin=spec.serial_margin,
+                             parallel_margin=spec.parallel_margin).poses
+        keep &= np.isin(moved.view([("", moved.dtype)] * 4).ravel(),
+                        ok.view([("", ok.dtype)] * 4).ravel())
+    return poses[keep]
+
+
 def sample_poses(params, spec: TuneSpec, n: int, seed: int) -> np.ndarray:
-    """n reachable poses of the box with the spec's singularity margins, from a scrambled
-    Sobol or Latin hypercube sample (deterministic in `seed`)."""
+    """n poses of the box, from a scrambled Sobol or Latin hypercube sample (deterministic in
+    `seed`), where the pose and the pose a step of the load reaches (`step_reach`) are
+    reachable with the spec's singularity margins: near the parallel-singular band the measure
+    can fall from 0.1 to 0 within one 18 mm step, so the start pose's margin is not enough."""
     lo = np.asarray(spec.box_lower if spec.box_lower is not None else params.workspace.lower)
     hi = np.asarray(spec.box_upper if spec.box_upper is not None else params.workspace.upper)
     if spec.sampler == "sobol":
@@ -82,14 +107,14 @@ def sample_poses(params, spec: TuneSpec, n: int, seed: int) -> np.ndarray:
         m = max(64, 8 * n)
         cand = qmc.scale(sampler.random(2 ** math.ceil(math.log2(m)) if spec.sampler == "sobol"
                                         else m), lo, hi)
-        keep = reachable_poses(params, cand, serial_margin=spec.serial_margin,
-                               parallel_margin=spec.parallel_margin).poses
-        got = np.concatenate([got, keep])
+        got = np.concatenate([got, _with_margins(params, spec, np.ascontiguousarray(cand))])
         if len(got) >= n:
             return got[:n]
     raise ValueError(f"only {len(got)} poses of the box {lo.tolist()}..{hi.tolist()} are reachable "
                      f"with serial margin {spec.serial_margin} and parallel margin "
-                     f"{spec.parallel_margin}; widen the box or lower the margins")
+                     f"{spec.parallel_margin}, before and after a step of max_deflection "
+                     f"{list(spec.max_deflection)}; widen the box or lower the margins or the "
+                     f"deflection")
 
 
 def _divisor_near(n: int, x: float) -> int:
@@ -99,13 +124,14 @@ def _divisor_near(n: int, x: float) -> int:
 
 def scenario_set(spec: TuneSpec, poses, delays, record: bool = False, *,
                  quantise: bool | None = None, straight_through: bool = False, mismatch: float = 0.0,
-                 load_scale: float = 1.0) -> ScenarioSet:
+                 load_scale: float = 1.0, horizon_s: float | None = None) -> ScenarioSet:
     """Every pose x delay x stepped axis, one step at t = 0, reference held at the pose.
     record=True keeps about 100 samples of every run (for plots); otherwise one.
 
     Each scenario compensates its nominal delay d (tau_c = d) and runs the actual delay
     max(d + mismatch, 0); quantise (default: the spec's) with straight-through rounding for
-    training; the step is the spec's load times load_scale. The delay lines are sized for the
+    training; the step is the spec's load times load_scale; horizon_s defaults to the spec's.
+    The delay lines are sized for the
     largest delay plus the spec's mismatch, so every set of a spec has the same static fields.
     """
     rows = [(p, d, a) for p in range(len(poses)) for d in delays for a in spec.axes]
@@ -119,7 +145,8 @@ def scenario_set(spec: TuneSpec, poses, delays, record: bool = False, *,
     start = np.asarray(poses, float)[pidx]
     z = np.zeros(len(rows))
     actual = np.maximum(delay + mismatch, 0.0)
-    periods = int(round(spec.horizon_s / spec.control_period_s))
+    periods = int(round((spec.horizon_s if horizon_s is None else horizon_s)
+                        / spec.control_period_s))
     scn = Scenario(start, start, wrench, z, actual, z, z, delay, dt=spec.dt,
                    control_period=spec.control_period_s,
                    duration=periods * spec.control_period_s,
@@ -177,11 +204,12 @@ def transform_for(spec: TuneSpec) -> Transform:
 
 def scenario_metrics(params, traj, start_pose, axis, step, kp):
     """Exact step metrics per scenario from a run of scenarios starting at start_pose (S, 4),
-    stepped on `axis` (S,) by `step` (S,): overshoot (fraction), final error (fraction of the
+    stepped on `axis` (S,) by `step` (S,), under kp (4,) or one row per scenario (S, 4): overshoot (fraction), final error (fraction of the
     static deflection), peak torque / limit, diverged."""
     s = jnp.arange(len(axis))
     axis = jnp.asarray(axis)
-    target = jnp.asarray(step) / kp[axis]
+    kp = jnp.asarray(kp)
+    target = jnp.asarray(step) / (kp[axis] if kp.ndim == 1 else kp[s, axis])  # (4,) or (S, 4)
     up = target > 0
     peak = jnp.where(up, traj.dz_max[s, axis], -traj.dz_min[s, axis])
     overshoot = peak / jnp.abs(target) - 1.0
@@ -191,35 +219,80 @@ def scenario_metrics(params, traj, start_pose, axis, step, kp):
     return overshoot, final_err, torque, traj.diverged
 
 
-def _loss(u, params, scn: Scenario, axis, step, spec: TuneSpec, config: ControllerConfig,
-          friction: bool = True):
+def _loss_of_metrics(u, os, final_err, torque, div, axis, spec: TuneSpec):
+    """The objective from the per-scenario metrics and the parameters u (the stiffness term)."""
     tr = transform_for(spec)
-    gains = tr.gains(u)
-    traj = closed_loop(params, params, gains, scn, config, friction)
-    os, final_err, torque, div = scenario_metrics(params, traj, scn.start_pose, axis, step,
-                                                  gains.kp)
-    target = jnp.asarray(spec.target_overshoot)[axis]
+    dtype = os.dtype
+    target = jnp.asarray(spec.target_overshoot, dtype)[axis]
     err = jnp.sqrt((os - target) ** 2 + 1e-10)
     soft = spec.temperature * jax.nn.logsumexp(err / spec.temperature)
     value = (soft + jnp.mean(err)
-             + spec.divergence_weight * jnp.mean(div)
+             + spec.divergence_weight * jnp.mean(div.astype(dtype))
              + spec.torque_weight * jnp.mean(jax.nn.relu(torque - 0.95))
              + spec.settle_weight * jnp.mean(jax.nn.relu(final_err - 0.02)))
     free = np.flatnonzero(tr.free)
     if len(free):
-        value = value - spec.stiffness_weight * jnp.mean(jnp.log(gains.kp[free]))
+        value = value - spec.stiffness_weight * jnp.mean(jnp.log(tr.gains(u).kp[free]))
     return value, (jnp.max(err), jnp.mean(err), jnp.sum(div))
+
+
+def _row_metrics(rows_u, params, scn: Scenario, axis, step, spec: TuneSpec,
+                 config: ControllerConfig, friction: bool):
+    """(overshoot, final error, torque ratio) per scenario, each run under its own parameter
+    row rows_u (S, n); the divergence flags as aux."""
+    tr = transform_for(spec)
+    gains = jax.vmap(tr.gains)(rows_u)
+    traj = closed_loop(params, params, gains, scn, config, friction)
+    os, final_err, torque, div = scenario_metrics(params, traj, scn.start_pose, axis, step,
+                                                  gains.kp)
+    return (os, final_err, torque), div
+
+
+def axis_tangents(spec: TuneSpec, axis) -> np.ndarray:
+    """(2, S, n) one-hot tangents: each scenario's own axis's kp parameter (zero if that kp
+    is fixed) and its zeta parameter (the one zeta of the modal law)."""
+    tr = transform_for(spec)
+    nf = int(tr.free.sum())
+    n = nf + tr.n_zeta
+    col = np.cumsum(tr.free) - 1  # parameter index of each free kp
+    out = np.zeros((2, len(axis), n))
+    for s, a in enumerate(np.asarray(axis)):
+        if tr.free[a]:
+            out[0, s, col[a]] = 1.0
+        out[1, s, nf + (a if tr.n_zeta == 4 else 0)] = 1.0
+    return out
 
 
 @partial(jax.jit, static_argnames=("spec", "config", "friction"))
 def loss_and_gradient(u, params, scn, axis, step, spec, config, friction=True):
-    """Loss, its aux figures and its gradient by forward mode: one jvp per parameter."""
-    def jvp(t):
-        return jax.jvp(lambda v: _loss(v, params, scn, axis, step, spec, config, friction),
-                       (u,), (t,))
+    """Loss, its aux figures and its gradient by forward mode.
 
-    (val, aux), (tan, _) = jax.vmap(jvp)(jnp.eye(u.shape[0], dtype=u.dtype))
-    return val[0], jax.tree_util.tree_map(lambda a: a[0], aux), tan
+    Every scenario runs under its own copy of the parameters, so one jvp gives each run's
+    derivative along its own tangent. gradient = "axis" (the default): two tangents, each
+    run's own axis's kp and zeta; the derivatives of a run with respect to the other axes'
+    gains (the coupling of the diagonal law through M_z) are left out. gradient = "full":
+    one jvp per parameter, the exact gradient.
+    """
+    n_rows = axis.shape[0]
+    rows = jnp.broadcast_to(u, (n_rows, u.shape[0]))
+    if spec.gradient == "axis":
+        tangents = jnp.asarray(axis_tangents(spec, np.arange(4)), u.dtype)[:, axis]  # (2, S, n)
+    else:
+        eye = jnp.eye(u.shape[0], dtype=u.dtype)
+        tangents = jnp.broadcast_to(eye[:, None, :], (u.shape[0], n_rows, u.shape[0]))
+
+    def jvp(t):
+        return jax.jvp(lambda r: _row_metrics(r, params, scn, axis, step, spec, config, friction),
+                       (rows,), (t,), has_aux=True)
+
+    (metrics, dmetrics, div) = jax.vmap(jvp, out_axes=(None, 0, None))(tangents)
+    # d metric_s / d u = sum over tangents of (the run's derivative along it) x (its direction)
+    jac = [jnp.einsum("ks,ksn->sn", d, tangents) for d in dmetrics]
+    (val, aux), (g_u, *g_m) = jax.value_and_grad(
+        lambda v, os, fe, tq: _loss_of_metrics(v, os, fe, tq, div, axis, spec),
+        argnums=(0, 1, 2, 3), has_aux=True)(u, *metrics)
+    grad = g_u + sum(gm @ j for gm, j in zip(g_m, jac))
+    return val, aux, grad
 
 
 def make_objective(params, spec: TuneSpec, sset: ScenarioSet,
@@ -330,8 +403,9 @@ def merge_metrics(parts) -> dict:
 
 
 def per_axis(m: dict, spec: TuneSpec, percentiles=(50, 90, 99, 100)) -> dict:
-    """Per stepped axis: percentiles of |OS - OS*| (fraction) over the runs that did not
-    diverge, and the divergences: {axis name: {"p50": ..., "divergences": n}}."""
+    """Per stepped axis: percentiles and the mean of |OS - OS*| (fraction) over the runs that
+    did not diverge, and the divergences: {axis name: {"p50": ..., "mean": ..., "divergences":
+    n}}."""
     from ragnar_jax.types import AXES
 
     out = {}
@@ -341,6 +415,7 @@ def per_axis(m: dict, spec: TuneSpec, percentiles=(50, 90, 99, 100)) -> dict:
         err = err[np.isfinite(err)]
         row = {f"p{q}": (float(np.percentile(err, q)) if err.size else float("inf"))
                for q in percentiles}
+        row["mean"] = float(np.mean(err)) if err.size else float("inf")
         row["divergences"] = int(np.asarray(m["diverged"])[sel].sum())
         out[AXES[a]] = row
     return out
@@ -369,16 +444,16 @@ def heldout_set(params, spec: TuneSpec, train_poses, **kw) -> ScenarioSet:
 def training_set(spec: TuneSpec, poses) -> ScenarioSet:
     """Nominal delays, and the actual delay off by +- delay_mismatch_s (the minus side only
     where the nominal delay is > 0, else it repeats the nominal run); the deployed chain with
-    straight-through rounding."""
+    straight-through rounding, over the training horizon."""
     delays = list(spec.delays_s)
-    sets = [scenario_set(spec, poses, delays, straight_through=True)]
+    kw = dict(straight_through=True, horizon_s=spec.training_horizon())
+    sets = [scenario_set(spec, poses, delays, **kw)]
     if spec.delay_mismatch_s > 0:
-        sets.append(scenario_set(spec, poses, delays, straight_through=True,
-                                 mismatch=spec.delay_mismatch_s))
+        sets.append(scenario_set(spec, poses, delays, mismatch=spec.delay_mismatch_s, **kw))
         positive = [d for d in delays if d > 0]
         if positive:
-            sets.append(scenario_set(spec, poses, positive, straight_through=True,
-                                     mismatch=-spec.delay_mismatch_s))
+            sets.append(scenario_set(spec, poses, positive, mismatch=-spec.delay_mismatch_s,
+                                     **kw))
     return concat_sets(sets)
 
 

@@ -237,7 +237,8 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
                                 [kin.jb[i] * theta_dot[i] for i in range(4)])
         vel = soa_model.stack_rows(vel)
     if config.cutoff_hz is not None:
-        alpha = 1.0 - np.exp(-2.0 * np.pi * config.cutoff_hz * period)
+        # a Python float (weakly typed): a numpy scalar would promote a float32 run to float64
+        alpha = float(1.0 - np.exp(-2.0 * np.pi * config.cutoff_hz * period))
         vel = state.velocity + alpha * (vel - state.velocity)
 
     predict = config.structure != "estimate"

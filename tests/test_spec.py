@@ -31,8 +31,8 @@ def test_spec_controller_load_and_stiffness(tmp_path):
     f.write_text('[tune]\nvelocity_cutoff_hz = 25.0\nvelocity = "jacobian"\n')
     cfg = load_spec(f).controller_config()
     assert (cfg.cutoff_hz, cfg.velocity, cfg.structure) == (25.0, "jacobian", "predicted_gravity")
-    f.write_text("[tune]\nwrench = [0.5, 0.5, 3.0, 0.02]\n")  # 3 N / 0.03 m = 100 N/m > 60
-    with pytest.raises(ValueError, match=r"needs kp >= \[25.0, 25.0, 100.0, 0.3333\]"):
+    f.write_text("[tune]\nwrench = [0.5, 0.5, 3.0, 0.04]\n")  # 3 N / 0.025 m = 120 N/m > 60
+    with pytest.raises(ValueError, match=r"needs kp >= \[25.0, 25.0, 120.0, 0.3333\]"):
         load_spec(f)
     spec = TuneSpec()
     np.testing.assert_allclose(spec.kp_lower(), np.abs(spec.wrench) / np.asarray(spec.max_deflection))
@@ -42,3 +42,18 @@ def test_spec_controller_load_and_stiffness(tmp_path):
     with pytest.raises(ValueError, match="delay_mismatch_s must be a delay >= 0"):
         TuneSpec(delay_mismatch_s=-0.001).check()
     assert TuneSpec().check().heldout_poses >= 96
+
+
+def test_the_default_design_filters_the_velocity_and_checks_its_options():
+    from design.spec import TuneSpec
+
+    spec = TuneSpec().check()
+    # the raw difference of quantised encoders is coarse (MODEL.md section 5): the default
+    # design, and so the file and the runner, low-pass the velocity estimate
+    assert spec.velocity_cutoff_hz is not None and spec.controller_config().cutoff_hz > 0
+    assert spec.training_horizon() == spec.horizon_s
+    assert spec.replace(train_horizon_s=0.5).training_horizon() == 0.5
+    with pytest.raises(ValueError, match="gradient must be 'axis' or 'full'"):
+        TuneSpec(gradient="reverse").check()
+    with pytest.raises(ValueError, match="train_horizon_s must be > 0"):
+        TuneSpec(train_horizon_s=0.0).check()

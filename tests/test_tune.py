@@ -23,11 +23,11 @@ def test_tiny_spec_finds_the_closed_form_zeta(params):
     m_x = float(np.asarray(mass)[0, 0])
     target = 0.08
     spec = TuneSpec(damping_law="scheduled", controller="estimate", quantise=False,
-                    delay_mismatch_s=0.0, poses=1, heldout_poses=1,
+                    velocity_cutoff_hz=None, delay_mismatch_s=0.0, poses=1, heldout_poses=1,
                     box_lower=tuple(HOME - 1e-9), box_upper=tuple(HOME + 1e-9),
                     serial_margin=0.0, parallel_margin=0.0,
                     delays_s=(0.0,), axes=(0,), wrench=(0.02, 0.2, 0.2, 0.01),
-                    max_deflection=(1.0,) * 4, target_overshoot=(target,) * 4,
+                    max_deflection=(0.02, 0.05, 0.05, 0.05), target_overshoot=(target,) * 4,
                     kp_init=(48.0, 8.0, 4.0, 0.25), kp_max=(60.0, 60.0, 60.0, 1.0),
                     kp_free=(False,) * 4, horizon_s=0.66, dt=2e-4, control_period_s=2e-4,
                     zeta_init=(0.5,) * 4, steps=30, learning_rate=0.3, patience=30,
@@ -83,6 +83,22 @@ def test_training_set_compensates_the_nominal_delay_and_trains_the_mismatch(para
     assert scn.max_delay == max(spec.delays_s) + spec.delay_mismatch_s
     half = scenario_set(spec, poses, [0.0], load_scale=0.5)
     np.testing.assert_allclose(np.abs(half.step), 0.5 * np.abs(np.asarray(spec.wrench))[half.axis])
+
+
+def test_axis_tangents_are_each_runs_own_axis_gains():
+    """The default gradient: every run's derivative along its own axis's kp and zeta."""
+    from design.tune import axis_tangents
+
+    spec = TuneSpec(kp_free=(True, False, True, True))  # y's kp fixed: no kp parameter
+    t = axis_tangents(spec, np.array([0, 1, 2, 3, 0]))
+    # parameters: kp x, kp z, kp phi, zeta x, y, z, phi
+    assert t.shape == (2, 5, 7)
+    np.testing.assert_array_equal(np.argmax(t[0], axis=1)[[0, 2, 3, 4]], [0, 1, 2, 0])
+    assert not t[0, 1].any()  # the fixed kp has no tangent
+    np.testing.assert_array_equal(np.argmax(t[1], axis=1), [3, 4, 5, 6, 3])
+    np.testing.assert_array_equal(t.sum(axis=2), [[1, 0, 1, 1, 1], [1] * 5])
+    modal = axis_tangents(spec.replace(damping_law="modal"), np.array([0, 3]))
+    np.testing.assert_array_equal(np.argmax(modal[1], axis=1), [3, 3])  # the one zeta
 
 
 def test_smallest_load_is_the_smallest_scale_that_holds_up_to_the_spec_load():

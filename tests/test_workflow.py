@@ -52,6 +52,11 @@ def test_ragnar_tune_and_sweep_end_to_end(tmp_path, capsys, params):
     line = next(ln for ln in text.splitlines() if ln.startswith("tuned ") and "ideal" not in ln
                 and "ms" not in ln)
     assert f"{tuned['worst_pp']:7.2f}pp" in line and f"{tuned['mean_pp']:6.2f}pp" in line
+    # the predicting structure trains on the quantised chain: a finite loss and a gradient that
+    # moves the gains (straight-through rounding, the velocity low-pass of the file)
+    hist = summary["history"]
+    assert all(np.isfinite(h["loss"]) for h in hist) and hist[-1]["zeta"] != hist[0]["zeta"]
+    assert gf.controller.cutoff_hz == s.velocity_cutoff_hz is not None
     if "smallest_load" in m:
         np.testing.assert_array_equal(m["smallest_load"], summary["smallest_load"])
     assert set(summary["per_axis"]["tuned"]) == {"x", "phi"}
