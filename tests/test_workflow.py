@@ -56,7 +56,7 @@ def test_ragnar_tune_and_sweep_end_to_end(tmp_path, capsys, params):
     # moves the gains (straight-through rounding, the velocity low-pass of the file)
     hist = summary["history"]
     assert all(np.isfinite(h["loss"]) for h in hist) and hist[-1]["zeta"] != hist[0]["zeta"]
-    assert gf.controller.cutoff_hz == s.velocity_cutoff_hz is not None
+    assert s.velocity_cutoff_hz is not None and gf.controller.cutoff_hz == s.velocity_cutoff_hz
     if "smallest_load" in m:
         np.testing.assert_array_equal(m["smallest_load"], summary["smallest_load"])
     assert set(summary["per_axis"]["tuned"]) == {"x", "phi"}
