@@ -2,7 +2,7 @@
 
     [tune]
     damping_law = "scheduled"          # mass | scheduled | modal (report, listing also run)
-    controller = "predicted_gravity"   # estimate | predicted_gravity | predicted
+    controller = "predicted"           # estimate | predicted_gravity | predicted
     wrench = [0.5, 0.5, 0.6, 0.04]     # the test load per axis, N, N, N, N m
     max_deflection = [0.02, 0.02, 0.025, 0.12]  # kp >= |wrench| / max_deflection
     target_overshoot = [0.05, 0.05, 0.05, 0.05]
@@ -40,7 +40,7 @@ class TuneSpec:
     # the controller the gains are for (written to the file's [controller]): where the law is
     # evaluated (controller.STRUCTURES) and the velocity estimate and its low-pass (None: off;
     # 0 in a TOML file)
-    controller: str = "predicted_gravity"
+    controller: str = "predicted"
     velocity: str = "difference"
     velocity_cutoff_hz: float | None = 25.0
     # every scenario compensates its own nominal delay (tau_c = d, as the runner measures it);

@@ -30,7 +30,7 @@ def test_spec_controller_load_and_stiffness(tmp_path):
     assert load_spec(f).velocity_cutoff_hz is None
     f.write_text('[tune]\nvelocity_cutoff_hz = 25.0\nvelocity = "jacobian"\n')
     cfg = load_spec(f).controller_config()
-    assert (cfg.cutoff_hz, cfg.velocity, cfg.structure) == (25.0, "jacobian", "predicted_gravity")
+    assert (cfg.cutoff_hz, cfg.velocity, cfg.structure) == (25.0, "jacobian", "predicted")
     f.write_text("[tune]\nwrench = [0.5, 0.5, 3.0, 0.04]\n")  # 3 N / 0.025 m = 120 N/m > 60
     with pytest.raises(ValueError, match=r"needs kp >= \[25.0, 25.0, 120.0, 0.3333\]"):
         load_spec(f)
