@@ -148,7 +148,9 @@ def retune_comparison(prior, identified, hidden, spec=None) -> None:
         t0 = time.perf_counter()
         res = tune(model, spec, progress=False)
         held = res.heldout
-        traj = sweep(hidden, res.gains, held.scenarios, controller_params=model)
+        # the controller the gains were designed for (structure, velocity low-pass), on its own model
+        traj = sweep(hidden, res.gains, held.scenarios, controller_params=model,
+                     config=spec.controller_config())
         os_, _, _, div = (np.asarray(x) for x in scenario_metrics(
             hidden, traj, held.scenarios.start_pose, held.axis, held.step, np.asarray(res.gains.kp)))
         err = np.abs(os_ - np.asarray(spec.target_overshoot)[held.axis])
