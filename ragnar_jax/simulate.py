@@ -200,6 +200,28 @@ def _measure(params, ar, z, quantise, straight_through=False):
                                  straight_through)
 
 
+def divergence_box(params: RobotParams, margin_m: float, margin_rad: float, dtype=None):
+    """(lo, hi) (4, 1): the workspace box widened by margin_m on x, y, z and margin_rad on phi;
+    a run that leaves it has diverged."""
+    margin = jnp.asarray([margin_m] * 3 + [margin_rad], dtype)[:, None]
+    return params.workspace.lower[:, None] - margin, params.workspace.upper[:, None] + margin
+
+
+def checked_step(plant: RobotParams, ar: soa_model.Arms, z, zd, tau, wrench, dt, friction,
+                 lo, hi):
+    """One plant step (`integrate.plant_step`) and its Status code (B,): NONFINITE, SINGULAR
+    (a stage left the reachable set), LEFT_WORKSPACE (outside lo..hi, see `divergence_box`) or
+    OK. Returns (z (4, B), zd (4, B), code)."""
+    z1, zd1, disc = plant_step(plant, ar, z, zd, tau, wrench, dt, friction)
+    z1, zd1 = soa_model.stack_rows(z1), soa_model.stack_rows(zd1)
+    finite = jnp.all(jnp.isfinite(z1), axis=0) & jnp.all(jnp.isfinite(zd1), axis=0)
+    inside = jnp.all((z1 >= lo) & (z1 <= hi), axis=0)
+    code = jnp.where(~finite, int(Status.NONFINITE),
+                     jnp.where(disc < 0, int(Status.SINGULAR),
+                               jnp.where(~inside, int(Status.LEFT_WORKSPACE), int(Status.OK))))
+    return z1, zd1, code
+
+
 def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Scenario,
          config: ControllerConfig, friction: bool = True) -> Trajectory:
     """The batched simulation core, traceable (`sweep` and the tuner's objective build on
@@ -219,9 +241,7 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
     plant = with_payload(params, jnp.asarray(scn.payload, dtype))
     ar_p, ar_c = soa_model.arms(params), soa_model.arms(cparams)
     m_home = home_masses(cparams)[:, None]
-    margin = jnp.asarray([scn.margin_m] * 3 + [scn.margin_rad], dtype)[:, None]
-    lo = params.workspace.lower[:, None] - margin
-    hi = params.workspace.upper[:, None] + margin
+    lo, hi = divergence_box(params, scn.margin_m, scn.margin_rad, dtype)
     delayed = scn.max_delay > 0
     n_line = int(np.ceil(scn.max_delay / dt - 1e-9)) + 2
     d_meas = jnp.asarray(scn.measurement_delay, dtype) / dt
@@ -273,13 +293,7 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
                 tau = cmd
             t_j = t_now + j.astype(dtype) * dt
             w = jnp.where(t_j >= t_wrench - 1e-9 * dt, wrench, 0.0)
-            z1, zd1, disc = plant_step(plant, ar_p, z, zd, tau, w, dt, friction)
-            z1, zd1 = soa_model.stack_rows(z1), soa_model.stack_rows(zd1)
-            finite = jnp.all(jnp.isfinite(z1), axis=0) & jnp.all(jnp.isfinite(zd1), axis=0)
-            inside = jnp.all((z1 >= lo) & (z1 <= hi), axis=0)
-            code = jnp.where(~finite, int(Status.NONFINITE),
-                             jnp.where(disc < 0, int(Status.SINGULAR),
-                                       jnp.where(~inside, int(Status.LEFT_WORKSPACE), 0)))
+            z1, zd1, code = checked_step(plant, ar_p, z, zd, tau, w, dt, friction, lo, hi)
             fresh = (status == 0) & (code != 0)
             t_div = jnp.where(fresh, t_j + dt, t_div)
             status = jnp.where(fresh, code, status)

@@ -29,10 +29,10 @@ import numpy as np
 from . import sampled, soa_model, trajectory as tr
 from .contact import Contact, tool_tip, wrench_components
 from .controller import ControllerConfig, control_update, home_masses, init_state
-from .integrate import has_friction, plant_step
+from .integrate import has_friction
 from .params import arm_torque_limit, with_payload
 from .plan import CycleInputs, Plan, carrying, cycle_inputs_core
-from .simulate import Status
+from .simulate import Status, checked_step, divergence_box
 from .types import Array, RobotParams
 
 
@@ -121,8 +121,7 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
     ar_p, ar_c = soa_model.arms(params), soa_model.arms(cparams)
     m_home = home_masses(cparams)[:, None]
     limit = arm_torque_limit(params)
-    lo = params.workspace.lower[:, None] - jnp.asarray([0.05] * 3 + [0.5])[:, None]
-    hi = params.workspace.upper[:, None] + jnp.asarray([0.05] * 3 + [0.5])[:, None]
+    lo, hi = divergence_box(params, 0.05, 0.5)
     con = Contact(*(jnp.asarray(x, dtype) for x in plan.contact))
     con = con._replace(centre=con.centre.T)  # (2, B): the elementwise layout of the wrench
     delayed = max_delay > 0
@@ -169,13 +168,7 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
         def substep(sc, _):
             z, zd, meas, status, peak_f = sc
             w = wrench_components(params, con, z, zd)
-            z1, zd1, disc = plant_step(plant, ar_p, z, zd, cmd, w, dt, friction)
-            z1, zd1 = soa_model.stack_rows(z1), soa_model.stack_rows(zd1)
-            finite = jnp.all(jnp.isfinite(z1), axis=0) & jnp.all(jnp.isfinite(zd1), axis=0)
-            inside = jnp.all((z1 >= lo) & (z1 <= hi), axis=0)
-            code = jnp.where(~finite, int(Status.NONFINITE),
-                             jnp.where(disc < 0, int(Status.SINGULAR),
-                                       jnp.where(~inside, int(Status.LEFT_WORKSPACE), 0)))
+            z1, zd1, code = checked_step(plant, ar_p, z, zd, cmd, w, dt, friction, lo, hi)
             status = jnp.where((status == 0) & (code != 0), code, status)
             keep = status == 0
             z, zd = jnp.where(keep, z1, z), jnp.where(keep, zd1, zd)
