@@ -119,7 +119,7 @@ def main() -> None:
     assert load_params(out / "identified_1log.toml") is not None  # the file reads back
     held = load_signals(paths["heldout"], drive=prior.drive)
     part = prepare(prior, held, IdentifyOptions())
-    tau = np.asarray(part.data.tau)
+    tau = np.asarray(part.tau)
     rms = lambda x: float(np.sqrt(np.mean(np.square(x))))  # noqa: E731
     print(f"\nheld-out run (another excitation, seed 7), torque prediction RMS: nominal "
           f"{1e3 * rms(tau - predicted_torques(prior, part)):.2f} mN m, identified "

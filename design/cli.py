@@ -123,7 +123,8 @@ def cmd_sweep(args) -> int:
 def cmd_identify(args) -> int:
     from design.identify import IdentifyOptions, run_identify
 
-    opts = IdentifyOptions(cutoff_hz=args.cutoff_hz, max_rel_se=args.max_rel_se)
+    opts = IdentifyOptions(cutoff_hz=args.cutoff_hz, prefilter_hz=args.prefilter_hz,
+                           max_rel_se=args.max_rel_se)
     run_identify(_load_params(args.params), args.signals, Path(args.out),
                  command=" ".join(["ragnar"] + sys.argv[1:]),
                  plots=None if args.plots is None else Path(args.plots), opts=opts)
@@ -190,8 +191,12 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--params", help="prior robot parameter TOML (default: the built-in robot)")
     ident.add_argument("--out", required=True, help="identified parameter TOML to write")
     ident.add_argument("--plots", help="folder for the measured/predicted torque plot")
-    ident.add_argument("--cutoff-hz", type=float, default=8.0,
-                       help="zero-phase low-pass on angles and torques (default 8 Hz)")
+    ident.add_argument("--prefilter-hz", type=float, default=20.0,
+                       help="zero-phase low-pass on angles and torques before differentiating "
+                            "(default 20 Hz)")
+    ident.add_argument("--cutoff-hz", type=float, default=5.0,
+                       help="zero-phase low-pass on the torque residual and its Jacobian "
+                            "(parallel filtering; default 5 Hz)")
     ident.add_argument("--max-rel-se", type=float, default=0.1,
                        help="largest relative standard error of a fitted parameter (default 0.1)")
     ident.set_defaults(func=cmd_identify)

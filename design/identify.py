@@ -1,26 +1,30 @@
 """`ragnar identify`: fit the robot's masses, inertias and friction to logged runs.
 
-Method: inverse-dynamics residual. From each signal log, the arm angles (encoder counts) are
-low-passed with a zero-phase Butterworth filter, taken through forward kinematics, and
-differentiated twice; the torque the drives applied (the per-mille commands sent, through the
-belt, moved toward at most the torque slope 0x6087 per cycle that the log states) goes through
-the same filter, so the filter's own distortion cancels to first order. The
-residual is measured minus predicted arm torque,
+Method: inverse-dynamics residual with parallel filtering. From each signal log, the arm
+angles (encoder counts) are low-passed lightly (`prefilter_hz`, zero-phase Butterworth, well
+above the excitation's frequencies), taken through forward kinematics and differentiated twice;
+the torque the drives applied (the per-mille commands sent, through the belt, moved toward at
+most the torque slope 0x6087 per cycle that the log states) goes through the same prefilter.
+The residual is measured minus predicted arm torque at every cycle,
 
     tau - J^T (M(z) z_ddot + h(z, z_dot) + g(z)) - f(theta_dot),
 
-evaluated on the differentiable structure-of-arrays model (`ragnar_jax.identification.arm_torques`). Why this and
-not simulation error over windows: the robot is fully actuated, so every logged sample gives
-four equations without integrating anything; the residual is linear in every mass, inertia
-and friction coefficient (the nonlinearity left is the reparametrisation that keeps them
-physical), so the fit has one minimum and its Jacobian gives the identifiability analysis
-directly; and a simulation of the closed loop would need the controller, the delays and the
-quantisation right too, and drifts (the impedance controller is soft) so that windows must be
-short anyway. The price is the bias of differentiating quantised encoders, which the filter
-keeps small at the excitation's frequencies (a few Hz against an 8 Hz cutoff;
-at 20 Hz the closed loop's own jitter leaks in and the residual grows fivefold).
+evaluated on the differentiable structure-of-arrays model (`ragnar_jax.identification.arm_torques`).
+Because it is linear in every parameter, low-passing the residual and each column of its
+Jacobian with one zero-phase filter (`cutoff_hz`) leaves the equation exact while removing the
+differentiated quantisation noise, and the nonlinear terms (Coulomb friction's sign, Coriolis
+products) are formed before that filter, not from heavily filtered signals, which would bias
+them (the filter of a product is not the product of the filtered signals).
 
-The samples are thinned to about two per filter cutoff period (`decimate`) so that the
+Why an inverse-dynamics residual and not simulation error over windows: the robot is fully
+actuated, so every logged sample gives four equations without integrating anything; the
+residual is linear in every mass, inertia and friction coefficient (the nonlinearity left is
+the reparametrisation that keeps them physical), so the fit has one minimum and its Jacobian
+gives the identifiability analysis directly; and a simulation of the closed loop would need the
+controller, the delays and the quantisation right too, and drifts (the impedance controller is
+soft) so that windows must be short anyway.
+
+The filtered samples are thinned to about two per cutoff period (`decimate`) so that the
 residuals are roughly independent and the standard errors below are honest.
 
 Identifiability: the Jacobian of the residual with respect to the physical parameters, its
@@ -59,14 +63,17 @@ from ragnar_jax.types import RobotParams
 
 @dataclass(frozen=True)
 class IdentifyOptions:
-    """cutoff_hz: zero-phase low-pass (4th-order Butterworth) on angles and torques;
-    decimate: keep every n-th sample (None: about two per cutoff period); edge_s: dropped at
+    """prefilter_hz: zero-phase low-pass (4th-order Butterworth) on angles and torques before
+    differentiation; cutoff_hz: the same kind of filter on the residual and its Jacobian
+    (parallel filtering); decimate: keep every n-th filtered sample (None: about two per
+    cutoff period); edge_s: dropped at
     the start and end of a log and around stale feedback (filter transients); max_rel_se:
     largest relative standard error (against max(|prior|, typical scale)) of a parameter
     that is fitted; names: the candidate parameters (default: all of
     `identification.PARAMETERS`)."""
 
-    cutoff_hz: float = 8.0
+    cutoff_hz: float = 5.0
+    prefilter_hz: float = 20.0
     decimate: int | None = None
     edge_s: float = 0.3
     max_rel_se: float = 0.1
@@ -76,6 +83,9 @@ class IdentifyOptions:
     def check(self) -> "IdentifyOptions":
         if not self.cutoff_hz > 0:
             raise ValueError(f"cutoff_hz must be > 0, got {self.cutoff_hz}")
+        if not self.prefilter_hz >= self.cutoff_hz:
+            raise ValueError(f"prefilter_hz must be >= cutoff_hz ({self.cutoff_hz} Hz), got "
+                             f"{self.prefilter_hz}")
         if self.decimate is not None and self.decimate < 1:
             raise ValueError(f"decimate must be >= 1, got {self.decimate}")
         if not self.max_rel_se > 0:
@@ -87,13 +97,29 @@ class IdentifyOptions:
 
 @dataclass
 class Prepared:
-    """One log, ready for the residual: the thinned samples and, for plots, full-rate ones."""
+    """One log, ready for the residual: the prefiltered samples of every cycle, the filter
+    applied to the residual, and the cycles the fit uses."""
 
     source: str
     sha256: str
-    data: idn.MotionData  # thinned samples
-    t_s: np.ndarray  # times of the thinned samples
+    data: idn.MotionData  # every cycle, prefiltered
+    keep: np.ndarray  # indices of the thinned cycles the fit uses
+    filter_ba: tuple  # (b, a) of the parallel filter
     cycles: int
+    period_s: float
+
+    def filtered(self, x) -> np.ndarray:
+        """x (cycles, ...) through the parallel filter along time, at the kept cycles."""
+        return sps.filtfilt(*self.filter_ba, np.asarray(x), axis=0)[self.keep]
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return self.keep * self.period_s
+
+    @property
+    def tau(self) -> np.ndarray:
+        """The applied arm torque (N', 4) N m, filtered, at the kept cycles."""
+        return self.filtered(self.data.tau)
 
 
 def applied_permille(commands, slope_permille_per_s: float, period_s: float) -> np.ndarray:
@@ -137,8 +163,8 @@ def full_rate(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> FullR
                          f"steps {np.diff(t).min():g}..{np.diff(t).max():g} s); identify needs "
                          f"the nominal cycle times t_s = k * period")
     fs = 1.0 / period
-    if opts.cutoff_hz >= 0.5 * fs:
-        raise ValueError(f"cutoff {opts.cutoff_hz} Hz is above the Nyquist frequency "
+    if opts.prefilter_hz >= 0.5 * fs:
+        raise ValueError(f"prefilter {opts.prefilter_hz} Hz is above the Nyquist frequency "
                          f"{0.5 * fs:g} Hz of {sig.source}")
     edge = int(np.ceil(opts.edge_s * fs))
     n = t.size
@@ -151,7 +177,7 @@ def full_rate(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> FullR
     # a command is held for one cycle (zero-order hold): centred on the sample it lies
     # half a cycle later, so the sample at t_k sees the mean of commands k-1 and k
     tau = np.concatenate([sent[:1], 0.5 * (sent[1:] + sent[:-1])])
-    b, a = sps.butter(4, opts.cutoff_hz / (0.5 * fs))
+    b, a = sps.butter(4, opts.prefilter_hz / (0.5 * fs))
     theta_f = sps.filtfilt(b, a, sig.theta, axis=0)
     tau_f = sps.filtfilt(b, a, tau, axis=0)
     if np.all(np.isfinite(sig.pose)):
@@ -189,8 +215,9 @@ def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepare
     if keep.size < 20:
         raise ValueError(f"{sig.source}: only {keep.size} usable samples after dropping "
                          f"stale feedback and filter edges")
-    data = idn.MotionData(fr.pose[keep], fr.pose_dot[keep], fr.pose_ddot[keep], fr.tau[keep])
-    return Prepared(sig.source, sig.sha256, data, fr.t_s[keep], fr.t_s.size)
+    data = idn.MotionData(fr.pose, fr.pose_dot, fr.pose_ddot, fr.tau)
+    ba = sps.butter(4, opts.cutoff_hz / (0.5 / fr.period_s))
+    return Prepared(sig.source, sig.sha256, data, keep, ba, fr.t_s.size, fr.period_s)
 
 
 class AnglePrediction(NamedTuple):
@@ -298,13 +325,15 @@ _residual_and_jacobian_jit = jax.jit(_residual_and_jacobian, static_argnums=(1,)
 
 
 def _stacked(params, names, values, parts):
-    """Residual and Jacobian of all logs, one log at a time (logs of one length share one
-    compiled function)."""
-    out = [_residual_and_jacobian_jit(params, names, jnp.asarray(values),
-                                      jax.tree_util.tree_map(jnp.asarray, p.data))
-           for p in parts]
-    return (np.concatenate([np.asarray(r) for r, _ in out]),
-            np.concatenate([np.asarray(j) for _, j in out]))
+    """Filtered residual (m,) and Jacobian (m, n) of all logs at their kept cycles, one log at
+    a time (logs of one length share one compiled function)."""
+    rs, js = [], []
+    for p in parts:
+        r, jac = _residual_and_jacobian_jit(params, names, jnp.asarray(values),
+                                            jax.tree_util.tree_map(jnp.asarray, p.data))
+        rs.append(p.filtered(np.asarray(r).reshape(-1, 4)).reshape(-1))
+        js.append(p.filtered(np.asarray(jac).reshape(-1, 4, len(names))).reshape(-1, len(names)))
+    return np.concatenate(rs), np.concatenate(js)
 
 
 def _linearised(u, args):
@@ -361,7 +390,7 @@ def identify(params: RobotParams, logs: list[Signals], opts: IdentifyOptions = I
     names = tuple(opts.names)
     prior = idn.values_of(params, names)
     ref = _reference_scale(names, prior)
-    m = sum(int(p.data.tau.size) for p in parts)
+    m = sum(4 * int(p.keep.size) for p in parts)
     r_prior, jac = _stacked(params, names, prior, parts)
     # noise level from a linear least-squares fit of all candidates (the residual is linear
     # in them), truncated where the data carry no information
@@ -425,9 +454,10 @@ def _solve(u0, args, max_steps):
 
 
 def predicted_torques(params: RobotParams, part: Prepared) -> np.ndarray:
-    """Model torques (N, 4) N m on a prepared log's samples."""
+    """Model torques (N', 4) N m on a prepared log, through the parallel filter at the kept
+    cycles: what `Prepared.tau` is compared with."""
     d = part.data
-    return np.asarray(idn.arm_torques(params, *(jnp.asarray(x) for x in d[:3])))
+    return part.filtered(np.asarray(idn.arm_torques(params, *(jnp.asarray(x) for x in d[:3]))))
 
 
 # ---------------------------------------------------------------- the command

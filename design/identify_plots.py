@@ -14,7 +14,7 @@ def torque_fit(prior, identified, part, tau_prior, tau_identified, path) -> Path
     del prior, identified  # the predictions are passed in; kept for a stable signature
     fig = Figure(figsize=(12, 8), layout="constrained")
     axs = fig.subplots(4, 1, sharex=True, squeeze=False)[:, 0]
-    tau = np.asarray(part.data.tau)
+    tau = np.asarray(part.tau)
     t = part.t_s
     for i, ax in enumerate(axs):
         rms_p = np.sqrt(np.mean((tau[:, i] - tau_prior[:, i]) ** 2))

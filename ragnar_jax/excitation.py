@@ -29,15 +29,17 @@ class ExcitationSpec:
 
     amplitude: peak deviation from `centre` per axis (the sum of its sines is scaled to it);
     base_hz: frequency grid step; the sines of axis a sit at base_hz * (a + 1 + 4 k),
-    k = 0..sines-1, with seeded random phases; fade_s: raised-cosine fade in and out.
+    k = 0..sines-1, with seeded random phases; fade_s: raised-cosine fade in and out. The
+    defaults (0.15-2.4 Hz, 0.2 rad in phi) drive the effector's small rotational inertia and
+    every arm's velocity hard enough for the fit, within 80 % of the torque limit.
     Control: period_s (the HIL cycle, 1 ms by default), kp (N/m, N m/rad) and zeta of the
     `mass` damping law, stiff enough to follow the reference; velocity_cutoff_hz low-passes
     the controller's velocity estimate (the raw difference of encoder counts is coarse).
     """
 
     centre: tuple = (-0.06, 0.0, -0.42, 0.0)
-    amplitude: tuple = (0.04, 0.07, 0.06, 0.15)
-    base_hz: float = 0.1
+    amplitude: tuple = (0.035, 0.058, 0.05, 0.2)
+    base_hz: float = 0.15
     sines: int = 4
     duration_s: float = 20.0
     fade_s: float = 1.0

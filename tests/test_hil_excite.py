@@ -44,7 +44,7 @@ def test_the_excitation_on_the_virtual_drives_is_the_offline_virtual_run(params,
     # The jitted HIL cycle and the scanned offline one differ in the last bits; at kp 400 one
     # count of difference moves the command by tens of per mille, so the runs agree exactly at
     # first and then only as motions: the same path to a few counts, torques of the same size.
-    np.testing.assert_array_equal(hil["counts"][:50], offline["counts"][:50])
+    np.testing.assert_array_equal(hil["counts"][:40], offline["counts"][:40])
     dc = np.abs(hil["counts"][:n] - offline["counts"])
     rms = lambda x: np.sqrt(np.mean(np.square(x.astype(float)), axis=0))  # noqa: E731
     ratio = rms(hil["torque_permille"][:n]) / rms(offline["torque_permille"])

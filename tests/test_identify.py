@@ -80,13 +80,10 @@ def test_perturbed_robot_is_recovered(params, hidden_logs):
     truth = idn.values_of(hidden, rep.names)
     err = np.abs(rep.value - truth) / np.abs(truth)
     is_friction = np.array([n.startswith("friction") for n in rep.names])
-    # measured on this log: every parameter identifiable, worst errors 1.0 % on the masses,
-    # 5.5 % on the effector's inertia and 3.0 % on friction
+    # measured on these logs: every parameter identifiable, worst errors 0.8 % on the masses
+    # and inertias and 1.2 % on friction; the bounds are 5 % and 10 %
     assert rep.identifiable.all(), rep.table()
-    inertial = err[~is_friction]
-    assert np.all(np.delete(inertial, rep.names.index("inertia.effector_inertia")) < 0.05), \
-        rep.table()
-    assert err[rep.names.index("inertia.effector_inertia")] < 0.10, rep.table()
+    assert np.all(err[~is_friction] < 0.05), rep.table()
     assert np.all(err[is_friction] < 0.10), rep.table()
     assert rep.rms_fit_nm < 0.05 * rep.rms_prior_nm
 
