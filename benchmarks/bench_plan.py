@@ -26,12 +26,15 @@ import ragnar_jax as rj  # noqa: E402
 from design import planning as dp  # noqa: E402
 from design.plan_workflow import run_plan  # noqa: E402
 from ragnar_jax import contact as ct, plan as pl, soa_model, tracking as tk  # noqa: E402
+from ragnar_jax.controller import velocity_lowpass  # noqa: E402
 
 
-def bound_stream(params, plan: pl.Plan, bound, delay: float, payload: float, periods: int):
+def bound_stream(params, plan: pl.Plan, bound, delay: float, payload: float, periods: int,
+                 cutoff_hz=None):
     """The controller stream (as `plan.cycle_inputs_core` builds it) along toppra's sampled
-    trajectory: the reference at t - delay, its velocity at t - delay - T/2, the feedforward
-    (carried part, the object's push) at t + T/2."""
+    trajectory: the reference at t - delay, its velocity at t - delay - T/2 (with the
+    controller's low-pass cutoff_hz: its backward differences through that filter), the
+    feedforward (carried part, the object's push) at t + T/2."""
     T = plan.control_period
     t = np.arange(periods) * T
     starts = np.concatenate([[0.0], np.cumsum(bound.segment_durations)])
@@ -39,7 +42,11 @@ def bound_stream(params, plan: pl.Plan, bound, delay: float, payload: float, per
     def at(x, when):
         return np.stack([np.interp(when, bound.times, x[:, k]) for k in range(4)], -1)
 
-    fb, fbv = at(bound.pose, t - delay), at(bound.velocity, t - delay - T / 2)
+    fb = at(bound.pose, t - delay)
+    if cutoff_hz is None:
+        fbv = at(bound.velocity, t - delay - T / 2)
+    else:
+        fbv = np.asarray(velocity_lowpass((fb - at(bound.pose, t - delay - T)) / T, T, cutoff_hz))
     mid = [at(a, t + T / 2) for a in (bound.pose, bound.velocity, bound.acceleration)]
     phase = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(plan.phase_names) - 1)
     held = np.asarray(pl.carrying(plan, jnp.asarray(phase)))
@@ -83,7 +90,8 @@ def main() -> None:
     bound, plan = res["bound"], res["plan"]
     delay = 0.01
     periods = int(np.ceil((bound.duration + 0.15) / plan.control_period))
-    stream = bound_stream(params, plan, bound, delay, spec.payload_kg, periods)
+    stream = bound_stream(params, plan, bound, delay, spec.payload_kg, periods,
+                          spec.controller_config().cutoff_hz)
     one = np.asarray([delay]), np.asarray([spec.payload_kg])
     setup_ = tk.Setup(one[0], one[1], one[1], one[0])
     batched = tk.stack_plans([plan])

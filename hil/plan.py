@@ -76,14 +76,18 @@ def carried_part(plan: Plan, sampled: Sampled) -> Carried:
 
 
 def plan_schedule(params: RobotParams, plan: Plan, period_s: float,
-                  compensated_delay_s: float = 0.0) -> tuple[Sampled, Schedule]:
+                  compensated_delay_s: float = 0.0,
+                  velocity_cutoff_hz: float | None = None) -> tuple[Sampled, Schedule]:
     """The plan every ``period_s`` (``ragnar_jax.plan.sample``: the reference and phase at each
     cycle's time) and the controller's stream, the one ``ragnar_jax.tracking`` simulates
     (``ragnar_jax.plan.cycle_inputs``: the reference and its velocity at the compensated
     instants, the model feedforward of the controller's model ``params`` with the part while it
-    is carried and the object's push, the scheduled kp and zeta)."""
+    is carried and the object's push, the scheduled kp and zeta). velocity_cutoff_hz: the
+    controller's velocity low-pass (its config.cutoff_hz), which the reference velocity goes
+    through too, as offline."""
     sampled = sample(plan, period_s)
-    _, cin = cycle_inputs(params, plan, compensated_delay_s, period_s=period_s)
+    _, cin = cycle_inputs(params, plan, compensated_delay_s, period_s=period_s,
+                          velocity_cutoff_hz=velocity_cutoff_hz)
     return sampled, Schedule(cin.reference, cin.reference_velocity, cin.feedforward, cin.kp, cin.zeta)
 
 
@@ -98,7 +102,7 @@ def plan_controller(params: RobotParams, pf: PlanFile, period_s: float,
     plan = pf.plan
     config = pf.controller if config is None else config
     compensated = float(pf.compensated_delay_s if compensated_delay_s is None else compensated_delay_s)
-    sampled, schedule = plan_schedule(params, plan, period_s, compensated)
+    sampled, schedule = plan_schedule(params, plan, period_s, compensated, config.cutoff_hz)
     init_inner, control_step = make_tracking_controller(params, plan.damping_law, period_s, schedule, config,
                                                         compensated)
     first = start_of(plan)

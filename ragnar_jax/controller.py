@@ -199,6 +199,30 @@ def wrap(angle):
     return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
 
 
+def lowpass_alpha(cutoff_hz: float, period: float) -> float:
+    """Gain per cycle of the velocity low-pass: z_dot_hat += alpha (raw - z_dot_hat). A Python
+    float (weakly typed): a numpy scalar would promote a float32 run to float64."""
+    return float(1.0 - np.exp(-2.0 * np.pi * cutoff_hz * period))
+
+
+def velocity_lowpass(raw, period: float, cutoff_hz: float | None):
+    """The controller's velocity low-pass (`ControllerConfig.cutoff_hz`; None: off, raw as it
+    is) run over raw velocities (N, ...), one per cycle, from rest (its state 0 before the
+    first, as `init_state` starts it). Fed the backward differences of a reference, it gives
+    the reference velocity with the same lag as z_dot_hat: the damping then sees only real
+    deviations, not the filter's lag. Traceable (`lax.scan`)."""
+    raw = jnp.asarray(raw)
+    if cutoff_hz is None:
+        return raw
+    alpha = lowpass_alpha(cutoff_hz, period)
+
+    def step(v, x):
+        v = v + alpha * (x - v)
+        return v, v
+
+    return jax.lax.scan(step, jnp.zeros_like(raw[0]), raw)[1]
+
+
 class ControlOutput(NamedTuple):
     tau: Array  # (4, B) requested arm torques N m (before saturation and quantisation)
     fk_residual: Array  # (B,) m
@@ -217,7 +241,8 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
     mass_home (4, 1) (see `home_masses`); reference (4, B) pose; period in s;
     compensated_delay tau_c (s), (B,) or a scalar, used by the predicting structures.
     Tracking (MODEL.md section 5.1): reference_velocity (4, B) z_dot_ref, so the damping acts
-    on z_dot_ref - z_dot_hat (None: 0, a held reference); feedforward (4, B) a task-space
+    on z_dot_ref - z_dot_hat (None: 0, a held reference; with config.cutoff_hz, give z_dot_ref
+    the same low-pass, `velocity_lowpass`, or the damping fights the filter's lag); feedforward (4, B) a task-space
     force (e.g. `plan.feedforward_forces`) that replaces the compensation h_hat + g_hat (None:
     the model's h_hat + g_hat). With both None this is the law above exactly.
     Returns (new ControllerState, ControlOutput).
@@ -237,8 +262,7 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
                                 [kin.jb[i] * theta_dot[i] for i in range(4)])
         vel = soa_model.stack_rows(vel)
     if config.cutoff_hz is not None:
-        # a Python float (weakly typed): a numpy scalar would promote a float32 run to float64
-        alpha = float(1.0 - np.exp(-2.0 * np.pi * config.cutoff_hz * period))
+        alpha = lowpass_alpha(config.cutoff_hz, period)
         vel = state.velocity + alpha * (vel - state.velocity)
 
     predict = config.structure != "estimate"

@@ -22,7 +22,7 @@ import numpy as np
 from . import soa_model, trajectory as tr
 from .contact import Contact, check_contact, wrench_components
 from .params import with_payload
-from .controller import DAMPING_LAWS, Gains
+from .controller import DAMPING_LAWS, Gains, velocity_lowpass
 from .regions import Margins, check_margins, check_path, outside_box
 from .types import Array, RobotParams
 
@@ -155,7 +155,9 @@ class CycleInputs(NamedTuple):
     reference, reference_velocity and feedforward to `controller.control_update` as they are."""
 
     reference: Array  # z_d(t_k - tau_c): the pose the delayed measurement is compared with
-    reference_velocity: Array  # z_dot_d(t_k - tau_c - T/2): a backward difference's instant
+    # z_dot_d(t_k - tau_c - T/2), a backward difference's instant; with the controller's
+    # velocity low-pass, the backward differences of the reference through that filter
+    reference_velocity: Array
     feedforward: Array  # M z_ddot_d + h + g at t_k + T/2 (the middle of the held torque)
     kp: Array
     zeta: Array
@@ -174,9 +176,24 @@ def retarget(params: RobotParams, ar: soa_model.Arms, at, to, force):
     return [sum(rows[c][i] * y[i] for i in range(4)) for c in range(4)]
 
 
+def reference_rate(plan: Plan, t, compensated_delay, velocity_cutoff_hz: float | None = None):
+    """The reference velocity the damping compares z_dot_hat with, at control times t (N,),
+    traceable. Without a low-pass: z_dot_d(t - tau_c - T/2), the instant of a backward
+    difference of the delayed measurement. With the controller's low-pass (Hz): the backward
+    differences of the reference at t - tau_c through the same filter (`controller.
+    velocity_lowpass`; t must then be the control clock, consecutive periods, starting at
+    rest), so the filter's lag (1 / (2 pi f_c), 6.4 ms at 25 Hz) is on both sides."""
+    period = plan.control_period
+    if velocity_cutoff_hz is None:
+        return tr.evaluate_core(plan.motion, t - compensated_delay - 0.5 * period).velocity
+    now = tr.evaluate_core(plan.motion, t - compensated_delay).pose
+    before = tr.evaluate_core(plan.motion, t - compensated_delay - period).pose
+    return velocity_lowpass((now - before) / period, period, velocity_cutoff_hz)
+
+
 def cycle_inputs_core(params: RobotParams, ar: soa_model.Arms, plan: Plan, t,
                       compensated_delay, payload_known, contact_feedforward: bool = True,
-                      dynamic: bool = True):
+                      dynamic: bool = True, velocity_cutoff_hz: float | None = None):
     """`CycleInputs` of one plan (no batch axes) at control times t (N,), traceable.
 
     Timing (MODEL.md section 6): the measurement is compensated_delay tau_c old and the
@@ -186,12 +203,12 @@ def cycle_inputs_core(params: RobotParams, ar: soa_model.Arms, plan: Plan, t,
     J^T (at its estimate, about the reference at t_k - tau_c) maps to them. With tau_c the true delay and a true model, the feedback then sees
     only real deviations. payload_known (kg) is fed forward while the part is held
     (`carrying`); with contact_feedforward (static) the plan's object's wrench along the
-    reference too (without it the object pushes the soft contact phase off its reference)."""
+    reference too (without it the object pushes the soft contact phase off its reference).
+    velocity_cutoff_hz (static): the controller's velocity low-pass (`reference_rate`)."""
     period = plan.control_period
     t = jnp.asarray(t)
     now = sample_at(plan, t)
     fb = tr.evaluate_core(plan.motion, t - compensated_delay)
-    fbv = tr.evaluate_core(plan.motion, t - compensated_delay - 0.5 * period)
     mid = tr.evaluate_core(plan.motion, t + MIDSHIFT * period)
     held = carrying(plan, now.phase)
     model = with_payload(params, jnp.where(held, payload_known, 0.0))
@@ -205,24 +222,29 @@ def cycle_inputs_core(params: RobotParams, ar: soa_model.Arms, plan: Plan, t,
         w = wrench_components(params, plan.contact, cols(mid.pose), cols(mid.velocity))
         force = [f - wk for f, wk in zip(force, w)]
     ff = jnp.stack(retarget(params, ar, mid.pose, fb.pose, force), -1)
-    return CycleInputs(fb.pose, fbv.velocity, ff, now.kp, now.zeta, now.phase)
+    rate = reference_rate(plan, t, compensated_delay, velocity_cutoff_hz)
+    return CycleInputs(fb.pose, rate, ff, now.kp, now.zeta, now.phase)
 
 
-def _cycle_inputs_fn(params, plan, t, compensated_delay, payload_known, contact_feedforward):
+def _cycle_inputs_fn(params, plan, t, compensated_delay, payload_known, contact_feedforward,
+                     velocity_cutoff_hz):
     return cycle_inputs_core(params, soa_model.arms(params), plan, t, compensated_delay,
-                             payload_known, contact_feedforward)
+                             payload_known, contact_feedforward,
+                             velocity_cutoff_hz=velocity_cutoff_hz)
 
 
-_cycle_inputs = jax.jit(_cycle_inputs_fn, static_argnames=("contact_feedforward",))
+_cycle_inputs = jax.jit(_cycle_inputs_fn,
+                        static_argnames=("contact_feedforward", "velocity_cutoff_hz"))
 
 
 def cycle_inputs(params: RobotParams, plan: Plan, compensated_delay: float = 0.0,
                  payload_known: float | None = None, period_s: float | None = None,
-                 contact_feedforward: bool = True):
+                 contact_feedforward: bool = True, velocity_cutoff_hz: float | None = None):
     """(t (N,), CycleInputs (N, ...)) for every control cycle of a plan, as numpy: the stream
     a runner feeds `control_update`, the same as `tracking` simulates. params: the
     controller's model; payload_known defaults to the plan's part mass; period_s to its
-    control period; contact_feedforward: see `cycle_inputs_core`."""
+    control period; contact_feedforward: see `cycle_inputs_core`; velocity_cutoff_hz: the
+    controller's velocity low-pass (its `ControllerConfig.cutoff_hz`; None: off)."""
     period = plan.control_period if period_s is None else float(period_s)
     if period != plan.control_period:
         plan = plan.replace(control_period=period)
@@ -231,8 +253,14 @@ def cycle_inputs(params: RobotParams, plan: Plan, compensated_delay: float = 0.0
                          f"{compensated_delay}")
     known = float(plan.payload) if payload_known is None else float(payload_known)
     t = sample_times(plan, period)
+    if velocity_cutoff_hz is not None and not (np.isfinite(velocity_cutoff_hz)
+                                               and velocity_cutoff_hz > 0):
+        raise ValueError(f"velocity_cutoff_hz: expected a frequency > 0 Hz or None (off), got "
+                         f"{velocity_cutoff_hz}")
     out = _cycle_inputs(params, plan, jnp.asarray(t), compensated_delay, known,
-                        contact_feedforward=bool(contact_feedforward))
+                        contact_feedforward=bool(contact_feedforward),
+                        velocity_cutoff_hz=None if velocity_cutoff_hz is None
+                        else float(velocity_cutoff_hz))
     return t, CycleInputs(*(np.asarray(x) for x in out))
 
 

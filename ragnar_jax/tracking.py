@@ -76,10 +76,13 @@ class Stream(NamedTuple):
 
 
 def stream_core(cparams: RobotParams, plan: Plan, setup: Setup, periods: int,
-                contact_feedforward: bool = True, dynamic: bool = True) -> Stream:
+                contact_feedforward: bool = True, dynamic: bool = True,
+                velocity_cutoff_hz: float | None = None) -> Stream:
     """The controller inputs of every period of a batch (plan leaves with a leading axis B;
     kp, zeta (P, 4) or (B, P, 4)), traceable. dynamic=False feeds forward only gravity (and
-    the contact) at the reference, without M z_ddot + h: the baseline the tests compare with."""
+    the contact) at the reference, without M z_ddot + h: the baseline the tests compare with.
+    velocity_cutoff_hz: the loop's controller's velocity low-pass (its config.cutoff_hz), which
+    the reference velocity goes through too (`plan.reference_rate`)."""
     motion = plan.motion
     batch = jnp.shape(motion.waypoints)[0]
     dtype = jnp.asarray(motion.waypoints).dtype
@@ -91,7 +94,8 @@ def stream_core(cparams: RobotParams, plan: Plan, setup: Setup, periods: int,
     ar_c = soa_model.arms(cparams)
 
     def one(p, tc, m):
-        cin = cycle_inputs_core(cparams, ar_c, p, t, tc, m, contact_feedforward, dynamic)
+        cin = cycle_inputs_core(cparams, ar_c, p, t, tc, m, contact_feedforward, dynamic,
+                                velocity_cutoff_hz)
         return cin, tr.evaluate_core(p.motion, t).pose, carrying(p, cin.phase)
 
     cin, pose, held = jax.vmap(one)(per_task, jnp.asarray(setup.compensated_delay, dtype),
@@ -203,11 +207,13 @@ def track_core(params: RobotParams, cparams: RobotParams, plan: Plan, setup: Set
                config: ControllerConfig, *, periods: int, contact_feedforward: bool = True,
                **static) -> Outcome:
     """`stream_core` then `loop_core`, traceable (the optimiser's objective)."""
-    stream = stream_core(cparams, plan, setup, periods, contact_feedforward)
+    stream = stream_core(cparams, plan, setup, periods, contact_feedforward,
+                         velocity_cutoff_hz=config.cutoff_hz)
     return loop_core(params, cparams, plan, stream, setup, config, **static)
 
 
-_stream = jax.jit(stream_core, static_argnames=("periods", "contact_feedforward", "dynamic"))
+_stream = jax.jit(stream_core, static_argnames=("periods", "contact_feedforward", "dynamic",
+                                                "velocity_cutoff_hz"))
 _loop = jax.jit(loop_core, static_argnames=("config", "dt", "quantise", "max_delay", "trip_error",
                                             "friction", "feedforward", "torque_slope"))
 
@@ -269,7 +275,7 @@ def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, know
     cparams = params if controller_params is None else controller_params
     setup = Setup(d, m, known, comp)
     stream = _stream(cparams, batched, setup, periods=n, contact_feedforward=contact_feedforward,
-                     dynamic=dynamic)
+                     dynamic=dynamic, velocity_cutoff_hz=config.cutoff_hz)
     return _loop(params, cparams, batched, stream, setup, config, dt=dt, quantise=quantise,
                  max_delay=float(max(delays.max(), dt)), trip_error=trip_error,
                  friction=has_friction(params), feedforward=feedforward,

@@ -254,6 +254,30 @@ def test_a_plan_run_at_another_period_or_away_from_its_start_is_refused(plan_pat
 FIGURES = re.compile(r"place error (\d+\.\d+) mm, peak contact force (\d+\.\d+) N \(the virtual plant's, over")
 
 
+def test_the_plan_controller_runs_the_offline_controller(params, plan_path):
+    """hil.plan's controller is the offline one with the file's controller: fed the plan's own
+    poses (perfect tracking, tau_c = 0) its torque is the stream's feedforward alone, J^T f,
+    because its reference velocity has the velocity estimate's low-pass (the file's 60 Hz);
+    without it the damping would push by the filter's lag."""
+    from hil.plan import plan_controller
+
+    pf = io.load_plan(plan_path)
+    assert pf.controller.cutoff_hz == 60.0
+    init_state, control_step, sampled = plan_controller(params, pf, PLAN_PERIOD)
+    n = 120  # the descent, from rest
+    theta = np.asarray(rj.inverse_kinematics(params, sampled.pose[:n]).theta)
+    state = init_state(theta[0])
+    taus = []
+    for k in range(n):
+        state, tau = control_step(state, theta[k], k * PLAN_PERIOD)
+        taus.append(tau)
+    _, cin = pl.cycle_inputs(params, pf.plan, 0.0, velocity_cutoff_hz=60.0)
+    kin = soa_model.kinematics(params, soa_model.arms(params), sampled.pose[:n].T)
+    want = np.stack(soa_model.joint_torques(kin, [cin.feedforward[:n, i] for i in range(4)]), -1)
+    assert np.abs(want[:, :3] - want[0, :3]).max() > 0.05  # N m: the descent accelerates
+    np.testing.assert_allclose(np.asarray(taus), want, rtol=0, atol=1e-6)
+
+
 def test_a_full_cycle_on_the_virtual_robot_matches_the_offline_simulation(params, plan_path, tmp_path, capsys):
     """`ragnar hil --plan --virtual` (lockstep) runs the whole cycle; its log holds the streamed
     reference and the plant's contact force, and the place error read from it is within 0.2 mm

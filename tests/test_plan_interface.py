@@ -5,6 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import ragnar_jax as rj
+
 from ragnar_jax import contact as ct, plan as pl, soa_model, trajectory as tr
 from ragnar_jax.controller import ControllerConfig, control_update, home_masses, init_state
 from ragnar_jax.dynamics import dynamics_terms
@@ -80,6 +82,41 @@ def test_tracking_inputs(params, law):
     f = np.array([1.0, -2.0, 3.0, 0.1])
     moved = _cycle(params, law, feedforward=jnp.asarray(f)[:, None])[0]
     np.testing.assert_allclose(moved - today, jac.T @ (f - h - g), rtol=1e-6, atol=1e-9)
+
+
+def test_reference_velocity_has_the_estimates_low_pass(params, plan):
+    """Fed the reference's own poses (perfect tracking), the controller's filtered velocity
+    estimate is the stream's reference velocity, so the damping is zero; the unfiltered
+    reference velocity (today's without a low-pass) is off by the filter's lag."""
+    import jax
+
+    period, cutoff, tau_c = plan.control_period, 25.0, 3 * plan.control_period
+    t = np.arange(150) * period  # the descent and the contact, from rest
+    theta = np.asarray(rj.inverse_kinematics(params, tr.evaluate(plan.motion, t - tau_c).pose).theta)
+    ar, config = soa_model.arms(params), ControllerConfig(cutoff_hz=cutoff)
+    kp, zeta = jnp.full((4, 1), 10.0), jnp.full((4, 1), 0.7)
+
+    def estimates(theta):
+        def step(state, th):
+            state, _ = control_update(params, ar, "mass", kp, zeta, home_masses(params)[:, None],
+                                      config, state, th[:, None], state.pose, period)
+            return state, state.velocity[:, 0]
+
+        pose0 = jnp.asarray(plan.motion.waypoints[0])[:, None]
+        return jax.lax.scan(step, init_state(params, pose0, jnp.asarray(theta[0])[:, None]), theta)[1]
+
+    est = np.asarray(jax.jit(estimates)(theta))
+    rate = np.asarray(pl.reference_rate(plan, jnp.asarray(t), tau_c, cutoff))
+    assert np.abs(est).max() > 0.1  # m/s: it moves
+    np.testing.assert_allclose(rate, est, rtol=0, atol=1e-8)
+    raw = np.asarray(pl.reference_rate(plan, jnp.asarray(t), tau_c))
+    np.testing.assert_allclose(raw, tr.evaluate(plan.motion, t - tau_c - period / 2).velocity,
+                               rtol=0, atol=1e-12)
+    assert np.abs(raw - est).max() > 0.02  # m/s: the lag the damping would fight
+    _, cin = pl.cycle_inputs(params, plan, tau_c, velocity_cutoff_hz=cutoff)
+    np.testing.assert_allclose(cin.reference_velocity[:len(t)], rate, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="velocity_cutoff_hz"):
+        pl.cycle_inputs(params, plan, velocity_cutoff_hz=-1.0)
 
 
 def test_check_plan_refuses(params, plan):

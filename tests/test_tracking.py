@@ -1,11 +1,13 @@
 """ragnar_jax.tracking: with the model feedforward and no delay a slow move is tracked to well
-within 0.1 mm (the feedforward is right); with a wrong model of the carried part it is not.
-One compilation of the stream and one of the loop for the whole file."""
+within 0.1 mm (the feedforward is right), with or without the velocity low-pass; with a wrong
+model of the carried part it is not. One compilation of the stream and one of the loop per
+controller configuration."""
 
 import numpy as np
 import pytest
 
 from ragnar_jax import contact as ct, plan as pl, tracking as tk, trajectory as tr
+from ragnar_jax.controller import ControllerConfig
 
 PICK = np.array([-0.10, -0.05, -0.45, 0.0])
 PLACE = np.array([-0.06, 0.00, -0.45, 0.0])
@@ -40,6 +42,19 @@ def test_slow_move_is_tracked_with_feedforward(params, slow):
     wrong = tk.track(params, slow, delays=[0.0], payloads=[0.0, 0.3], known_payload=0.0)
     err = np.asarray(wrong.tracking_error)
     assert err[0] < 1e-4 < 1e-3 < err[1], err
+
+
+def test_the_velocity_low_pass_does_not_cost_tracking(params, slow):
+    # the controller's 25 Hz low-pass lags z_dot_hat by 6.4 ms; the stream gives the reference
+    # velocity the same lag, so the damping does not fight it (with the unfiltered reference
+    # velocity this move was tracked to 0.92 mm, placed to 0.39 mm)
+    out = tk.track(params, slow, delays=[0.0], payloads=[0.0, 0.3],
+                   config=ControllerConfig(cutoff_hz=25.0))
+    err = np.asarray(out.tracking_error)
+    print(f"with the low-pass: tracking error {err} m, place error {np.asarray(out.place_error)} m")
+    assert np.all(err < 1e-4), err  # measured 2.6e-5 m
+    assert np.all(np.asarray(out.place_error) < 2e-5)  # measured 4e-6 m
+    assert not np.any(np.asarray(out.diverged))
 
 
 def test_bad_input(params, slow):
