@@ -34,6 +34,9 @@ from hil.model import Carried, Schedule, make_tracking_controller
 DEFAULT_TRACKING_BOUND = (0.02, 0.02, 0.02, 0.2)
 TRACKING_BOUND_FACTOR = 2.0
 TRACKING_BOUND_FLOOR_M = 0.002
+# The schedule runs on past the plan's end for this many time constants of the velocity
+# low-pass, so its last row, held after the end, has the filtered reference velocity at rest.
+SETTLE_TIME_CONSTANTS = 20.0
 
 
 def plan_gains_file(params: RobotParams, pf: PlanFile, command: str) -> GainsFile:
@@ -84,10 +87,12 @@ def plan_schedule(params: RobotParams, plan: Plan, period_s: float,
     instants, the model feedforward of the controller's model ``params`` with the part while it
     is carried and the object's push, the scheduled kp and zeta). velocity_cutoff_hz: the
     controller's velocity low-pass (its config.cutoff_hz), which the reference velocity goes
-    through too, as offline."""
+    through too, as offline; the schedule then has rows past the plan's end until that
+    velocity is at rest (``SETTLE_TIME_CONSTANTS``), the sampled plan none."""
     sampled = sample(plan, period_s)
+    settle = 0.0 if velocity_cutoff_hz is None else SETTLE_TIME_CONSTANTS / (2 * np.pi * velocity_cutoff_hz)
     _, cin = cycle_inputs(params, plan, compensated_delay_s, period_s=period_s,
-                          velocity_cutoff_hz=velocity_cutoff_hz)
+                          velocity_cutoff_hz=velocity_cutoff_hz, settle_s=settle)
     return sampled, Schedule(cin.reference, cin.reference_velocity, cin.feedforward, cin.kp, cin.zeta)
 
 

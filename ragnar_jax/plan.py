@@ -239,12 +239,15 @@ _cycle_inputs = jax.jit(_cycle_inputs_fn,
 
 def cycle_inputs(params: RobotParams, plan: Plan, compensated_delay: float = 0.0,
                  payload_known: float | None = None, period_s: float | None = None,
-                 contact_feedforward: bool = True, velocity_cutoff_hz: float | None = None):
+                 contact_feedforward: bool = True, velocity_cutoff_hz: float | None = None,
+                 settle_s: float = 0.0):
     """(t (N,), CycleInputs (N, ...)) for every control cycle of a plan, as numpy: the stream
     a runner feeds `control_update`, the same as `tracking` simulates. params: the
     controller's model; payload_known defaults to the plan's part mass; period_s to its
     control period; contact_feedforward: see `cycle_inputs_core`; velocity_cutoff_hz: the
-    controller's velocity low-pass (its `ControllerConfig.cutoff_hz`; None: off)."""
+    controller's velocity low-pass (its `ControllerConfig.cutoff_hz`; None: off); settle_s:
+    the clock runs on this long past the plan's end (the plan held there), so that a filtered
+    reference velocity comes to rest in the last rows."""
     period = plan.control_period if period_s is None else float(period_s)
     if period != plan.control_period:
         plan = plan.replace(control_period=period)
@@ -252,7 +255,10 @@ def cycle_inputs(params: RobotParams, plan: Plan, compensated_delay: float = 0.0
         raise ValueError(f"compensated_delay: expected a finite delay >= 0 s, got "
                          f"{compensated_delay}")
     known = float(plan.payload) if payload_known is None else float(payload_known)
+    if not (np.isfinite(settle_s) and settle_s >= 0):
+        raise ValueError(f"settle_s: expected a finite time >= 0 s, got {settle_s}")
     t = sample_times(plan, period)
+    t = np.concatenate([t, t[-1] + period * np.arange(1, int(np.ceil(settle_s / period - 1e-9)) + 1)])
     if velocity_cutoff_hz is not None and not (np.isfinite(velocity_cutoff_hz)
                                                and velocity_cutoff_hz > 0):
         raise ValueError(f"velocity_cutoff_hz: expected a frequency > 0 Hz or None (off), got "

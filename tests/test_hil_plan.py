@@ -259,7 +259,7 @@ def test_the_plan_controller_runs_the_offline_controller(params, plan_path):
     poses (perfect tracking, tau_c = 0) its torque is the stream's feedforward alone, J^T f,
     because its reference velocity has the velocity estimate's low-pass (the file's 60 Hz);
     without it the damping would push by the filter's lag."""
-    from hil.plan import plan_controller
+    from hil.plan import plan_controller, plan_schedule
 
     pf = io.load_plan(plan_path)
     assert pf.controller.cutoff_hz == 60.0
@@ -276,6 +276,13 @@ def test_the_plan_controller_runs_the_offline_controller(params, plan_path):
     want = np.stack(soa_model.joint_torques(kin, [cin.feedforward[:n, i] for i in range(4)]), -1)
     assert np.abs(want[:, :3] - want[0, :3]).max() > 0.05  # N m: the descent accelerates
     np.testing.assert_allclose(np.asarray(taus), want, rtol=0, atol=1e-6)
+    # the schedule runs on past the plan's end until the filtered reference velocity is at rest
+    # (at the last sample it is not: the return brakes to rest there)
+    _, schedule = plan_schedule(params, pf.plan, PLAN_PERIOD, 0.0, 60.0)
+    assert len(schedule.velocity) > len(sampled.t)
+    assert np.abs(schedule.velocity[len(sampled.t) - 1]).max() > 1e-3  # measured 7.3 mm/s
+    np.testing.assert_allclose(schedule.velocity[-1], 0.0, atol=1e-9)
+    np.testing.assert_allclose(schedule.pose[-1], pf.plan.motion.waypoints[-1], atol=1e-12)  # the end, held
 
 
 def test_a_full_cycle_on_the_virtual_robot_matches_the_offline_simulation(params, plan_path, tmp_path, capsys):
