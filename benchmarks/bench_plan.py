@@ -25,7 +25,7 @@ setup()
 import ragnar_jax as rj  # noqa: E402
 from design import planning as dp  # noqa: E402
 from design.plan_workflow import run_plan  # noqa: E402
-from ragnar_jax import contact as ct, plan as pl, soa_model, tracking as tk  # noqa: E402
+from ragnar_jax import plan as pl, soa_model, tracking as tk  # noqa: E402
 from ragnar_jax.controller import velocity_lowpass  # noqa: E402
 
 
@@ -55,7 +55,7 @@ def bound_stream(params, plan: pl.Plan, bound, delay: float, payload: float, per
     ar = soa_model.arms(params)
     cols = lambda a: [jnp.asarray(a[:, k]) for k in range(4)]  # noqa: E731
     force = pl.feedforward_soa(model, ar, *(cols(a) for a in mid))
-    w = ct.wrench_components(params, plan.contact, cols(mid[0]), cols(mid[1]))
+    w = pl.object_wrench(params, plan, jnp.asarray(phase), cols(mid[0]), cols(mid[1]))
     force = [f - wk for f, wk in zip(force, w)]
     ff = np.stack([np.asarray(x) for x in pl.retarget(params, ar, jnp.asarray(mid[0]),
                                                        jnp.asarray(fb), force)], -1)

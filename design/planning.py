@@ -222,7 +222,7 @@ def reference_figures(params: RobotParams, plan: pl.Plan, periods: int, payload)
     kin = soa_model.kinematics(params, ar, cols(cin.reference))
     tau = jnp.stack(soa_model.joint_torques(kin, cols(cin.feedforward)), -1)
     ref = tr.evaluate_core(plan.motion, t)
-    force = ct.wrench_components(params, plan.contact, cols(ref.pose), cols(ref.velocity))[2]
+    force = pl.object_wrench(params, plan, cin.phase, cols(ref.pose), cols(ref.velocity))[2]
     return tau, force
 
 

@@ -40,7 +40,6 @@ from scipy.stats import qmc
 
 import ragnar_jax as rj
 from ragnar_jax.controller import ControllerConfig, Gains
-from ragnar_jax import soa_model
 from ragnar_jax.integrate import has_friction
 from ragnar_jax.simulate import Scenario, closed_loop
 from ragnar_jax.sweep import batch_sharding, sweep
@@ -428,22 +427,6 @@ def heldout_poses(params, spec: TuneSpec, train_poses) -> np.ndarray:
     dist = np.min(np.linalg.norm(poses[:, None, :] - np.asarray(train_poses)[None], axis=-1))
     assert dist > 0, "held-out poses must differ from the training poses"
     return poses
-
-
-def response_horizon(params, spec: TuneSpec, poses) -> float:
-    """A horizon (s) that holds the slowest step response the bounds allow, and at least the
-    spec's horizon_s: on each stepped axis the peak time of a second-order response of the
-    target overshoot at the lowest kp (`TuneSpec.kp_lower`) and the largest diag(M_z) over
-    `poses` (N, 4), with 20 % to spare, after the largest delay. A heavier robot (an identified
-    payload) responds more slowly, and a peak past the horizon would read as undershoot."""
-    ar = soa_model.arms(params)
-    z = jnp.asarray(np.asarray(poses, np.float64).T)
-    tm = soa_model.terms(params, ar, z, jnp.zeros_like(z))
-    mass = np.max(np.stack([np.asarray(tm.mass[(k, k)]) for k in range(4)], -1), axis=0)
-    zeta = np.clip(spec.initial_zeta(), 0.0, 0.99)
-    peak = np.pi / (np.sqrt(spec.kp_lower() / mass) * np.sqrt(1.0 - zeta ** 2))
-    need = 1.2 * float(np.max(peak[list(spec.axes)])) + max(spec.delays_s) + spec.delay_mismatch_s
-    return max(spec.horizon_s, need)
 
 
 def heldout_delays(spec: TuneSpec) -> list:

@@ -484,12 +484,14 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
     dt_s = period_s / math.ceil(period_s / 1e-3 - 1e-9)  # substeps of at most 1 ms that divide the period
     wrench = np.asarray(args.wrench if args.wrench is not None else DEFAULT_WRENCH, dtype=np.float64)
     contact = carried = None
+    contact_until = math.inf
     if args.excite is not None or args.plan is not None:
         wrench = np.zeros(4)
     if args.plan is not None:
-        from hil.plan import carried_part
+        from hil.plan import carried_part, object_gone_at
 
         contact, carried = args.plan_file.plan.contact, carried_part(args.plan_file.plan, sampled)
+        contact_until = object_gone_at(args.plan_file.plan, sampled)
     k_wrench = int(round(args.wrench_at / period_s))
     mode = "realtime" if args.realtime else "lockstep"
     plant_params = params
@@ -510,14 +512,15 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
                    f"wrench {wrench.tolist()} from {k_wrench * period_s:.3f} s"))
     if contact is not None:
         announce += (f"; the plan's object (k {float(contact.stiffness):g} N/m, c {float(contact.damping):g} N s/m, "
-                     f"top at z {float(contact.surface_height):.4f} m) and part ({carried.mass_kg:g} kg from "
-                     f"{carried.from_s:.3f} to {carried.until_s:.3f} s)")
+                     f"top at z {float(contact.surface_height):.4f} m, picked at {contact_until:.3f} s) and part "
+                     f"({carried.mass_kg:g} kg from {carried.from_s:.3f} to {carried.until_s:.3f} s)")
     if mode == "realtime":  # the drives in a second process: one interpreter lock would stall both by ms
         from hil.pipebus import VirtualRagnarProcess
 
         try:
             robot = VirtualRagnarProcess(plant_params, start_pose, virtual, dt_s=dt_s, wrench=wrench,
-                                         wrench_at_cycle=k_wrench, contact=contact, carried=carried)
+                                         wrench_at_cycle=k_wrench, contact=contact, carried=carried,
+                                         contact_until_s=contact_until)
         except RuntimeError as err:
             raise Refused(str(err)) from None
         try:
@@ -528,7 +531,8 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
             result = robot.stop()
         states, plant_error, contact_log = result.states, result.plant_error, result.contact_log
     else:
-        plant = RagnarPlant(plant_params, start_pose, dt_s=dt_s, contact=contact, carried=carried)
+        plant = RagnarPlant(plant_params, start_pose, dt_s=dt_s, contact=contact, carried=carried,
+                            contact_until_s=contact_until)
         channel = f"ragnar-hil-{uuid.uuid4().hex}"
         robot_bus = can.Bus(interface="virtual", channel=channel)
         host_bus = can.Bus(interface="virtual", channel=channel)

@@ -152,12 +152,14 @@ class RagnarPlant:
     contact: a ``ragnar_jax.contact.Contact``, the compliant object under the tool; its wrench at
     the start of every substep acts over it, and ``contact_log`` holds (time s, normal force N)
     at the start and after every substep (None without a contact): each force but the last is
-    the one the next substep holds. carried: a ``Carried`` part (a second substep, compiled here
-    too, runs while it is held).
+    the one the next substep holds. contact_until_s: plant time from which the object is gone
+    (picked: ``ragnar_jax.plan.object_present``); the substeps that start later feel no contact
+    and log 0 N. carried: a ``Carried`` part (a second substep, compiled here too, runs while
+    it is held).
     """
 
     def __init__(self, params: RobotParams, pose, pose_dot=None, dt_s: float = 1e-3, contact: Contact | None = None,
-                 carried: Carried | None = None):
+                 carried: Carried | None = None, contact_until_s: float = math.inf):
         if not dt_s > 0:
             raise ValueError(f"dt_s must be positive, got {dt_s}")
         pose = np.asarray(pose, dtype=np.float64).reshape(4)
@@ -167,7 +169,11 @@ class RagnarPlant:
         params = rj.validate_params(params)
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
         self.contact = None if contact is None else check_contact(contact)
+        if not contact_until_s >= 0:
+            raise ValueError(f"contact_until_s must be a time >= 0 s (inf: always), got {contact_until_s}")
+        self.contact_until_s = float(contact_until_s)
         self._substep = _substep_for(params, self.contact)
+        self._free = _substep_for(params, None)  # after the object is gone
         self.dt_s = float(dt_s)
         self.time_s = 0.0
         self.error: str | None = None
@@ -183,8 +189,12 @@ class RagnarPlant:
         if carried is not None:
             if not (math.isfinite(carried.mass_kg) and carried.mass_kg >= 0 and carried.from_s <= carried.until_s):
                 raise ValueError(f"carried: expected a mass >= 0 kg over from_s <= until_s, got {carried}")
-            self._loaded = _substep_for(with_payload(params, float(carried.mass_kg)), self.contact)
-            self._loaded(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)
+            loaded = with_payload(params, float(carried.mass_kg))
+            self._loaded = (_substep_for(loaded, self.contact), _substep_for(loaded, None))
+            for fn in self._loaded if self.contact is not None else self._loaded[1:]:
+                fn(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)
+        if self.contact is not None and math.isfinite(self.contact_until_s):
+            self._free(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)
 
     # ArmPlant
     def theta(self) -> np.ndarray:
@@ -226,7 +236,10 @@ class RagnarPlant:
         for _ in range(n):
             c = self.carried
             held = c is not None and c.from_s - 1e-9 <= self.time_s < c.until_s - 1e-9
-            z, zd, packed = (self._loaded if held else self._substep)(self._z, self._zd, tau, self._wrench, h)
+            touch = self.contact is not None and self.time_s < self.contact_until_s - 1e-9
+            fn = (self._loaded[0 if touch else 1] if held else self._substep if touch or self.contact is None
+                  else self._free)
+            z, zd, packed = fn(self._z, self._zd, tau, self._wrench, h)
             packed = np.asarray(packed)
             if packed[16] != 1.0:
                 margin = np.asarray(rj.inverse_kinematics(self.params, self._pose).margin)
@@ -239,7 +252,9 @@ class RagnarPlant:
             self._unpack(packed)
             self.time_s += h
             if self.contact_log is not None:
-                self.contact_log.append((self.time_s, float(packed[17])))
+                # the force the next substep holds: none once the object is gone
+                there = touch and self.time_s < self.contact_until_s - 1e-9
+                self.contact_log.append((self.time_s, float(packed[17]) if there else 0.0))
 
 
 # ---- controller ----------------------------------------------------------------------------

@@ -14,6 +14,7 @@ its udp_multicast interface would need msgpack, and vcan needs root and a kernel
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import os
 import struct
@@ -101,7 +102,7 @@ class VirtualResult:
 
 
 def _drives_process(conn, ready, failed, stop, result, params, start_pose, config, dt_s, wrench, wrench_at_cycle,
-                    cpu, switch_interval_s, contact=None, carried=None) -> None:
+                    cpu, switch_interval_s, contact=None, carried=None, contact_until_s=math.inf) -> None:
     """The virtual drives, in their own process, until ``stop`` is set."""
     pinned = pin_to_cpu(cpu) if cpu is not None else ""
     setup_process(switch_interval_s)
@@ -113,7 +114,8 @@ def _drives_process(conn, ready, failed, stop, result, params, start_pose, confi
     bus = PipeBus(conn, "drives")
     out = VirtualResult(pinned=pinned)
     try:
-        plant = RagnarPlant(params, start_pose, dt_s=dt_s, contact=contact, carried=carried)
+        plant = RagnarPlant(params, start_pose, dt_s=dt_s, contact=contact, carried=carried,
+                            contact_until_s=contact_until_s)
         robot = VirtualRagnar(bus, plant, config)
         if wrench is not None:
             robot.set_wrench(np.asarray(wrench), at_cycle=wrench_at_cycle)
@@ -137,13 +139,13 @@ def _drives_process(conn, ready, failed, stop, result, params, start_pose, confi
 
 
 class VirtualRagnarProcess:
-    """``VirtualRagnar`` around ``RagnarPlant(params, start_pose, dt_s, contact, carried)`` in a child process;
+    """``VirtualRagnar`` around ``RagnarPlant(params, start_pose, dt_s, contact, carried, contact_until_s)`` in a child process;
     ``host_bus`` is the host's end of the link. ``cpu`` pins the child to that CPU (None: not
     pinned). ``stop()`` (or leaving the ``with``) ends the child and fills ``result``."""
 
     def __init__(self, params, start_pose, config, dt_s: float = 1e-3, wrench=None, wrench_at_cycle: int | None = None,
                  cpu: int | None = None, switch_interval_s: float = 1e-4, start_timeout_s: float = 120.0,
-                 contact=None, carried=None):
+                 contact=None, carried=None, contact_until_s: float = math.inf):
         import jax
 
         params = jax.tree_util.tree_map(np.asarray, params)  # plain arrays across the process boundary
@@ -156,7 +158,7 @@ class VirtualRagnarProcess:
                   np.asarray(start_pose, np.float64),
                   config, dt_s, None if wrench is None else np.asarray(wrench, np.float64), wrench_at_cycle, cpu,
                   switch_interval_s, None if contact is None else jax.tree_util.tree_map(np.asarray, contact),
-                  carried))
+                  carried, float(contact_until_s)))
         self._child.start()
         drives_end.close()
         self.host_bus = PipeBus(host_end, "host")

@@ -15,6 +15,7 @@ contact force back from a run's signal log, as ``ragnar_jax.tracking`` defines t
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -22,7 +23,7 @@ import numpy as np
 from ragnar_jax.contact import tool_tip
 from ragnar_jax.controller import ControllerConfig
 from ragnar_jax.io import GainsFile, PlanFile
-from ragnar_jax.plan import Plan, Sampled, carrying, cycle_inputs, sample
+from ragnar_jax.plan import Plan, Sampled, carrying, cycle_inputs, object_present, sample
 from ragnar_jax.types import RobotParams
 
 from hil.excite import START_TOLERANCE, require_start
@@ -76,6 +77,14 @@ def carried_part(plan: Plan, sampled: Sampled) -> Carried:
     t = np.asarray(sampled.t, dtype=np.float64)
     period = float(t[1] - t[0]) if len(t) > 1 else float(plan.control_period)
     return Carried(float(plan.payload), float(t[held[0]]), float(t[held[-1]]) + period)
+
+
+def object_gone_at(plan: Plan, sampled: Sampled) -> float:
+    """Plant time (s) from which the plan's object no longer stands at the pick point: the start
+    of the first cycle where ``ragnar_jax.plan.object_present`` is False (the part is picked),
+    as ``ragnar_jax.tracking`` steps its plant; inf if it stays."""
+    gone = np.flatnonzero(~np.asarray(object_present(plan, np.asarray(sampled.phase))))
+    return float(np.asarray(sampled.t, dtype=np.float64)[gone[0]]) if len(gone) else math.inf
 
 
 def plan_schedule(params: RobotParams, plan: Plan, period_s: float,

@@ -219,7 +219,7 @@ def cycle_inputs_core(params: RobotParams, ar: soa_model.Arms, plan: Plan, t,
         zero = [jnp.zeros_like(a) for a in cols(mid.pose)]
         force = feedforward_soa(model, ar, cols(fb.pose), zero, zero)
     if contact_feedforward:  # the object's push along the reference, from the plan's contact model
-        w = wrench_components(params, plan.contact, cols(mid.pose), cols(mid.velocity))
+        w = object_wrench(params, plan, now.phase, cols(mid.pose), cols(mid.velocity))
         force = [f - wk for f, wk in zip(force, w)]
     ff = jnp.stack(retarget(params, ar, mid.pose, fb.pose, force), -1)
     rate = reference_rate(plan, t, compensated_delay, velocity_cutoff_hz)
@@ -327,6 +327,24 @@ def check_plan(params: RobotParams, plan: Plan) -> Plan:
                          f"parallel {margins.parallel})")
     return Plan(motion, sched["kp"], sched["zeta"], contact, payload, names, plan.damping_law,
                 margins, period)
+
+
+def object_present(plan: Plan, phase):
+    """Whether the plan's object stands at the pick point in `phase` (int array): until the
+    part is picked, through the contact phase; from then on it is the part the platform
+    carries (`carrying`) and then the part placed. True throughout if the plan has no
+    contact or release phase (the object is then only an obstacle)."""
+    names = plan.phase_names
+    if "contact" not in names or "release" not in names:
+        return jnp.ones(jnp.shape(phase), bool)
+    return phase <= names.index("contact")
+
+
+def object_wrench(params: RobotParams, plan: Plan, phase, pose, pose_dot):
+    """The object's wrench components (`contact.wrench_components`) on the tool at pose,
+    pose_dot (lists of 4 arrays), zero where `object_present` is False for `phase`."""
+    here = object_present(plan, phase)
+    return [jnp.where(here, w, 0.0) for w in wrench_components(params, plan.contact, pose, pose_dot)]
 
 
 def carrying(plan: Plan, phase):

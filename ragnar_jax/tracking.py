@@ -8,7 +8,8 @@ phase's kp and zeta), adds the model feedforward M_z(z_d) z_ddot_d + h(z_d, z_do
 `controller.control_update` on the delayed, optionally quantised encoder angles; the plant
 (RK4, step dt) feels the torque command (saturated, optionally quantised), the carried part
 (its true mass, from the end of the contact phase to the end of release) and the contact
-wrench of `contact` at the start of every step. Everything is traceable and differentiable in
+wrench of `contact` at the start of every step while the object stands at the pick point
+(`plan.object_present`: until the part is picked). Everything is traceable and differentiable in
 the plan's durations and schedule (with quantise off), so `design` can optimise through it.
 
 Figures per scenario (`Outcome`): place error (the tool tip's largest distance from its
@@ -31,7 +32,7 @@ from .contact import Contact, tool_tip, wrench_components
 from .controller import ControllerConfig, control_update, home_masses, init_state
 from .integrate import has_friction
 from .params import arm_torque_limit, with_payload
-from .plan import CycleInputs, Plan, carrying, cycle_inputs_core
+from .plan import CycleInputs, Plan, carrying, cycle_inputs_core, object_present
 from .simulate import Status, checked_step, divergence_box
 from .types import Array, RobotParams
 
@@ -167,11 +168,16 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
         err = jnp.sqrt(jnp.sum((z[:3] - rp[:3]) ** 2, axis=0))
         err_max = jnp.maximum(err_max, jnp.where(running, err, 0.0))
         plant = with_payload(params, jnp.where(held, setup.payload, 0.0))
-        fz0 = wrench_components(params, con, z, zd)[2]
+        present = object_present(plan, cin.phase)  # the object until the part is picked
+
+        def pushed(z, zd):
+            return [jnp.where(present, w, 0.0) for w in wrench_components(params, con, z, zd)]
+
+        fz0 = pushed(z, zd)[2]
 
         def substep(sc, _):
             z, zd, meas, status, peak_f = sc
-            w = wrench_components(params, con, z, zd)
+            w = pushed(z, zd)
             z1, zd1, code = checked_step(plant, ar_p, z, zd, cmd, w, dt, friction, lo, hi)
             status = jnp.where((status == 0) & (code != 0), code, status)
             keep = status == 0

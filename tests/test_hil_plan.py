@@ -102,6 +102,24 @@ def test_the_virtual_robot_presses_on_the_plans_object(params):
     assert force[-1] == pytest.approx(1000.0 * k_obj / (1000.0 + k_obj) * 0.003, rel=0.01)
 
 
+def test_the_virtual_object_is_gone_once_picked(params):
+    """The same press, the object picked at 0.3 s (contact_until_s): the log's force is the
+    object's until then and 0 N from then on, and the plant is released from it."""
+    contact = object_at(params, PICK)
+    start, reference = PICK + [0.0, 0.0, 0.004, 0.0], PICK + [0.0, 0.0, -0.001, 0.0]
+    plant = RagnarPlant(params, start, dt_s=PERIOD, contact=contact, contact_until_s=0.3)
+    gains = Gains(np.array([400.0, 400.0, 1000.0, 5.0]), np.full(4, 0.8), "mass")
+    init_state, control_step = make_controller(params, gains, PERIOD, reference=reference)
+    state = init_state(plant.theta())
+    for k in range(400):
+        state, tau = control_step(state, plant.theta(), k * PERIOD)
+        plant.step(tau, PERIOD)
+    t, force = np.asarray(plant.contact_log).T
+    assert force[t < 0.3 - 1e-9].max() > 0.5 and np.all(force[t >= 0.3 - 1e-9] == 0.0)
+    # free of the object, the controller's spring pulls the tool down toward its reference
+    assert plant.pose()[2] < float(reference[2]) + 2e-4
+
+
 def _gravity_force(params, pose):
     """g(z) (4,): the task-space force that holds the platform at pose."""
     tm = soa_model.terms(params, soa_model.arms(params), col(pose), np.zeros((4, 1)))

@@ -140,3 +140,18 @@ def test_check_plan_refuses(params, plan):
     refused("damping_law", damping_law="stiff")
     refused("payload", payload=np.array(-1.0))
     refused("contact.stiffness", contact=plan.contact._replace(stiffness=np.nan))
+
+
+def test_the_object_stands_until_the_part_is_picked(params, plan):
+    # the tool 3 mm into the object's top: the push is there through the contact phase, and
+    # gone from the lift on (the object is then the part the platform carries), return included
+    pressed = jnp.asarray(PICK + [0.0, 0.0, -0.001, 0.0])[:, None]
+    rest = jnp.zeros((4, 1))
+    phases = jnp.arange(len(plan.phase_names))
+    push = np.asarray([pl.object_wrench(params, plan, p, list(pressed), list(rest))[2][0]
+                       for p in phases])
+    k = plan.phase_index("contact")
+    assert np.all(push[: k + 1] > 0.5) and np.all(push[k + 1:] == 0.0), push
+    np.testing.assert_array_equal(np.asarray(pl.object_present(plan, phases)), phases <= k)
+    carried = np.asarray(pl.carrying(plan, phases))
+    assert not np.any(carried & np.asarray(pl.object_present(plan, phases)))  # never both
