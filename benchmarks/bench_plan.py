@@ -83,6 +83,9 @@ def main() -> None:
     print(f"  optimised cycle time {m['cycle_time_s']:.3f} s; toppra torque-limited bound "
           f"{m['bound_time_s']:.3f} s (same path and dwells, perfect tracking); ratio "
           f"{m['bound_ratio']:.2f} (goal <= 1.10)")
+    print(f"  the bound at the heaviest payload the plan is designed for "
+          f"({max(spec.payloads_kg):g} kg): {m['bound_time_heaviest_s']:.3f} s; ratio "
+          f"{m['bound_ratio_heaviest']:.2f}")
     print("  time scales per segment (designed): "
           + ", ".join(f"{n} {s:.3f}" for n, s in zip(design.plan.phase_names, design.scale)))
 

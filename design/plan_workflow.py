@@ -53,6 +53,10 @@ def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ra
         bound = torque_limited_bound(params, plan.motion, spec.payload_kg)
         metrics["bound_time_s"] = bound.duration
         metrics["bound_ratio"] = metrics["cycle_time_s"] / bound.duration
+        # the plan carries any payload up to the heaviest it is designed for: its bound too
+        heaviest = torque_limited_bound(params, plan.motion, max(spec.payloads_kg))
+        metrics["bound_time_heaviest_s"] = heaviest.duration
+        metrics["bound_ratio_heaviest"] = metrics["cycle_time_s"] / heaviest.duration
     except ImportError:  # toppra not installed
         bound = None
     pf = io.PlanFile(plan, tuple(float(d) for d in dp.held_out_delays(spec)),
@@ -69,7 +73,9 @@ def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ra
         files.append(time_figure(params, plan, o, spec, out / "cycle.png", per))
     seconds = time.perf_counter() - t0
     log(f"cycle {metrics['cycle_time_s']:.3f} s"
-        + (f", toppra bound {metrics['bound_time_s']:.3f} s (ratio {metrics['bound_ratio']:.2f})"
+        + (f", toppra bound {metrics['bound_time_s']:.3f} s (ratio {metrics['bound_ratio']:.2f}); "
+           f"at the heaviest design payload {max(spec.payloads_kg):g} kg "
+           f"{metrics['bound_time_heaviest_s']:.3f} s (ratio {metrics['bound_ratio_heaviest']:.2f})"
            if bound is not None else ""))
     log(f"held out ({len(held)} pairs x {len(dp.held_out_delays(spec))} delays x "
         f"{len(spec.held_out_payloads_kg)} payloads, quantised): worst place error "

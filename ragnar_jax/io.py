@@ -536,7 +536,8 @@ class PlanFile:
 
 
 #: [metrics] of a plan file: scalars >= 0 (s, m, N, fractions, counts)
-PLAN_METRIC_KEYS = ("cycle_time_s", "bound_time_s", "bound_ratio", "worst_place_error_m",
+PLAN_METRIC_KEYS = ("cycle_time_s", "bound_time_s", "bound_ratio", "bound_time_heaviest_s",
+                    "bound_ratio_heaviest", "worst_place_error_m",
                     "worst_peak_force_n", "peak_torque_over_limit", "worst_tracking_error_m",
                     "divergences", "held_out_pairs", "force_limit_n", "place_error_limit_m")
 _PLAN_TOP = ("schema", "control_period_s", "damping_law", "payload_kg", "controller",
