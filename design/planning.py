@@ -298,10 +298,14 @@ def candidate_schedules(spec: PlanSpec, names):
     return out
 
 
+TIE_RATIO = 0.05  # of a limit: worst ratios closer than this rank by place error
+
+
 def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print):
     """Each candidate schedule in closed loop (forward, batched, with the deployed quantised
     sensor chain) over the training pairs x delays x payloads; the one with the largest margin to every limit (the least worst ratio
-    of place error, peak force and torque to their limits) and no divergence."""
+    of place error, peak force and torque to their limits, within `TIE_RATIO`; then the best
+    place error) and no divergence."""
     names = tasks[0].cycle.names
     cands = candidate_schedules(spec, names)
     plans = [build_plan(spec, t, scale, kp, zeta) for _, kp, zeta in cands for t in tasks]
@@ -323,8 +327,16 @@ def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print
                      f["peak_torque_ratio"] / spec.torque_fraction))
         log(f"schedule {label}: place {f['place_error'] * 1e3:.3f} mm, force "
             f"{f['peak_force']:.2f} N, torque {f['peak_torque_ratio']:.2f}, {div} diverged")
-    rows.sort(key=lambda r: (r[0], round(r[1], 2), r[5]["place_error"]))  # then the best place
-    return rows[0]
+    return select_schedule(rows)
+
+
+def select_schedule(rows, tie: float = TIE_RATIO):
+    """The row (diverged, worst ratio, label, kp, zeta, figures, ...) to keep: none diverged
+    first, then the least worst ratio; worst ratios within `tie` of the least are a tie (three
+    training pairs do not resolve less), which goes to the best place error."""
+    best = min(rows, key=lambda r: (r[0], r[1]))
+    tied = [r for r in rows if r[0] == best[0] and r[1] <= best[1] + tie]
+    return min(tied, key=lambda r: r[5]["place_error"])
 
 
 def optimise(params: RobotParams, spec: PlanSpec, tasks, log=print) -> Design:

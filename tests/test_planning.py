@@ -57,3 +57,15 @@ def test_cli_refuses_a_bad_spec(tmp_path, capsys):
     spec.write_text("force_limit_n = -1.0\n")
     assert main(["plan", "--spec", str(spec), "--out", str(tmp_path / "out")]) == 2
     assert "force_limit_n must be > 0" in capsys.readouterr().err
+
+
+def test_schedule_selection_breaks_near_ties_by_place_error():
+    from design.planning import TIE_RATIO, select_schedule
+
+    row = lambda div, worst, label, place: (div, worst, label, None, None,  # noqa: E731
+                                            {"place_error": place})
+    stiff, soft = row(False, 0.87, "x1", 0.22e-3), row(False, 0.86, "x0.5", 0.37e-3)
+    assert select_schedule([stiff, soft])[2] == "x1"  # 0.01 apart: the better place wins
+    far = row(False, 0.86 - 2 * TIE_RATIO, "x0.5", 0.37e-3)
+    assert select_schedule([stiff, far])[2] == "x0.5"  # a real margin wins
+    assert select_schedule([row(True, 0.1, "div", 0.0), stiff])[2] == "x1"  # never a divergence
