@@ -104,17 +104,13 @@ class Prepared:
     sha256: str
     data: idn.MotionData  # every cycle, prefiltered
     keep: np.ndarray  # indices of the thinned cycles the fit uses
+    t_s: np.ndarray  # the log's times of those cycles
     filter_ba: tuple  # (b, a) of the parallel filter
     cycles: int
-    period_s: float
 
     def filtered(self, x) -> np.ndarray:
         """x (cycles, ...) through the parallel filter along time, at the kept cycles."""
         return sps.filtfilt(*self.filter_ba, np.asarray(x), axis=0)[self.keep]
-
-    @property
-    def t_s(self) -> np.ndarray:
-        return self.keep * self.period_s
 
     @property
     def tau(self) -> np.ndarray:
@@ -217,7 +213,7 @@ def prepare(params: RobotParams, sig: Signals, opts: IdentifyOptions) -> Prepare
                          f"stale feedback and filter edges")
     data = idn.MotionData(fr.pose, fr.pose_dot, fr.pose_ddot, fr.tau)
     ba = sps.butter(4, opts.cutoff_hz / (0.5 / fr.period_s))
-    return Prepared(sig.source, sig.sha256, data, keep, ba, fr.t_s.size, fr.period_s)
+    return Prepared(sig.source, sig.sha256, data, keep, fr.t_s[keep], ba, fr.t_s.size)
 
 
 class AnglePrediction(NamedTuple):
