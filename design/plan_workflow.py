@@ -33,9 +33,11 @@ def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ra
     log(f"training on {len(train)} pairs x {len(spec.delays_s)} delays x "
         f"{len(spec.payloads_kg)} payloads")
     design = dp.optimise(params, spec, train, log)
-    plan = dp.fit_to_torque(params, spec, [own], design.scale, design.kp, design.zeta)[0]
     held = dp.random_tasks(params, spec, spec.held_out_pairs, spec.seed + 7919, n_vias)
-    ver = dp.verify(params, spec, design, [own] + held)
+    # one torque fit for the spec's pair and the held-out ones (one compiled shape)
+    plans = dp.fit_to_torque(params, spec, [own] + held, design.scale, design.kp, design.zeta)
+    plan = plans[0]
+    ver = dp.verify(params, spec, design, [own] + held, plans=plans)
     o = ver.outcome
     per = len(dp.held_out_delays(spec)) * len(spec.held_out_payloads_kg)
     rest = slice(per, None)  # the held-out pairs (the spec's own pair comes first)

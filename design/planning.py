@@ -425,11 +425,16 @@ def fit_to_torque(params: RobotParams, spec: PlanSpec, tasks, scale, kp, zeta) -
 
 
 def verify(params: RobotParams, spec: PlanSpec, design: Design, tasks, *, delays=None,
-           payloads=None, quantise: bool = True, compensated_delay=None) -> Verification:
+           payloads=None, quantise: bool = True, compensated_delay=None,
+           plans=None) -> Verification:
     """The design on tasks (held out) x delays x payloads, with the deployed sensor chain;
-    each pair's plan fitted to the torque limit (`fit_to_torque`)."""
-    plans = tk.stack_plans(fit_to_torque(params, spec, tasks, design.scale, design.kp,
-                                         design.zeta))
+    each pair's plan fitted to the torque limit (`fit_to_torque`; `plans`: already fitted,
+    one per task)."""
+    if plans is None:
+        plans = fit_to_torque(params, spec, tasks, design.scale, design.kp, design.zeta)
+    elif len(plans) != len(tasks):
+        raise ValueError(f"verify: {len(plans)} plans for {len(tasks)} tasks")
+    plans = tk.stack_plans(plans)
     out = tk.track(params, plans, delays=held_out_delays(spec) if delays is None else delays,
                    payloads=spec.held_out_payloads_kg if payloads is None else payloads,
                    quantise=quantise, dt=spec.dt_s, settle=0.15,
