@@ -172,29 +172,29 @@ class RagnarPlant:
         if not contact_until_s >= 0:
             raise ValueError(f"contact_until_s must be a time >= 0 s (inf: always), got {contact_until_s}")
         self.contact_until_s = float(contact_until_s)
-        self._substep = _substep_for(params, self.contact)
-        self._free = _substep_for(params, None)  # after the object is gone
         self.dt_s = float(dt_s)
         self.time_s = 0.0
         self.error: str | None = None
         self._z, self._zd = _col(pose), _col(np.zeros(4) if pose_dot is None else pose_dot)
         self._wrench = _col(np.zeros(4))
         self._unpack(np.asarray(_at_rest_jit(self.params, self._z, self._zd)))
-        self._substep(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)  # compiles it, result unused
         self.contact_log: list[tuple[float, float]] | None = None
         if self.contact is not None:
             cj = jax.tree_util.tree_map(jnp.asarray, self.contact)
             self.contact_log = [(0.0, float(_contact_force_jit(self.params, cj, self._z, self._zd)))]
-        self.carried, self._loaded = carried, None
-        if carried is not None:
-            if not (math.isfinite(carried.mass_kg) and carried.mass_kg >= 0 and carried.from_s <= carried.until_s):
-                raise ValueError(f"carried: expected a mass >= 0 kg over from_s <= until_s, got {carried}")
-            loaded = with_payload(params, float(carried.mass_kg))
-            self._loaded = (_substep_for(loaded, self.contact), _substep_for(loaded, None))
-            for fn in self._loaded if self.contact is not None else self._loaded[1:]:
-                fn(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)
-        if self.contact is not None and math.isfinite(self.contact_until_s):
-            self._free(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)
+        self.carried = carried
+        if carried is not None and not (math.isfinite(carried.mass_kg) and carried.mass_kg >= 0
+                                        and carried.from_s <= carried.until_s):
+            raise ValueError(f"carried: expected a mass >= 0 kg over from_s <= until_s, got {carried}")
+        # the substep per (part held, object touching), each this run can take compiled here
+        masses = [(False, params)] + ([] if carried is None else
+                                      [(True, with_payload(params, float(carried.mass_kg)))])
+        touches = ([True] if self.contact is not None else []) + (
+            [False] if self.contact is None or math.isfinite(self.contact_until_s) else [])
+        self._steps = {(held, touch): _substep_for(p, self.contact if touch else None)
+                       for held, p in masses for touch in touches}
+        for fn in {id(fn): fn for fn in self._steps.values()}.values():
+            fn(self._z, self._zd, np.zeros((4, 1)), self._wrench, self.dt_s)  # compiles it, result unused
 
     # ArmPlant
     def theta(self) -> np.ndarray:
@@ -237,9 +237,7 @@ class RagnarPlant:
             c = self.carried
             held = c is not None and c.from_s - 1e-9 <= self.time_s < c.until_s - 1e-9
             touch = self.contact is not None and self.time_s < self.contact_until_s - 1e-9
-            fn = (self._loaded[0 if touch else 1] if held else self._substep if touch or self.contact is None
-                  else self._free)
-            z, zd, packed = fn(self._z, self._zd, tau, self._wrench, h)
+            z, zd, packed = self._steps[held, touch](self._z, self._zd, tau, self._wrench, h)
             packed = np.asarray(packed)
             if packed[16] != 1.0:
                 margin = np.asarray(rj.inverse_kinematics(self.params, self._pose).margin)

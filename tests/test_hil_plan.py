@@ -79,20 +79,26 @@ def test_the_streamed_cycle_is_control_update_with_each_row_and_compiles_once(pa
         np.testing.assert_array_equal(streamed, schedule.pose[k])
 
 
-def test_the_virtual_robot_presses_on_the_plans_object(params):
-    """The impedance controller holding a reference 3 mm into the object from 2 mm above it: the
-    plant comes to rest where the controller's spring and the object's balance (springs in
-    series, F = kp k / (kp + k) * 3 mm), and the log's force is contact_wrench's there."""
-    contact = object_at(params, PICK)  # its top 2 mm above the tool tip at PICK, k = 1000 N/m
+def _press(params, cycles, **plant_kw):
+    """The impedance controller holding a reference 3 mm into the object (its top 2 mm above the
+    tool tip at PICK, k = 1000 N/m) from 2 mm above it, for `cycles`: (plant, reference, contact)."""
+    contact = object_at(params, PICK)
     start, reference = PICK + [0.0, 0.0, 0.004, 0.0], PICK + [0.0, 0.0, -0.001, 0.0]
-    plant = RagnarPlant(params, start, dt_s=PERIOD, contact=contact)
+    plant = RagnarPlant(params, start, dt_s=PERIOD, contact=contact, **plant_kw)
     assert plant.contact_log == [(0.0, 0.0)]
     gains = Gains(np.array([400.0, 400.0, 1000.0, 5.0]), np.full(4, 0.8), "mass")
     init_state, control_step = make_controller(params, gains, PERIOD, reference=reference)
     state = init_state(plant.theta())
-    for k in range(800):
+    for k in range(cycles):
         state, tau = control_step(state, plant.theta(), k * PERIOD)
         plant.step(tau, PERIOD)
+    return plant, reference, contact
+
+
+def test_the_virtual_robot_presses_on_the_plans_object(params):
+    """The plant comes to rest where the controller's spring and the object's balance (springs
+    in series, F = kp k / (kp + k) * 3 mm), and the log's force is contact_wrench's there."""
+    plant, _, contact = _press(params, 800)
     t, force = np.asarray(plant.contact_log).T
     np.testing.assert_allclose(t, np.arange(801) * PERIOD, atol=1e-12)
     expected = np.asarray(contact_wrench(params, contact, plant.pose(), plant.pose_dot()))
@@ -105,15 +111,7 @@ def test_the_virtual_robot_presses_on_the_plans_object(params):
 def test_the_virtual_object_is_gone_once_picked(params):
     """The same press, the object picked at 0.3 s (contact_until_s): the log's force is the
     object's until then and 0 N from then on, and the plant is released from it."""
-    contact = object_at(params, PICK)
-    start, reference = PICK + [0.0, 0.0, 0.004, 0.0], PICK + [0.0, 0.0, -0.001, 0.0]
-    plant = RagnarPlant(params, start, dt_s=PERIOD, contact=contact, contact_until_s=0.3)
-    gains = Gains(np.array([400.0, 400.0, 1000.0, 5.0]), np.full(4, 0.8), "mass")
-    init_state, control_step = make_controller(params, gains, PERIOD, reference=reference)
-    state = init_state(plant.theta())
-    for k in range(400):
-        state, tau = control_step(state, plant.theta(), k * PERIOD)
-        plant.step(tau, PERIOD)
+    plant, reference, _ = _press(params, 400, contact_until_s=0.3)
     t, force = np.asarray(plant.contact_log).T
     assert force[t < 0.3 - 1e-9].max() > 0.5 and np.all(force[t >= 0.3 - 1e-9] == 0.0)
     # free of the object, the controller's spring pulls the tool down toward its reference
