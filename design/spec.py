@@ -43,6 +43,9 @@ class TuneSpec:
     controller: str = "predicted"
     velocity: str = "difference"
     velocity_cutoff_hz: float | None = 25.0
+    # the controller adds its model's joint friction at the estimated rates (a no-op for a
+    # model without friction, as the default parameters are)
+    friction_compensation: bool = True
     # every scenario compensates its own nominal delay (tau_c = d, as the runner measures it);
     # mismatch scenarios run the actual delay d +- delay_mismatch_s (clipped at 0)
     delay_mismatch_s: float = 0.005
@@ -116,6 +119,9 @@ class TuneSpec:
             raise ValueError(f"controller must be one of {STRUCTURES}, got {self.controller!r}")
         if self.velocity not in VELOCITY_SOURCES:
             raise ValueError(f"velocity must be one of {VELOCITY_SOURCES}, got {self.velocity!r}")
+        if not isinstance(self.friction_compensation, bool):
+            raise ValueError(f"friction_compensation must be true or false, got "
+                             f"{self.friction_compensation!r}")
         if self.velocity_cutoff_hz is not None and not (
                 math.isfinite(self.velocity_cutoff_hz) and self.velocity_cutoff_hz > 0):
             raise ValueError(f"velocity_cutoff_hz must be > 0 Hz (or None, 0 in TOML: off), got "
@@ -212,7 +218,8 @@ class TuneSpec:
     def controller_config(self) -> ControllerConfig:
         """The ControllerConfig the gains are designed for and the file records."""
         return ControllerConfig(structure=self.controller, velocity=self.velocity,
-                                cutoff_hz=self.velocity_cutoff_hz)
+                                cutoff_hz=self.velocity_cutoff_hz,
+                                friction_compensation=self.friction_compensation)
 
     def initial_zeta(self) -> np.ndarray:
         if self.zeta_init is not None:

@@ -11,6 +11,7 @@ import numpy as np
 
 import ragnar_jax as rj
 from ragnar_jax.controller import ControllerConfig, Gains
+from ragnar_jax.integrate import has_friction
 from ragnar_jax.io import GainsFile, params_digest, save_gains
 from ragnar_jax.types import AXES
 
@@ -77,11 +78,14 @@ def region_text(spec: TuneSpec, params, delays, config: ControllerConfig) -> str
     comp = "each run's nominal delay" if config.structure != "estimate" else "nothing"
     cutoff = "off" if config.cutoff_hz is None else f"{config.cutoff_hz:g} Hz"
     chain = "quantised (encoder counts, per-mille torque)" if spec.quantise else "ideal sensors"
+    friction = ("no friction compensation" if not config.friction_compensation
+                else "the model's friction compensated" if has_friction(params)
+                else "friction compensation on (the model has none)")
     return (f"region: box {r(lo)} .. {r(hi)}; serial measure >= {spec.serial_margin}, parallel "
             f">= {spec.parallel_margin}; delays {[round(1e3 * d, 1) for d in delays]} ms, actual "
             f"+- {1e3 * spec.delay_mismatch_s:g} ms checked too; load {r(np.abs(spec.wrench))} "
             f"(N, N, N, N m)\ncontroller: {config.structure} (compensating {comp}), velocity "
-            f"{config.velocity}, low-pass {cutoff}; {chain}")
+            f"{config.velocity}, low-pass {cutoff}; {friction}; {chain}")
 
 
 def axis_table(rows: dict) -> str:

@@ -8,7 +8,7 @@
                [--velocity-cutoff-hz HZ] [--compensated-delay-ms MS]
 
 The controller is the gains file's (``[controller]``: structure, velocity source and low-pass,
-compensated delay); ``--velocity-cutoff-hz`` and ``--compensated-delay-ms`` override it, with a
+compensated delay, friction compensation with the ``--params`` model's friction); ``--velocity-cutoff-hz`` and ``--compensated-delay-ms`` override it, with a
 warning that the run is not the verified design. The runner enforces the file's validity: the
 workspace box, the singularity margins (a pose estimate below them trips, a start pose below
 them is never enabled) and, on paced runs, the verified delays (the measured SYNC-to-torque
@@ -256,7 +256,8 @@ def describe_controller(controller, compensated_s: float) -> str:
     """The controller as the start line says it."""
     low_pass = "off" if controller.cutoff_hz is None else f"{controller.cutoff_hz:g} Hz"
     return (f"controller {controller.structure}, compensated delay {1e3 * compensated_s:g} ms, velocity "
-            f"{controller.velocity}, low-pass {low_pass}, {controller.fk_iterations} FK iterations")
+            f"{controller.velocity}, low-pass {low_pass}, {controller.fk_iterations} FK iterations"
+            + (", the --params model's friction compensated" if controller.friction_compensation else ""))
 
 
 # The lockstep virtual run's transport and host-loss times: it runs as fast as the machine lets it,

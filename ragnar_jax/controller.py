@@ -1,6 +1,8 @@
 """Impedance controller with gravity and Coriolis compensation (MODEL.md section 5).
 
-    tau = J^T (h_hat + g_hat + K_v (z_dot_ref - z_dot_hat) + K_p e)
+    tau = J^T (h_hat + g_hat + K_v (z_dot_ref - z_dot_hat) + K_p e)  [+ f_hat(theta_dot_hat)]
+
+(the bracket: `ControllerConfig.friction_compensation`, the model's joint friction.)
 
 A pure function of its state: `ControllerState` holds everything the report's MATLAB
 `persistent` variables held (the last estimate, which also warm-starts FK, and the previous
@@ -90,6 +92,9 @@ class ControllerConfig:
     fk_tolerance: FK residual (m) above which the estimate counts as lost.
     structure: one of STRUCTURES, where the law is evaluated (the compensated delay itself is
         an input of `control_update`: a simulation gives each scenario its own).
+    friction_compensation: add the controller model's joint friction (`soa_model.friction`)
+        at the estimated joint rates to the torque; a no-op for a model without friction (the
+        default parameters), so off and on are the same law there.
     """
 
     fk_iterations: int = 3
@@ -97,6 +102,7 @@ class ControllerConfig:
     cutoff_hz: float | None = None
     fk_tolerance: float = 1e-6
     structure: str = "estimate"
+    friction_compensation: bool = False
 
     def __post_init__(self):
         if self.structure not in STRUCTURES:
@@ -109,6 +115,9 @@ class ControllerConfig:
             raise ValueError(f"cutoff_hz must be > 0 or None (off), got {self.cutoff_hz}")
         if not self.fk_tolerance > 0:
             raise ValueError(f"fk_tolerance must be > 0, got {self.fk_tolerance}")
+        if not isinstance(self.friction_compensation, bool):
+            raise ValueError(f"friction_compensation must be true or false, got "
+                             f"{self.friction_compensation!r}")
 
     def replace(self, **kw) -> "ControllerConfig":
         return dataclasses.replace(self, **kw)
@@ -285,6 +294,9 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
     comp = ([tm.coriolis[k] + gravity[k] for k in range(4)] if feedforward is None
             else [feedforward[k] for k in range(4)])
     force = [comp[k] + damp[k] + kp[k] * err[k] for k in range(4)]
-    tau = soa_model.stack_rows(soa_model.joint_torques(kin, force))
+    tau = soa_model.joint_torques(kin, force)
+    if config.friction_compensation:  # the model's friction at the estimated joint rates
+        tau = [t + f for t, f in zip(tau, soa_model.friction(params, tm.theta_dot))]
+    tau = soa_model.stack_rows(tau)
     ok = (residual < config.fk_tolerance) & jnp.all(jnp.isfinite(tau), axis=0)
     return ControllerState(pose, vel, theta), ControlOutput(tau, residual, ok)

@@ -181,14 +181,15 @@ _METRIC_KEYS = {
 }
 _COUNT_METRICS = ("divergences", "ideal_divergences")
 _CONTROLLER_KEYS = ("structure", "compensated_delay_s", "velocity", "velocity_cutoff_hz",
-                    "fk_iterations")
+                    "fk_iterations", "friction_compensation")
 _VALIDITY_KEYS = ("delays_s", "workspace_lower", "workspace_upper", "serial_margin",
                   "parallel_margin", "test_load")
 
 
 def _controller_to_dict(c: ControllerConfig, compensated_delay_s: float) -> dict:
     out = {"structure": c.structure, "compensated_delay_s": float(compensated_delay_s),
-           "velocity": c.velocity, "fk_iterations": int(c.fk_iterations)}
+           "velocity": c.velocity, "fk_iterations": int(c.fk_iterations),
+           "friction_compensation": bool(c.friction_compensation)}
     if c.cutoff_hz is not None:  # absent: no low-pass
         out["velocity_cutoff_hz"] = float(c.cutoff_hz)
     return out
@@ -210,9 +211,13 @@ def _controller_from_dict(table, source: str) -> tuple[ControllerConfig, float]:
     iters = table.get("fk_iterations", ControllerConfig.fk_iterations)
     if not isinstance(iters, int) or isinstance(iters, bool) or iters < 1:
         raise ValueError(f"{source}: controller.fk_iterations must be a positive integer, got {iters!r}")
+    friction = table.get("friction_compensation", False)  # absent (older files): off
+    if not isinstance(friction, bool):
+        raise ValueError(f"{source}: controller.friction_compensation must be true or false, got "
+                         f"{friction!r}")
     try:
         return ControllerConfig(fk_iterations=iters, velocity=velocity, cutoff_hz=cutoff,
-                                structure=structure), delay
+                                structure=structure, friction_compensation=friction), delay
     except ValueError as err:
         raise ValueError(f"{source}: controller: {err}") from None
 

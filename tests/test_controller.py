@@ -53,8 +53,10 @@ def test_modal_sweep_runs_no_lapack_call(params):
     assert "lapack" not in text
 
 
-def _one_cycle(params, config, law="scheduled", vel=(0.05, -0.04, 0.03, 0.2), tau_c=0.0):
-    """One control_update at a pose with a known previous estimate, so the velocity is `vel`."""
+def _one_cycle(params, config, law="scheduled", vel=(0.05, -0.04, 0.03, 0.2), tau_c=0.0,
+               theta_step=None):
+    """One control_update at a pose with a known previous estimate, so the velocity is `vel`
+    (theta_step: the previous measured theta is theta - theta_step, for the `jacobian` source)."""
     from ragnar_jax import soa_model
     from ragnar_jax.controller import control_update, home_masses, init_state
 
@@ -64,6 +66,8 @@ def _one_cycle(params, config, law="scheduled", vel=(0.05, -0.04, 0.03, 0.2), ta
     ar = soa_model.arms(params)
     theta = np.asarray(soa_model.joint_angles(soa_model.kinematics(params, ar, jnp.asarray(pose))))
     state = init_state(params, jnp.asarray(prev), jnp.asarray(theta))
+    if theta_step is not None:
+        state = state._replace(theta=jnp.asarray(theta - np.asarray(theta_step)[:, None]))
     kp, zeta = jnp.full((4, 1), 10.0).at[3].set(0.3), jnp.full((4, 1), 0.7)
     ref = jnp.asarray(pose + 0.01)
     _, out = control_update(params, ar, law, kp, zeta, home_masses(params)[:, None], config, state,
@@ -93,3 +97,23 @@ def test_predicted_gravity_is_gravity_at_the_predicted_pose(params):
     jac = np.asarray(task_jacobian(params, pose)[0])
     # tau = J^T f with z_dot = J theta_dot: the change of the task force maps through J^T
     np.testing.assert_allclose(moved - today, jac.T @ (g(pose + tau_c * vel) - g(pose)), rtol=1e-6, atol=1e-9)
+
+
+def test_friction_compensation_adds_the_models_friction_at_the_estimated_joint_rates(params):
+    """With the `jacobian` velocity source theta_dot_hat is the measured theta's backward
+    difference, so the torque changes by exactly c sign(w)(1 - exp(-r|w|)) + b w (MODEL.md)."""
+    from ragnar_jax.params import with_report_friction
+
+    rough = with_report_friction(params)
+    step = np.array([1e-4, -3e-4, 2e-3, -5e-5])  # rad per 2 ms cycle: each arm in another regime
+    cfg = ControllerConfig(velocity="jacobian")
+    off = _one_cycle(rough, cfg, theta_step=step)
+    on = _one_cycle(rough, cfg.replace(friction_compensation=True), theta_step=step)
+    w = step / 0.002
+    f = rough.friction
+    expect = (np.asarray(f.coulomb) * np.sign(w) * (1 - np.exp(-float(f.rate) * np.abs(w)))
+              + np.asarray(f.viscous) * w)
+    np.testing.assert_allclose(on - off, expect, rtol=1e-9, atol=1e-12)
+    # a model without friction (the default parameters): the same law, bit for bit
+    assert np.array_equal(_one_cycle(params, cfg.replace(friction_compensation=True), theta_step=step),
+                          _one_cycle(params, cfg, theta_step=step))

@@ -18,7 +18,8 @@ def sample(params):
                  "mean_abs_error": 0.004, "spread": 0.02, "divergences": 0,
                  "peak_torque_over_limit": 0.0, "ideal_worst_abs_error": 0.01,
                  "ideal_divergences": 0, "smallest_load": np.array([0.4, 0.4, 0.6, 0.02])},
-        controller=ControllerConfig(structure="predicted_gravity", cutoff_hz=80.0),
+        controller=ControllerConfig(structure="predicted_gravity", cutoff_hz=80.0,
+                                    friction_compensation=True),
         compensated_delay_s=0.01,
         serial_margin=0.15, parallel_margin=0.06, test_load=(1.0, 1.0, 1.0, 0.02))
 
@@ -52,6 +53,14 @@ def test_a_version_1_file_loads_as_the_estimate_structure_without_margins(params
         load_gains(_write(tmp_path, data))  # /1 had no [controller]: a mixed file is refused
 
 
+def test_a_version_2_file_without_friction_compensation_loads_with_it_off(params, tmp_path):
+    data = gains_file_to_dict(sample(params))
+    assert data["controller"]["friction_compensation"] is True
+    del data["controller"]["friction_compensation"]
+    back = load_gains(_write(tmp_path, data))
+    assert back.controller == sample(params).controller.replace(friction_compensation=False)
+
+
 def _write(tmp_path, data=None, text=None):
     f = tmp_path / "g.toml"
     f.write_text(text if text is not None else tomli_w.dumps(data))
@@ -82,6 +91,8 @@ def _mutations(base):
         (setv(-0.01, "controller", "compensated_delay_s"), r"compensated_delay_s: expected values >= 0"),
         (setv(0.0, "controller", "velocity_cutoff_hz"), r"velocity_cutoff_hz: expected values > 0"),
         (setv(2.5, "controller", "fk_iterations"), r"fk_iterations must be a positive integer"),
+        (setv("yes", "controller", "friction_compensation"),
+         r"friction_compensation must be true or false, got 'yes'"),
         (drop("validity", "parallel_margin"), r"missing key 'parallel_margin' in \[validity\]"),
         (setv([1.0, 1.0, 1.0], "validity", "test_load"), r"test_load: expected shape \(4,\)"),
         (drop("schema"), r"not a gains file"),

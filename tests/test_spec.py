@@ -31,6 +31,12 @@ def test_spec_controller_load_and_stiffness(tmp_path):
     f.write_text('[tune]\nvelocity_cutoff_hz = 25.0\nvelocity = "jacobian"\n')
     cfg = load_spec(f).controller_config()
     assert (cfg.cutoff_hz, cfg.velocity, cfg.structure) == (25.0, "jacobian", "predicted")
+    assert cfg.friction_compensation  # the default
+    f.write_text("[tune]\nfriction_compensation = false\n")
+    assert not load_spec(f).controller_config().friction_compensation
+    f.write_text("[tune]\nfriction_compensation = 1\n")
+    with pytest.raises(ValueError, match="friction_compensation must be true or false, got 1"):
+        load_spec(f)
     f.write_text("[tune]\nwrench = [0.5, 0.5, 3.0, 0.04]\n")  # 3 N / 0.025 m = 120 N/m > 60
     with pytest.raises(ValueError, match=r"needs kp >= \[25.0, 25.0, 120.0, 0.3333\]"):
         load_spec(f)
