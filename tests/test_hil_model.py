@@ -175,10 +175,13 @@ def test_lockstep_step_response_is_the_offline_simulate(params, tmp_path):
 
 
 def test_lockstep_is_the_offline_simulate_for_a_predicting_structure(params, tmp_path):
-    """The whole law at the pose predicted 4 ms ahead, a 40 Hz low-pass: the logged estimates
-    are simulate's with the same structure and compensated delay."""
+    """The whole law at the pose predicted 4 ms ahead, a 40 Hz low-pass, the friction of a
+    robot with joint friction compensated: the logged estimates are simulate's with the same
+    structure, compensated delay and friction compensation."""
     n_cycles, k_wrench, wrench = 300, 20, np.array([0.0, 0.3, 0.0, 0.0])
-    config = ControllerConfig(structure="predicted", cutoff_hz=40.0)
+    config = ControllerConfig(structure="predicted", cutoff_hz=40.0, friction_compensation=True)
+    params = params._replace(friction=params.friction._replace(
+        coulomb=np.array([0.02, 0.03, 0.04, 0.05]), viscous=np.full(4, 0.01)))
     channel = f"hil-model-{uuid.uuid4().hex}"
     buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
     robot = VirtualRagnar(buses[0], RagnarPlant(params, OFF_HOME, dt_s=1e-3),
