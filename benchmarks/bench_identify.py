@@ -138,7 +138,8 @@ def main() -> None:
 
 def retune_comparison(prior, identified, hidden, spec=None) -> None:
     """Gains tuned on the nominal and on the identified model, each run by a controller that
-    uses its own model, on the hidden robot: worst |OS - OS*| over a held-out set."""
+    uses its own model (its friction compensated, the spec's default), on the hidden robot:
+    worst |OS - OS*| over a held-out set."""
     from design.spec import TuneSpec
     from design.tune import scenario_metrics, tune
     from ragnar_jax.sweep import sweep
@@ -159,7 +160,8 @@ def retune_comparison(prior, identified, hidden, spec=None) -> None:
         own = res.heldout_metrics["worst_abs_error"]
         print(f"gains tuned on the {label:<10} model: on the hidden robot worst |OS - OS*| "
               f"{100 * worst:.2f} pp, {int(div.sum())} of {div.size} diverged (on its own model "
-              f"{100 * own:.2f} pp; {time.perf_counter() - t0:.0f} s)", flush=True)
+              f"{100 * own:.2f} pp; {time.perf_counter() - t0:.0f} s; target "
+              f"{100 * spec.hold_tolerance:g} pp, none diverged)", flush=True)
 
 
 def hil_virtual_log(out: Path, hidden, seed: int) -> Path:
