@@ -68,6 +68,9 @@ class PlanSpec:
     # the raw difference of quantised encoders, through J^T near the singular band, makes
     # torque steps the drives' slope cannot follow
     velocity_cutoff_hz: float = 25.0
+    # the controller adds its model's joint friction at the estimated rates (a no-op for a
+    # model without friction, as the default parameters are)
+    friction_compensation: bool = True
     serial_margin: float = regions.Margins().serial
     parallel_margin: float = regions.Margins().parallel
     seed: int = 0
@@ -123,7 +126,8 @@ class PlanSpec:
 
     def controller_config(self) -> ControllerConfig:
         """The controller the plan is verified with and its file records."""
-        return ControllerConfig(cutoff_hz=self.velocity_cutoff_hz or None)
+        return ControllerConfig(cutoff_hz=self.velocity_cutoff_hz or None,
+                                friction_compensation=self.friction_compensation)
 
     @property
     def torque_slope(self) -> float | None:

@@ -21,6 +21,11 @@ def test_spec_checks():
         dp.PlanSpec.from_dict({"force_limit_n": 0.0})
     with pytest.raises(ValueError, match="steps must be an integer"):
         dp.PlanSpec.from_dict({"steps": 2.5})
+    assert spec.controller_config().friction_compensation  # the default
+    off = dp.PlanSpec.from_dict({"friction_compensation": False})
+    assert not off.controller_config().friction_compensation
+    with pytest.raises(ValueError, match="friction_compensation must be a bool"):
+        dp.PlanSpec.from_dict({"friction_compensation": "no"})
 
 
 def test_opposite_sides_refused(params):
