@@ -204,6 +204,7 @@ class Design(NamedTuple):
     history: list  # per step: (cycle time, penalty, feasible)
     train: dict  # figures of the chosen iterate on the training set
     seconds: float
+    loop_shape: tk.LoopShape | None = None  # the closed loop's compiled shape in training
 
 
 def build_plan(spec: PlanSpec, task: Task, scale, kp, zeta) -> pl.Plan:
@@ -309,16 +310,17 @@ def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print
     """Each candidate schedule in closed loop (forward, batched, with the deployed quantised
     sensor chain) over the training pairs x delays x payloads; the one with the largest margin to every limit (the least worst ratio
     of place error, peak force and torque to their limits, within `TIE_RATIO`; then the best
-    place error) and no divergence."""
+    place error) and no divergence. Returns that row and the closed loop's shape."""
     names = tasks[0].cycle.names
     cands = candidate_schedules(spec, names)
     plans = [build_plan(spec, t, scale, kp, zeta) for _, kp, zeta in cands for t in tasks]
     batch = tk.stack_plans(plans).replace(kp=np.stack([p.kp for p in plans]),
                                           zeta=np.stack([p.zeta for p in plans]))
+    per = len(tasks) * len(spec.delays_s) * len(spec.payloads_kg)
+    shape = tk.LoopShape(len(cands) * per, tk.horizon(batch, settle=0.15))
     out = tk.track(params, batch, delays=spec.delays_s, payloads=spec.payloads_kg, dt=spec.dt_s,
                    settle=0.15, quantise=True, torque_slope=spec.torque_slope,
-                   config=spec.controller_config())
-    per = len(tasks) * len(spec.delays_s) * len(spec.payloads_kg)
+                   config=spec.controller_config(), shape=shape)
     rows = []
     for k, (label, kp, zeta) in enumerate(cands):
         sl = slice(k * per, (k + 1) * per)
@@ -331,7 +333,7 @@ def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print
                      f["peak_torque_ratio"] / spec.torque_fraction))
         log(f"schedule {label}: place {f['place_error'] * 1e3:.3f} mm, force "
             f"{f['peak_force']:.2f} N, torque {f['peak_torque_ratio']:.2f}, {div} diverged")
-    return select_schedule(rows)
+    return select_schedule(rows), shape
 
 
 def select_schedule(rows, tie: float = TIE_RATIO):
@@ -353,7 +355,7 @@ def optimise(params: RobotParams, spec: PlanSpec, tasks, log=print) -> Design:
     scale, history, _ = optimise_timing(params, spec, tasks, log)
     tries = []
     for attempt in range(8):
-        row = choose_schedule(params, spec, tasks, scale, log)
+        row, shape = choose_schedule(params, spec, tasks, scale, log)
         div, worst, label, kp, zeta, figs, n_div, torque = row
         tries.append((div, worst, attempt, scale, row))
         if not div and worst <= 1.0:
@@ -376,7 +378,7 @@ def optimise(params: RobotParams, spec: PlanSpec, tasks, log=print) -> Design:
     log(f"chosen schedule: {label}")
     plan = build_plan(spec, tasks[0], scale, kp, zeta)
     return Design(plan, scale, kp, zeta, history, dict(figs, divergences=n_div),
-                  time.perf_counter() - t0)
+                  time.perf_counter() - t0, shape)
 
 
 class Verification(NamedTuple):
@@ -433,7 +435,8 @@ def verify(params: RobotParams, spec: PlanSpec, design: Design, tasks, *, delays
            plans=None) -> Verification:
     """The design on tasks (held out) x delays x payloads, with the deployed sensor chain;
     each pair's plan fitted to the torque limit (`fit_to_torque`; `plans`: already fitted,
-    one per task)."""
+    one per task). Run in the training's closed-loop shape (`Design.loop_shape`): the loop
+    compiled for training serves here too, with the same figures."""
     if plans is None:
         plans = fit_to_torque(params, spec, tasks, design.scale, design.kp, design.zeta)
     elif len(plans) != len(tasks):
@@ -444,7 +447,7 @@ def verify(params: RobotParams, spec: PlanSpec, design: Design, tasks, *, delays
                    quantise=quantise, dt=spec.dt_s, settle=0.15,
                    compensated_delay=compensated_delay,
                    torque_slope=spec.torque_slope if quantise else None,
-                   config=spec.controller_config())
+                   config=spec.controller_config(), shape=design.loop_shape)
     f = lambda x: float(np.max(np.asarray(x)))  # noqa: E731
     return Verification(f(out.place_error), f(out.peak_force), f(out.peak_torque_ratio),
                         f(out.tracking_error), int(np.sum(np.asarray(out.diverged))),

@@ -109,13 +109,15 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
               setup: Setup, config: ControllerConfig, *, dt: float = 1e-3,
               quantise: bool = False, max_delay: float = 0.02, trip_error: float = 0.02,
               friction: bool = True, feedforward: bool = True,
-              torque_slope: float | None = None) -> Outcome:
+              torque_slope: float | None = None, active=None) -> Outcome:
     """The batched closed loop on a precomputed `Stream`, traceable. plan: its motion's first
     waypoint, the contact (leaves with a leading axis B), the phase names, the damping law and
     the control period are read here. Static: dt, quantise, max_delay, trip_error, friction,
     feedforward (off: the report's compensation h_hat + g_hat, the reference still tracked),
     torque_slope (per mille of rated torque per s, 0x6087: the applied torque moves toward each
-    command by at most slope x period, from the first command on; None: at once)."""
+    command by at most slope x period, from the first command on; None: at once). active
+    (traced int, None: every period): only the first `active` periods count; the state stays
+    frozen after them, so one compiled horizon serves shorter runs with the same figures."""
     period = float(plan.control_period)
     n_sub = int(round(period / dt))
     periods = stream.held.shape[0]
@@ -190,6 +192,8 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
         (z1, zd1, meas, status, peak_f), _ = jax.lax.scan(
             substep, (z, zd, meas, status, peak_f), None, length=n_sub)
         new = (z1, zd1, ctrl, meas, status, peak_f, peak_tau, err_max, k + 1, cmd)
+        if active is not None:  # past the run's own horizon: nothing moves, nothing counts
+            new = jax.tree_util.tree_map(lambda n, o: jnp.where(k < active, n, o), new, c)
         return new, (z, out.tau, fz0)
 
     step = jax.checkpoint(period_step)
@@ -202,6 +206,8 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
     tip_ref = jnp.stack(tool_tip(params, *[refp[..., i] for i in range(4)])[0], -1)
     miss = jnp.sqrt(jnp.sum((tip - tip_ref) ** 2, axis=-1) + 1e-30)  # (B, R)
     release = phases.T == k_release
+    if active is not None:
+        release = release & (jnp.arange(periods) < active)
     place_error = jnp.max(jnp.where(release, miss, 0.0), axis=1)
     tripped = err_max > trip_error
     return Outcome(place_error, peak_f, peak_tau / limit, err_max, (status != 0) | tripped,
@@ -222,6 +228,23 @@ _stream = jax.jit(stream_core, static_argnames=("periods", "contact_feedforward"
                                                 "velocity_cutoff_hz"))
 _loop = jax.jit(loop_core, static_argnames=("config", "dt", "quantise", "max_delay", "trip_error",
                                             "friction", "feedforward", "torque_slope"))
+
+
+class LoopShape(NamedTuple):
+    """The compiled shape of a closed-loop run: scenarios per call, control periods per call."""
+
+    lanes: int
+    periods: int
+
+
+def chunk_rows(n: int, lanes: int) -> np.ndarray:
+    """Row indices of n scenarios in calls of `lanes` each, (calls, lanes): the last call
+    padded by repeating the last scenario (a real one, so it runs like the others); `track`
+    keeps only the first n rows of the results."""
+    if n < 1 or lanes < 1:
+        raise ValueError(f"chunk_rows: expected n >= 1 scenarios and lanes >= 1, got {n}, {lanes}")
+    calls = -(-n // lanes)
+    return np.minimum(np.arange(calls * lanes), n - 1).reshape(calls, lanes)
 
 
 def stack_plans(plans) -> Plan:
@@ -248,15 +271,19 @@ def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, know
           config: ControllerConfig = ControllerConfig(), quantise: bool = False,
           dt: float = 1e-3, settle: float = 0.1, trip_error: float = 0.02,
           feedforward: bool = True, contact_feedforward: bool = True, dynamic: bool = True,
-          periods: int | None = None, torque_slope: float | None = None) -> Outcome:
+          periods: int | None = None, torque_slope: float | None = None,
+          shape: LoopShape | None = None) -> Outcome:
     """Every task of a plan (one Plan, or a batched one from `stack_plans`) x every delay x
     every payload (default: the plan's), in one run. payloads: true part masses (kg);
     known_payload: the mass the controller's feedforward carries (default: the true one, the
     part's stated mass); compensated_delay: the delay the reference timing assumes (default:
     the true one of each scenario, a runner that measures its delay); torque_slope: the drives'
     0x6087 (per mille/s; `sampled.TORQUE_SLOPE_PERMILLE_PER_S` is what the runner writes),
-    None: torque applied at once. Returns an Outcome with leading axis B = tasks x delays x payloads,
-    in that order (C order)."""
+    None: torque applied at once. shape: run in calls of shape.lanes scenarios (the last padded,
+    `chunk_rows`) over max(horizon, shape.periods) periods (the extra ones frozen, `loop_core`'s
+    active), so runs of other sizes reuse one compiled loop with the same figures; None: one
+    call of every scenario over the horizon. Returns an Outcome with leading axis
+    B = tasks x delays x payloads, in that order (C order)."""
     if np.ndim(plan.motion.waypoints) == 2:
         plan = stack_plans([plan])
     n_task = np.shape(plan.motion.waypoints)[0]
@@ -273,16 +300,32 @@ def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, know
     task, d, m = task.ravel(), d.ravel(), m.ravel()
     known = m if known_payload is None else np.full_like(m, float(known_payload))
     comp = d if compensated_delay is None else np.full_like(d, float(compensated_delay))
-    pick = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x)[task], tree)  # noqa: E731
-    sched = lambda a: np.asarray(a)[task] if np.ndim(a) == 3 else np.asarray(a)  # noqa: E731
-    batched = plan.replace(motion=pick(plan.motion), contact=pick(plan.contact),
-                           kp=sched(plan.kp), zeta=sched(plan.zeta))
     n = periods if periods is not None else horizon(plan, settle)
+    lanes, run = (len(task), n) if shape is None else (int(shape.lanes), max(n, int(shape.periods)))
     cparams = params if controller_params is None else controller_params
-    setup = Setup(d, m, known, comp)
-    stream = _stream(cparams, batched, setup, periods=n, contact_feedforward=contact_feedforward,
-                     dynamic=dynamic, velocity_cutoff_hz=config.cutoff_hz)
-    return _loop(params, cparams, batched, stream, setup, config, dt=dt, quantise=quantise,
-                 max_delay=float(max(delays.max(), dt)), trip_error=trip_error,
-                 friction=has_friction(params), feedforward=feedforward,
-                 torque_slope=None if torque_slope is None else float(torque_slope))
+    static = dict(dt=dt, quantise=quantise, max_delay=float(max(delays.max(), dt)),
+                  trip_error=trip_error, friction=has_friction(params), feedforward=feedforward,
+                  torque_slope=None if torque_slope is None else float(torque_slope))
+    pick = lambda tree, rows: jax.tree_util.tree_map(lambda x: np.asarray(x)[rows], tree)  # noqa: E731
+    sched = lambda a, rows: np.asarray(a)[rows] if np.ndim(a) == 3 else np.asarray(a)  # noqa: E731
+    outs = []
+    for r in chunk_rows(len(task), lanes):
+        rows = task[r]
+        # payload per lane too: a leaf shaped by the plans, not the lanes, would retrace
+        batched = plan.replace(motion=pick(plan.motion, rows), contact=pick(plan.contact, rows),
+                               kp=sched(plan.kp, rows), zeta=sched(plan.zeta, rows),
+                               payload=known[r])
+        setup = Setup(d[r], m[r], known[r], comp[r])
+        stream = _stream(cparams, batched, setup, periods=run,
+                         contact_feedforward=contact_feedforward, dynamic=dynamic,
+                         velocity_cutoff_hz=config.cutoff_hz)
+        outs.append(_loop(params, cparams, batched, stream, setup, config, **static,
+                          active=np.int32(n)))
+    if len(outs) == 1 and run == n:
+        return outs[0]
+    b = len(task)
+    joined = {k: np.concatenate([np.asarray(getattr(o, k)) for o in outs])[:b]
+              for k in Outcome._fields if k != "t"}
+    for k in ("pose", "reference", "tau", "force", "phase"):
+        joined[k] = joined[k][:, :n]
+    return Outcome(t=np.asarray(outs[0].t)[:n], **joined)

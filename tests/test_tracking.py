@@ -1,6 +1,7 @@
 """ragnar_jax.tracking: with the model feedforward and no delay a slow move is tracked to well
 within 0.1 mm (the feedforward is right), with or without the velocity low-pass; with a wrong
-model of the carried part it is not. One compilation of the stream and one of the loop per
+model of the carried part it is not; a run in a fixed compiled shape (calls of padded lanes, a
+longer horizon) gives its own figures. One compilation of the stream and one of the loop per
 controller configuration."""
 
 import numpy as np
@@ -8,6 +9,7 @@ import pytest
 
 from ragnar_jax import contact as ct, plan as pl, tracking as tk, trajectory as tr
 from ragnar_jax.controller import ControllerConfig
+from ragnar_jax.params import arm_torque_limit
 
 PICK = np.array([-0.10, -0.05, -0.45, 0.0])
 PLACE = np.array([-0.06, 0.00, -0.45, 0.0])
@@ -82,3 +84,38 @@ def test_the_drives_torque_slope_limits_the_applied_torque(params, slow):
     slow_drive = tk.track(params, slow, delays=[0.0], payloads=[0.3], torque_slope=200)
     assert float(fast.tracking_error[0]) < 1e-4
     assert float(slow_drive.tracking_error[0]) > 1e-3, np.asarray(slow_drive.tracking_error)
+
+
+def test_runs_in_a_fixed_shape_give_the_runs_own_figures(params, slow):
+    # the shape the first test compiled, (2 scenarios, the horizon): three scenarios run in two
+    # calls, the last padded with a copy of the third, which must reach no result
+    n = tk.horizon(tk.stack_plans([slow]), settle=0.1)
+    shape = tk.LoopShape(2, n)
+    three = tk.track(params, slow, delays=[0.0], payloads=[0.0, 0.3, 0.15], shape=shape)
+    pair = tk.track(params, slow, delays=[0.0], payloads=[0.0, 0.3])
+    alone = tk.track(params, slow, delays=[0.0], payloads=[0.15, 0.0])
+    for name in tk.Outcome._fields:
+        got = np.asarray(getattr(three, name))
+        if name == "t":
+            np.testing.assert_array_equal(got, np.asarray(pair.t))
+            continue
+        assert got.shape[0] == 3, (name, got.shape)
+        np.testing.assert_array_equal(got[:2], np.asarray(getattr(pair, name)), err_msg=name)
+        np.testing.assert_array_equal(got[2], np.asarray(getattr(alone, name))[0], err_msg=name)
+    # a shorter run in the same shape: only its own periods count (it stops before the
+    # release, so no place error), and its records are the first k of the full run
+    k = int(np.asarray(slow.phase_starts)[slow.phase_index("release")] / slow.control_period) - 5
+    short = tk.track(params, slow, delays=[0.0], payloads=[0.0, 0.3], periods=k, shape=shape)
+    assert np.asarray(short.pose).shape[1] == k and np.asarray(short.t).shape == (k,)
+    for name in ("pose", "reference", "tau", "force", "phase"):
+        np.testing.assert_array_equal(np.asarray(getattr(short, name)),
+                                      np.asarray(getattr(pair, name))[:, :k], err_msg=name)
+    np.testing.assert_array_equal(np.asarray(short.place_error), 0.0)
+    assert np.all(np.asarray(pair.place_error) > 0.0)
+    tau = np.max(np.abs(np.asarray(pair.tau)[:, :k]), axis=(1, 2)) / float(arm_torque_limit(params))
+    np.testing.assert_allclose(np.asarray(short.peak_torque_ratio), tau, rtol=1e-12)
+    err = np.sqrt(np.sum((np.asarray(pair.pose) - np.asarray(pair.reference))[:, :k, :3] ** 2, -1))
+    np.testing.assert_allclose(np.asarray(short.tracking_error), err.max(axis=1), rtol=1e-12)
+    assert np.all(np.asarray(short.tracking_error) <= np.asarray(pair.tracking_error))
+    with pytest.raises(ValueError, match="lanes"):
+        tk.chunk_rows(3, 0)
