@@ -82,5 +82,6 @@ def torque_limited_bound(params: RobotParams, motion: tr.Motion, payload: float 
             continue
         local = np.clip(times[sel] - starts[k], 0.0, durations[k])
         out[:, sel] = [traj(local), traj(local, 1), traj(local, 2)]
-    torque = np.asarray(feedforward(plant, out[0], out[1], out[2]))
+    # point by point, the shape toppra's constraint compiled: the bound's length adds no compile
+    torque = np.stack([np.asarray(feedforward(plant, *row)) for row in zip(*out)])
     return Bound(float(starts[-1]), durations, times, out[0], out[1], out[2], torque)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import jax
 import matplotlib
 
 matplotlib.use("Agg")
@@ -13,6 +14,9 @@ import numpy as np  # noqa: E402
 
 from ragnar_jax import plan as pl, regions, trajectory as tr  # noqa: E402
 from ragnar_jax.params import arm_torque_limit  # noqa: E402
+
+# one compile per sample count instead of some thirty op-by-op ones
+_evaluate = jax.jit(tr.evaluate)
 
 
 def path_figure(params, plan: pl.Plan, path) -> Path:
@@ -29,7 +33,7 @@ def path_figure(params, plan: pl.Plan, path) -> Path:
         img[rm.label == lab] = matplotlib.colors.to_rgb(col)
     ax.imshow(img, origin="lower", extent=(rm.x[0], rm.x[-1], rm.z[0], rm.z[-1]), aspect="auto")
     ax.contour(rm.x, rm.z, rm.signed_parallel, levels=[0.0], colors="#a00000", linewidths=1.0)
-    ref = tr.evaluate(plan.motion, np.linspace(0, float(plan.duration), 400))
+    ref = _evaluate(plan.motion, np.linspace(0, float(plan.duration), 400))
     ax.plot(ref.pose[:, 0], ref.pose[:, 2], "k-", lw=1.5, label="path (x-z projection)")
     names = plan.phase_names
     ax.plot(*w[names.index("contact"), [0, 2]], "o", color="#2a7", label="pick")
@@ -53,7 +57,7 @@ def time_figure(params, plan: pl.Plan, outcome, spec, path, per_pair: int) -> Pa
     """The spec's own pair (the first per_pair scenarios of the outcome) against time."""
     t = np.asarray(outcome.t)
     dt = t[1] - t[0]
-    ref = tr.evaluate(plan.motion, t)
+    ref = _evaluate(plan.motion, t)
     speed = np.linalg.norm(ref.velocity[:, :3], axis=1)
     acc = np.linalg.norm(ref.acceleration[:, :3], axis=1)
     fig, axes = plt.subplots(5, 1, figsize=(7.5, 9.0), sharex=True, layout="constrained")

@@ -256,7 +256,8 @@ def plan_path(params: RobotParams, start, goal, margins: Margins = Margins(),
         problem = endpoint_problem(params, name, pose, m)
         if problem is not None:
             raise ValueError(problem)
-    sides = np.asarray(pose_regions(params, np.stack([start, goal]), m).signed_parallel)
+    # one pose at a time: the shape `endpoint_problem` compiled
+    sides = [float(pose_regions(params, p, m).signed_parallel) for p in (start, goal)]
     if np.sign(sides[0]) != np.sign(sides[1]):
         raise ValueError(
             f"start {start.tolist()} and goal {goal.tolist()} lie on opposite sides of the "
