@@ -68,9 +68,7 @@ class PlanSpec:
     # the raw difference of quantised encoders, through J^T near the singular band, makes
     # torque steps the drives' slope cannot follow
     velocity_cutoff_hz: float = 25.0
-    # the controller adds its model's joint friction at the estimated rates (a no-op for a
-    # model without friction, as the default parameters are)
-    friction_compensation: bool = True
+    friction_compensation: bool = True  # as TuneSpec.friction_compensation
     serial_margin: float = regions.Margins().serial
     parallel_margin: float = regions.Margins().parallel
     seed: int = 0

@@ -8,6 +8,7 @@
     target_overshoot = [0.05, 0.05, 0.05, 0.05]
     delays_s = [0.0, 0.01, 0.02]       # trained; the held-out set adds the midpoints
     velocity_cutoff_hz = 25.0          # the velocity low-pass the runner uses (0: off)
+    friction_compensation = true       # the controller adds its model's joint friction
     kp_free = [true, true, true, true]  # false keeps kp_init on that axis
     kp_min = [...]; kp_max = [...]
 
