@@ -340,11 +340,16 @@ def object_present(plan: Plan, phase):
     return phase <= names.index("contact")
 
 
+def present_wrench(params: RobotParams, contact: Contact, present, pose, pose_dot):
+    """The wrench components of `contact` (`contact.wrench_components`) on the tool at pose,
+    pose_dot (lists of 4 arrays), zero where `present` (an `object_present` result) is False."""
+    return [jnp.where(present, w, 0.0) for w in wrench_components(params, contact, pose, pose_dot)]
+
+
 def object_wrench(params: RobotParams, plan: Plan, phase, pose, pose_dot):
-    """The object's wrench components (`contact.wrench_components`) on the tool at pose,
-    pose_dot (lists of 4 arrays), zero where `object_present` is False for `phase`."""
-    here = object_present(plan, phase)
-    return [jnp.where(here, w, 0.0) for w in wrench_components(params, plan.contact, pose, pose_dot)]
+    """The plan's object's wrench on the tool at pose, pose_dot in `phase` (`present_wrench`
+    of `object_present`)."""
+    return present_wrench(params, plan.contact, object_present(plan, phase), pose, pose_dot)
 
 
 def carrying(plan: Plan, phase):

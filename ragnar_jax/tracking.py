@@ -28,11 +28,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import sampled, soa_model, trajectory as tr
-from .contact import Contact, tool_tip, wrench_components
+from .contact import Contact, tool_tip
 from .controller import ControllerConfig, control_update, home_masses, init_state
 from .integrate import has_friction
 from .params import arm_torque_limit, with_payload
-from .plan import CycleInputs, Plan, carrying, cycle_inputs_core, object_present
+from .plan import CycleInputs, Plan, carrying, cycle_inputs_core, object_present, present_wrench
 from .simulate import Status, checked_step, divergence_box
 from .types import Array, RobotParams
 
@@ -171,10 +171,7 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
         err_max = jnp.maximum(err_max, jnp.where(running, err, 0.0))
         plant = with_payload(params, jnp.where(held, setup.payload, 0.0))
         present = object_present(plan, cin.phase)  # the object until the part is picked
-
-        def pushed(z, zd):
-            return [jnp.where(present, w, 0.0) for w in wrench_components(params, con, z, zd)]
-
+        pushed = lambda z, zd: present_wrench(params, con, present, z, zd)  # noqa: E731
         fz0 = pushed(z, zd)[2]
 
         def substep(sc, _):
@@ -319,8 +316,10 @@ def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, know
         stream = _stream(cparams, batched, setup, periods=run,
                          contact_feedforward=contact_feedforward, dynamic=dynamic,
                          velocity_cutoff_hz=config.cutoff_hz)
+        # a shaped call always masks (one signature for every run length); an unshaped one
+        # runs exactly its own periods and needs no mask in the loop
         outs.append(_loop(params, cparams, batched, stream, setup, config, **static,
-                          active=np.int32(n)))
+                          active=None if shape is None else np.int32(n)))
     if len(outs) == 1 and run == n:
         return outs[0]
     b = len(task)
