@@ -13,7 +13,7 @@ them on one python-can virtual bus.
 
 Printed: cycle period mean, p99 and max, the p99 period error; deadline misses and cycles with a
 late TPDO; controller compute p99 inside the loop and alone, and alone for each controller
-structure (estimate, predicted_gravity, predicted, compensating ``--compensated-delay-ms``),
+structure (estimate, predicted_gravity, predicted, predicted_rate, compensating ``--compensated-delay-ms``),
 called in turn in one run so that they share the machine's state; the delay the loop measured
 (SYNC to the torque's RPDO: median, p99, max); the bus-time model per cycle at
 1 Mbit/s, nominal and worst-case stuffing, for both RPDO layouts. Targets (issue 5): p99 period
@@ -141,7 +141,8 @@ def main(argv=None) -> int:
     ap.add_argument("--velocity-cutoff-hz", type=float, default=25.0,
                     help="low-pass on the velocity estimate (default 25; 0 is off: with quantised encoders the raw "
                          "1 ms difference destabilises phi once the motion is not mirror-symmetric)")
-    ap.add_argument("--structure", choices=("estimate", "predicted_gravity", "predicted"), default="estimate",
+    ap.add_argument("--structure", choices=("estimate", "predicted_gravity", "predicted", "predicted_rate"),
+                    default="estimate",
                     help="controller structure of the loop run (default estimate)")
     ap.add_argument("--compensated-delay-ms", type=float, default=2.0,
                     help="the compensated delay of the predicting structures, ms (default 2)")

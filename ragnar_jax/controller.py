@@ -30,8 +30,10 @@ DAMPING_LAWS = ("report", "listing", "mass", "scheduled", "modal")
 VELOCITY_SOURCES = ("difference", "jacobian")
 # Where the law is evaluated (MODEL.md section 5.1), with z_p = z_hat + tau_c z_dot_hat:
 # "estimate" is the report's law at z_hat; "predicted_gravity" takes g_hat at z_p; "predicted"
-# the whole law (Jacobian, M, h, g and the pose error) at z_p. With tau_c = 0 all are the same.
-STRUCTURES = ("estimate", "predicted_gravity", "predicted")
+# the whole law (Jacobian, M, h, g and the pose error) at z_p; "predicted_rate" the whole law at
+# z_p with the damping that keeps the law's damping ratio although the rate it acts on is late by
+# tau_c (`rate_compensated_damping`). With tau_c = 0 all are the same.
+STRUCTURES = ("estimate", "predicted_gravity", "predicted", "predicted_rate")
 REPORT_KP = (12.0, 8.0, 4.0, 4.0)  # the report's hand-picked gains, N/m, N/m, N/m, N m/rad
 REPORT_ZETA = 0.8  # with the `report` law
 
@@ -232,6 +234,34 @@ def velocity_lowpass(raw, period: float, cutoff_hz: float | None):
     return jax.lax.scan(step, jnp.zeros_like(raw[0]), raw)[1]
 
 
+def velocity_lag(config: ControllerConfig, period: float) -> float:
+    """Low-frequency lag (s) of z_dot_hat behind the true rate: half a period of the backward
+    difference, plus the low-pass's (1 - alpha) / alpha periods."""
+    lag = 0.5 * period
+    if config.cutoff_hz is not None:
+        alpha = lowpass_alpha(config.cutoff_hz, period)
+        lag += (1.0 - alpha) / alpha * period
+    return lag
+
+
+def rate_compensated_damping(kv, kp, mass, delay, lag: float, hold: float):
+    """Diagonal damping K_v' for a rate estimate late by delay + lag + hold (s).
+
+    A damping force on a rate late by s acts like -K_v s z_ddot: the mass it sees is
+    M - K_v s (and the predicted spring's K tau (tau / 2 + lag)), so a later rate gives a
+    better damped, slower step. K_v' keeps K_v^2 / M_eff (the damping ratio squared times
+    4 K) what it is at delay 0: K_v'^2 + c (delay + lag + hold) K_v' - c (M - K delay
+    (delay / 2 + lag)) = 0, c = K_v^2 / (M - K_v (lag + hold)); K_v' = K_v at delay 0.
+    kv, kp, mass (4, B) or broadcastable; delay (B,) or a scalar.
+    """
+    floor = 0.1 * mass  # the expansion is meaningless past it; keeps the root real
+    c = kv * kv / jnp.maximum(mass - kv * (lag + hold), floor)
+    b = c * (delay + lag + hold)
+    q = jnp.maximum(mass - kp * delay * (0.5 * delay + lag), floor)
+    # the root is K_v at delay 0 up to rounding; the law there is today's to the bit
+    return jnp.where(delay == 0, kv, 2.0 * c * q / (b + jnp.sqrt(b * b + 4.0 * c * q)))
+
+
 class ControlOutput(NamedTuple):
     tau: Array  # (4, B) requested arm torques N m (before saturation and quantisation)
     fk_residual: Array  # (B,) m
@@ -276,7 +306,8 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
 
     predict = config.structure != "estimate"
     at = pose + compensated_delay * vel if predict else pose
-    whole = predict and config.structure == "predicted"
+    whole = config.structure in ("predicted", "predicted_rate")
+    rated = config.structure == "predicted_rate"
     tm = soa_model.terms(params, ar, at if whole else pose, vel)
     kin = tm.kin
     gravity = (soa_model.gravity(params, soa_model.kinematics(params, ar, at))
@@ -284,13 +315,21 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
     err = reference - (at if whole else pose)
     err = err.at[3].set(wrap(err[3]))
     rate = -vel if reference_velocity is None else reference_velocity - vel  # z_dot_ref - z_dot_hat
+    diag = soa_model.stack_rows([tm.mass[(k, k)] for k in range(4)])
+    lag, hold = velocity_lag(config, period), 0.5 * period
     if law == "modal":
         kv = modal_damping_entries(tm.mass, [kp[k] for k in range(4)], zeta[0])
+        if rated:  # each row and column scaled by the square root of its diagonal's ratio
+            kd = soa_model.stack_rows([kv[k][k] for k in range(4)])
+            r = jnp.sqrt(rate_compensated_damping(kd, kp, diag, compensated_delay, lag, hold) / kd)
+            kv = [[kv[i][j] * r[i] * r[j] for j in range(4)] for i in range(4)]
         damp = [kv[i][0] * rate[0] + kv[i][1] * rate[1] + kv[i][2] * rate[2] + kv[i][3] * rate[3]
                 for i in range(4)]
     else:
-        diag = soa_model.stack_rows([tm.mass[(k, k)] for k in range(4)])
-        damp = damping_gains(law, kp, zeta, mass_home, diag) * rate
+        kv = damping_gains(law, kp, zeta, mass_home, diag)
+        if rated:
+            kv = rate_compensated_damping(kv, kp, diag, compensated_delay, lag, hold)
+        damp = kv * rate
     comp = ([tm.coriolis[k] + gravity[k] for k in range(4)] if feedforward is None
             else [feedforward[k] for k in range(4)])
     force = [comp[k] + damp[k] + kp[k] * err[k] for k in range(4)]

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from ragnar_jax.controller import ControllerConfig, Gains, modal_damping
+from ragnar_jax.controller import STRUCTURES, ControllerConfig, Gains, modal_damping
 from ragnar_jax.dynamics import dynamics_terms
 from ragnar_jax.simulate import Scenario, closed_loop_jit
 
@@ -75,12 +75,41 @@ def _one_cycle(params, config, law="scheduled", vel=(0.05, -0.04, 0.03, 0.2), ta
     return np.asarray(out.tau[:, 0])
 
 
-@pytest.mark.parametrize("structure", ["predicted_gravity", "predicted"])
-def test_each_structure_is_the_report_law_when_the_compensated_delay_is_zero(params, structure):
-    today = _one_cycle(params, ControllerConfig())
-    assert np.array_equal(_one_cycle(params, ControllerConfig(structure=structure)), today)
-    moved = _one_cycle(params, ControllerConfig(structure=structure), tau_c=0.01)
+@pytest.mark.parametrize("law", ["scheduled", "modal"])
+@pytest.mark.parametrize("structure", STRUCTURES[1:])
+def test_each_structure_is_the_report_law_when_the_compensated_delay_is_zero(params, structure, law):
+    cfg = ControllerConfig(cutoff_hz=25.0)
+    today = _one_cycle(params, cfg, law)
+    assert np.array_equal(_one_cycle(params, cfg.replace(structure=structure), law), today)
+    moved = _one_cycle(params, cfg.replace(structure=structure), law, tau_c=0.01)
     assert np.max(np.abs(moved - today)) > 1e-4  # a delay does change the law
+
+
+def test_rate_compensated_damping_keeps_the_damping_ratio_on_the_mass_a_late_rate_leaves():
+    """K_v'^2 / M_eff(K_v', tau) = K_v^2 / M_eff(K_v, 0), M_eff(k, tau) = M - k (tau + lag +
+    hold) - K tau (tau / 2 + lag): the delay-0 damping ratio at every compensated delay, and
+    less damping for a later rate."""
+    from ragnar_jax.controller import rate_compensated_damping
+
+    kp = np.array([27.0, 26.0, 25.0, 0.4])[:, None]
+    mass = np.array([0.9, 1.4, 2.4, 0.0032])[:, None]
+    kv = 2 * 0.65 * np.sqrt(kp * mass)
+    lag, hold = 0.0064, 0.001
+    tau = np.array([0.0, 0.005, 0.02])
+    got = np.asarray(rate_compensated_damping(kv, kp, mass, tau, lag, hold))
+    m_eff = lambda k, t: mass - k * (t + lag + hold) - kp * t * (t / 2 + lag)  # noqa: E731
+    np.testing.assert_allclose(got ** 2 / m_eff(got, tau), np.broadcast_to(kv ** 2 / m_eff(kv, 0.0), got.shape),
+                               rtol=1e-10)
+    np.testing.assert_array_equal(got[:, 0], kv[:, 0])
+    assert np.all(np.diff(got, axis=1) < 0)
+
+
+def test_velocity_lag_is_the_difference_and_the_low_pass():
+    from ragnar_jax.controller import lowpass_alpha, velocity_lag
+
+    assert velocity_lag(ControllerConfig(), 0.002) == 0.001
+    a = lowpass_alpha(25.0, 0.002)
+    assert velocity_lag(ControllerConfig(cutoff_hz=25.0), 0.002) == pytest.approx(0.001 + 0.002 * (1 - a) / a)
 
 
 def test_predicted_gravity_is_gravity_at_the_predicted_pose(params):
