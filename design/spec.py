@@ -2,7 +2,8 @@
 
     [tune]
     damping_law = "scheduled"          # mass | scheduled | modal (report, listing also run)
-    controller = "predicted"           # estimate | predicted_gravity | predicted
+    controller = "predicted_rate"      # estimate | predicted_gravity | predicted | predicted_rate
+    torque_rounding = "error_feedback" # nearest | error_feedback (the runner's per-mille rounding)
     wrench = [0.5, 0.5, 0.6, 0.04]     # the test load per axis, N, N, N, N m
     max_deflection = [0.02, 0.02, 0.025, 0.12]  # kp >= |wrench| / max_deflection
     target_overshoot = [0.05, 0.05, 0.05, 0.05]
@@ -23,7 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ragnar_jax.controller import DAMPING_LAWS, STRUCTURES, VELOCITY_SOURCES, ControllerConfig
+from ragnar_jax.controller import (DAMPING_LAWS, STRUCTURES, TORQUE_ROUNDINGS, VELOCITY_SOURCES,
+                                   ControllerConfig)
 from ragnar_jax.io import read_toml
 
 
@@ -41,12 +43,15 @@ class TuneSpec:
     # the controller the gains are for (written to the file's [controller]): where the law is
     # evaluated (controller.STRUCTURES) and the velocity estimate and its low-pass (None: off;
     # 0 in a TOML file)
-    controller: str = "predicted"
+    controller: str = "predicted_rate"
     velocity: str = "difference"
     velocity_cutoff_hz: float | None = 25.0
     # the controller adds its model's joint friction at the estimated rates (a no-op for a
     # model without friction, as the default parameters are)
     friction_compensation: bool = True
+    # how the runner rounds torque requests to per-mille steps (controller.TORQUE_ROUNDINGS):
+    # with error feedback the commands average to the law's torques
+    torque_rounding: str = "error_feedback"
     # every scenario compensates its own nominal delay (tau_c = d, as the runner measures it);
     # mismatch scenarios run the actual delay d +- delay_mismatch_s (clipped at 0)
     delay_mismatch_s: float = 0.005
@@ -118,6 +123,9 @@ class TuneSpec:
             raise ValueError(f"damping_law must be one of {DAMPING_LAWS}, got {self.damping_law!r}")
         if self.controller not in STRUCTURES:
             raise ValueError(f"controller must be one of {STRUCTURES}, got {self.controller!r}")
+        if self.torque_rounding not in TORQUE_ROUNDINGS:
+            raise ValueError(f"torque_rounding must be one of {TORQUE_ROUNDINGS}, got "
+                             f"{self.torque_rounding!r}")
         if self.velocity not in VELOCITY_SOURCES:
             raise ValueError(f"velocity must be one of {VELOCITY_SOURCES}, got {self.velocity!r}")
         if not isinstance(self.friction_compensation, bool):
@@ -220,7 +228,8 @@ class TuneSpec:
         """The ControllerConfig the gains are designed for and the file records."""
         return ControllerConfig(structure=self.controller, velocity=self.velocity,
                                 cutoff_hz=self.velocity_cutoff_hz,
-                                friction_compensation=self.friction_compensation)
+                                friction_compensation=self.friction_compensation,
+                                torque_rounding=self.torque_rounding)
 
     def initial_zeta(self) -> np.ndarray:
         if self.zeta_init is not None:

@@ -77,7 +77,10 @@ def region_text(spec: TuneSpec, params, delays, config: ControllerConfig) -> str
     r = lambda v: np.round(np.asarray(v, float), 4).tolist()  # noqa: E731
     comp = "each run's nominal delay" if config.structure != "estimate" else "nothing"
     cutoff = "off" if config.cutoff_hz is None else f"{config.cutoff_hz:g} Hz"
-    chain = "quantised (encoder counts, per-mille torque)" if spec.quantise else "ideal sensors"
+    rounding = ("torque rounded with error feedback" if config.torque_rounding == "error_feedback"
+                else "torque rounded to the nearest step")
+    chain = (f"quantised (encoder counts, per-mille torque, {rounding})" if spec.quantise
+             else "ideal sensors")
     friction = ("no friction compensation" if not config.friction_compensation
                 else "the model's friction compensated" if has_friction(params)
                 else "friction compensation on (the model has none)")

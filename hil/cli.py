@@ -257,7 +257,8 @@ def describe_controller(controller, compensated_s: float) -> str:
     low_pass = "off" if controller.cutoff_hz is None else f"{controller.cutoff_hz:g} Hz"
     return (f"controller {controller.structure}, compensated delay {1e3 * compensated_s:g} ms, velocity "
             f"{controller.velocity}, low-pass {low_pass}, {controller.fk_iterations} FK iterations"
-            + (", the --params model's friction compensated" if controller.friction_compensation else ""))
+            + (", the --params model's friction compensated" if controller.friction_compensation else "")
+            + (", torque rounded with error feedback" if controller.torque_rounding == "error_feedback" else ""))
 
 
 # The lockstep virtual run's transport and host-loss times: it runs as fast as the machine lets it,

@@ -30,7 +30,8 @@ import numpy as np
 import ragnar_jax as rj
 from ragnar_jax import soa_model
 from ragnar_jax.contact import Contact, check_contact, wrench_components
-from ragnar_jax.controller import ControllerConfig, ControllerState, Gains, control_update, home_masses
+from ragnar_jax.controller import (ControllerConfig, ControllerState, Gains, control_update, home_masses,
+                                   torque_request)
 from ragnar_jax.controller import init_state as controller_init_state
 from ragnar_jax.integrate import plant_step
 from ragnar_jax.io import params_digest
@@ -300,6 +301,13 @@ def _packed(pj, ar, theta, state: ControllerState, out):
     return jnp.concatenate([out.tau[:, 0], state.pose[:, 0], flags, estimate_singularity(pj, ar, state.pose)])
 
 
+def _requested(pj, ar, config: ControllerConfig, state: ControllerState, theta, out):
+    """The cycle's end: the torque request the drives round (their commands are always whole
+    per-mille steps, so `error_feedback` always acts here) and the packed transfer."""
+    state, request = torque_request(pj.drive, config, state, out.tau, True)
+    return state, _packed(pj, ar, theta, state, out._replace(tau=request))
+
+
 def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, config: ControllerConfig,
                compensated_delay_s: float = 0.0) -> Callable:
     """One control cycle jitted with the model and the gains folded in, once per robot, gains,
@@ -312,7 +320,7 @@ def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, con
         def cycle(state: ControllerState, theta, ref):
             state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period,
                                         compensated_delay_s)
-            return state, _packed(pj, ar, theta, state, out)
+            return _requested(pj, ar, config, state, theta, out)
 
         fn = _CYCLES[key] = jax.jit(cycle)
     return fn
@@ -331,7 +339,7 @@ def _tracking_cycle_for(params, pj, ar, mass_home, law: str, period: float, conf
             state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period,
                                         compensated_delay_s, reference_velocity=ref_velocity,
                                         feedforward=feedforward)
-            return state, _packed(pj, ar, theta, state, out)
+            return _requested(pj, ar, config, state, theta, out)
 
         fn = _CYCLES[key] = jax.jit(cycle)
     return fn

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import soa_model, unrolled4x4
+from . import sampled, soa_model, unrolled4x4
 from .batching import is_traced
 from .unrolled4x4 import solve4_entries
 from .params import HOME_POSE
@@ -28,6 +28,10 @@ from .types import Array, RobotParams
 
 DAMPING_LAWS = ("report", "listing", "mass", "scheduled", "modal")
 VELOCITY_SOURCES = ("difference", "jacobian")
+# How the runner rounds torque requests to the drive's whole per-mille steps: "nearest" each
+# cycle on its own; "error_feedback" adds what the last rounding left over to the next request,
+# so the commands average to the requests (one step is about 0.05 N at the platform).
+TORQUE_ROUNDINGS = ("nearest", "error_feedback")
 # Where the law is evaluated (MODEL.md section 5.1), with z_p = z_hat + tau_c z_dot_hat:
 # "estimate" is the report's law at z_hat; "predicted_gravity" takes g_hat at z_p; "predicted"
 # the whole law (Jacobian, M, h, g and the pose error) at z_p; "predicted_rate" the whole law at
@@ -97,6 +101,8 @@ class ControllerConfig:
     friction_compensation: add the controller model's joint friction (`soa_model.friction`)
         at the estimated joint rates to the torque; a no-op for a model without friction (the
         default parameters), so off and on are the same law there.
+    torque_rounding: one of TORQUE_ROUNDINGS (`torque_request`); it acts only where commands
+        are rounded (the quantised chain, the drives).
     """
 
     fk_iterations: int = 3
@@ -105,6 +111,7 @@ class ControllerConfig:
     fk_tolerance: float = 1e-6
     structure: str = "estimate"
     friction_compensation: bool = False
+    torque_rounding: str = "nearest"
 
     def __post_init__(self):
         if self.structure not in STRUCTURES:
@@ -117,6 +124,9 @@ class ControllerConfig:
             raise ValueError(f"cutoff_hz must be > 0 or None (off), got {self.cutoff_hz}")
         if not self.fk_tolerance > 0:
             raise ValueError(f"fk_tolerance must be > 0, got {self.fk_tolerance}")
+        if self.torque_rounding not in TORQUE_ROUNDINGS:
+            raise ValueError(f"torque_rounding must be one of {TORQUE_ROUNDINGS}, got "
+                             f"{self.torque_rounding!r}")
         if not isinstance(self.friction_compensation, bool):
             raise ValueError(f"friction_compensation must be true or false, got "
                              f"{self.friction_compensation!r}")
@@ -129,6 +139,7 @@ class ControllerState(NamedTuple):
     pose: Array  # (4, B) last FK estimate; warm start of the next FK
     velocity: Array  # (4, B) last velocity estimate (after the filter)
     theta: Array  # (4, B) last measured theta, for the `jacobian` velocity source
+    command_residual: Array  # (4, B) N m the last command's rounding left (`torque_request`)
 
 
 def home_masses(params: RobotParams):
@@ -141,7 +152,7 @@ def home_masses(params: RobotParams):
 
 def init_state(params: RobotParams, pose, theta) -> ControllerState:
     """State of a controller that has been running at rest at `pose` (4, B), theta (4, B)."""
-    return ControllerState(pose, jnp.zeros_like(pose), theta)
+    return ControllerState(pose, jnp.zeros_like(pose), theta, jnp.zeros_like(theta))
 
 
 def damping_gains(law: str, kp, zeta, mass_home, mass_diag):
@@ -338,4 +349,19 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
         tau = [t + f for t, f in zip(tau, soa_model.friction(params, tm.theta_dot))]
     tau = soa_model.stack_rows(tau)
     ok = (residual < config.fk_tolerance) & jnp.all(jnp.isfinite(tau), axis=0)
-    return ControllerState(pose, vel, theta), ControlOutput(tau, residual, ok)
+    return ControllerState(pose, vel, theta, state.command_residual), ControlOutput(tau, residual, ok)
+
+
+def torque_request(drive, config: ControllerConfig, state: ControllerState, tau, rounded: bool,
+                   straight_through: bool = False):
+    """What the runner asks the drive for, given the law's torque tau (4, B) N m: tau itself,
+    or with `error_feedback` and `rounded` (the commands are rounded to per-mille steps) tau
+    plus the residual of the last request, which then becomes what rounding this one leaves
+    (within half a step, whatever the saturation). The drive's rounding of the request is
+    `sampled.torque_command`'s. Returns (state, request)."""
+    if not (rounded and config.torque_rounding == "error_feedback"):
+        return state, tau
+    request = tau + state.command_residual
+    step = sampled.arm_nm_per_permille(drive.rated_torque, drive.belt_ratio)
+    left = request - step * sampled.quantiser(straight_through)(request / step)
+    return state._replace(command_residual=left), request

@@ -181,7 +181,7 @@ _METRIC_KEYS = {
 }
 _COUNT_METRICS = ("divergences", "ideal_divergences")
 _CONTROLLER_KEYS = ("structure", "compensated_delay_s", "velocity", "velocity_cutoff_hz",
-                    "fk_iterations", "friction_compensation")
+                    "fk_iterations", "friction_compensation", "torque_rounding")
 _VALIDITY_KEYS = ("delays_s", "workspace_lower", "workspace_upper", "serial_margin",
                   "parallel_margin", "test_load")
 
@@ -189,7 +189,8 @@ _VALIDITY_KEYS = ("delays_s", "workspace_lower", "workspace_upper", "serial_marg
 def _controller_to_dict(c: ControllerConfig, compensated_delay_s: float) -> dict:
     out = {"structure": c.structure, "compensated_delay_s": float(compensated_delay_s),
            "velocity": c.velocity, "fk_iterations": int(c.fk_iterations),
-           "friction_compensation": bool(c.friction_compensation)}
+           "friction_compensation": bool(c.friction_compensation),
+           "torque_rounding": c.torque_rounding}
     if c.cutoff_hz is not None:  # absent: no low-pass
         out["velocity_cutoff_hz"] = float(c.cutoff_hz)
     return out
@@ -215,9 +216,12 @@ def _controller_from_dict(table, source: str) -> tuple[ControllerConfig, float]:
     if not isinstance(friction, bool):
         raise ValueError(f"{source}: controller.friction_compensation must be true or false, got "
                          f"{friction!r}")
+    rounding = _string(table.get("torque_rounding", "nearest"), "controller.torque_rounding",
+                       source)  # absent (older files): each command rounded on its own
     try:
         return ControllerConfig(fk_iterations=iters, velocity=velocity, cutoff_hz=cutoff,
-                                structure=structure, friction_compensation=friction), delay
+                                structure=structure, friction_compensation=friction,
+                                torque_rounding=rounding), delay
     except ValueError as err:
         raise ValueError(f"{source}: controller: {err}") from None
 

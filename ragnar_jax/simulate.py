@@ -20,7 +20,8 @@ import numpy as np
 
 from . import sampled, soa_model
 from .batching import as_batch, is_traced
-from .controller import ControllerConfig, Gains, control_update, home_masses, init_state
+from .controller import (ControllerConfig, Gains, control_update, home_masses, init_state,
+                         torque_request)
 from .integrate import has_friction, plant_step
 from .params import with_payload
 from .types import Array, RobotParams
@@ -277,7 +278,9 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
         t_now = c.k.astype(dtype) * period
         t_div = jnp.where(ok & (status != 0), t_now, c.t_div)
         running = status == 0
-        sent = sampled.torque_command(drive, out.tau, scn.quantise, scn.straight_through)
+        ctrl, request = torque_request(cparams.drive, config, ctrl, out.tau, scn.quantise,
+                                       scn.straight_through)
+        sent = sampled.torque_command(drive, request, scn.quantise, scn.straight_through)
         cmd = jnp.where(running, sent, 0.0)
         ctrl = jax.tree_util.tree_map(lambda new, old: jnp.where(running, new, old), ctrl, c.ctrl)
 

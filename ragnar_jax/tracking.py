@@ -29,7 +29,7 @@ import numpy as np
 
 from . import sampled, soa_model, trajectory as tr
 from .contact import Contact, tool_tip
-from .controller import ControllerConfig, control_update, home_masses, init_state
+from .controller import ControllerConfig, control_update, home_masses, init_state, torque_request
 from .integrate import has_friction
 from .params import arm_torque_limit, with_payload
 from .plan import CycleInputs, Plan, carrying, cycle_inputs_core, object_present, present_wrench
@@ -162,7 +162,8 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
         ok = status == 0
         status = jnp.where(ok & ~out.fk_ok, int(Status.ESTIMATE_LOST), status)
         running = status == 0
-        cmd = jnp.where(running, sampled.torque_command(drive, out.tau, quantise), 0.0)
+        ctrl_new, request = torque_request(cparams.drive, config, ctrl_new, out.tau, quantise)
+        cmd = jnp.where(running, sampled.torque_command(drive, request, quantise), 0.0)
         if max_step is not None:  # the robot is held at the start: the first command at once
             cmd = jnp.where(k == 0, cmd, sampled.slew(applied, cmd, max_step))
         ctrl = jax.tree_util.tree_map(lambda n, o: jnp.where(running, n, o), ctrl_new, ctrl)

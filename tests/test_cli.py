@@ -36,7 +36,7 @@ def test_tune_controller_overrides_the_spec(capsys):
     args = build_parser().parse_args(["tune", "--controller", "estimate", "--law", "modal"])
     spec = spec_from_args(args)
     assert (spec.controller, spec.damping_law) == ("estimate", "modal")
-    assert spec_from_args(build_parser().parse_args(["tune"])).controller == "predicted"
+    assert spec_from_args(build_parser().parse_args(["tune"])).controller == "predicted_rate"
     with pytest.raises(SystemExit):
         build_parser().parse_args(["tune", "--controller", "smith"])
     assert "invalid choice: 'smith'" in capsys.readouterr().err

@@ -146,3 +146,28 @@ def test_friction_compensation_adds_the_models_friction_at_the_estimated_joint_r
     # a model without friction (the default parameters): the same law, bit for bit
     assert np.array_equal(_one_cycle(params, cfg.replace(friction_compensation=True), theta_step=step),
                           _one_cycle(params, cfg, theta_step=step))
+
+
+def test_error_feedback_commands_average_to_the_requests(params):
+    """With error feedback the drive's rounded commands sum to the law's torques within half a
+    step, however long the run; rounding each on its own drifts by a step per cycle here. Where
+    nothing is rounded, or with `nearest`, the request is the law's torque."""
+    from ragnar_jax import sampled
+    from ragnar_jax.controller import init_state, torque_request
+
+    drive = params.drive
+    step = sampled.arm_nm_per_permille(drive.rated_torque, drive.belt_ratio)
+    tau = jnp.asarray(np.array([[0.4], [-0.3], [0.2], [0.1]]) * step)  # below half a step
+    cfg = ControllerConfig(torque_rounding="error_feedback")
+    state = init_state(params, jnp.zeros((4, 1)), jnp.zeros((4, 1)))
+    sent = []
+    for _ in range(50):
+        state, request = torque_request(drive, cfg, state, tau, True)
+        sent.append(np.asarray(sampled.torque_command(drive, request, True)))
+        assert np.all(np.abs(np.asarray(state.command_residual)) <= 0.5 * step + 1e-15)
+    total = np.sum(sent, axis=0)
+    assert np.all(np.abs(total - 50 * np.asarray(tau)) <= 0.5 * step + 1e-12)
+    assert np.all(np.asarray(sampled.torque_command(drive, tau, True)) == 0)  # nearest: nothing sent
+    for c, rounded in ((cfg, False), (ControllerConfig(), True)):
+        same, request = torque_request(drive, c, state, tau, rounded)
+        assert same is state and request is tau

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import ragnar_jax as rj
-from ragnar_jax.controller import ControllerConfig, Gains, control_update, home_masses
+from ragnar_jax.controller import STRUCTURES, ControllerConfig, Gains, control_update, home_masses
 from ragnar_jax.controller import init_state as controller_init_state
 from ragnar_jax import soa_model
 from ragnar_jax.integrate import PlantState, rk4_step
@@ -175,11 +175,13 @@ def test_lockstep_step_response_is_the_offline_simulate(params, tmp_path):
 
 
 def test_lockstep_is_the_offline_simulate_for_a_predicting_structure(params, tmp_path):
-    """The whole law at the pose predicted 4 ms ahead, a 40 Hz low-pass, the friction of a
-    robot with joint friction compensated: the logged estimates are simulate's with the same
-    structure, compensated delay and friction compensation."""
+    """The whole law at the pose predicted 4 ms ahead with the damping for a rate that late, a
+    40 Hz low-pass, the friction of a robot with joint friction compensated, the torque rounded
+    with error feedback: the logged estimates are simulate's with the same structure,
+    compensated delay, friction compensation and rounding."""
     n_cycles, k_wrench, wrench = 300, 20, np.array([0.0, 0.3, 0.0, 0.0])
-    config = ControllerConfig(structure="predicted", cutoff_hz=40.0, friction_compensation=True)
+    config = ControllerConfig(structure="predicted_rate", cutoff_hz=40.0, friction_compensation=True,
+                              torque_rounding="error_feedback")
     params = params._replace(friction=params.friction._replace(
         coulomb=np.array([0.02, 0.03, 0.04, 0.05]), viscous=np.full(4, 0.01)))
     channel = f"hil-model-{uuid.uuid4().hex}"
@@ -205,6 +207,8 @@ def test_lockstep_is_the_offline_simulate_for_a_predicting_structure(params, tmp
     np.testing.assert_allclose(np.load(tmp_path / "run.npz")["pose"], np.asarray(traj.pose_estimate), atol=1e-9)
     other = simulate(params, TUNED, scenario.replace(compensated_delay=np.asarray(0.0)), config=config)
     assert np.abs(np.asarray(other.pose_estimate) - np.asarray(traj.pose_estimate)).max() > 1e-6  # it matters
+    nearest = simulate(params, TUNED, scenario, config=config.replace(torque_rounding="nearest"))
+    assert np.abs(np.asarray(nearest.pose_estimate) - np.asarray(traj.pose_estimate)).max() > 1e-6  # so does this
 
 
 def _lockstep_run(params, tmp_path, pose, setup, n_cycles, init_state, control_step, **safety):
@@ -281,7 +285,7 @@ def test_an_ambiguous_power_on_pose_is_never_enabled(params, tmp_path):
     assert controlwords and bytes([0x0F, 0x00]) not in controlwords  # enable operation was never sent
 
 
-@pytest.mark.parametrize("structure", ["estimate", "predicted_gravity", "predicted"])
+@pytest.mark.parametrize("structure", STRUCTURES)
 def test_the_cycle_gives_the_singularity_measures_at_the_estimate(params, structure):
     """The packed measures are ragnar_jax.singularity_measures at the cycle's pose estimate,
     whatever the structure evaluates the law at (here 20 ms ahead, the robot moving)."""

@@ -18,8 +18,8 @@ def sample(params):
                  "mean_abs_error": 0.004, "spread": 0.02, "divergences": 0,
                  "peak_torque_over_limit": 0.0, "ideal_worst_abs_error": 0.01,
                  "ideal_divergences": 0, "smallest_load": np.array([0.4, 0.4, 0.6, 0.02])},
-        controller=ControllerConfig(structure="predicted_gravity", cutoff_hz=80.0,
-                                    friction_compensation=True),
+        controller=ControllerConfig(structure="predicted_rate", cutoff_hz=80.0,
+                                    friction_compensation=True, torque_rounding="error_feedback"),
         compensated_delay_s=0.01,
         serial_margin=0.15, parallel_margin=0.06, test_load=(1.0, 1.0, 1.0, 0.02))
 
@@ -61,6 +61,14 @@ def test_a_version_2_file_without_friction_compensation_loads_with_it_off(params
     assert back.controller == sample(params).controller.replace(friction_compensation=False)
 
 
+def test_a_version_2_file_without_torque_rounding_rounds_each_command_on_its_own(params, tmp_path):
+    data = gains_file_to_dict(sample(params))
+    assert data["controller"]["torque_rounding"] == "error_feedback"
+    del data["controller"]["torque_rounding"]
+    back = load_gains(_write(tmp_path, data))
+    assert back.controller == sample(params).controller.replace(torque_rounding="nearest")
+
+
 def _write(tmp_path, data=None, text=None):
     f = tmp_path / "g.toml"
     f.write_text(text if text is not None else tomli_w.dumps(data))
@@ -93,6 +101,9 @@ def _mutations(base):
         (setv(2.5, "controller", "fk_iterations"), r"fk_iterations must be a positive integer"),
         (setv("yes", "controller", "friction_compensation"),
          r"friction_compensation must be true or false, got 'yes'"),
+        (setv("dither", "controller", "torque_rounding"),
+         r"torque_rounding must be one of \('nearest', 'error_feedback'\), got 'dither'"),
+        (setv(1, "controller", "torque_rounding"), r"controller.torque_rounding must be a string"),
         (drop("validity", "parallel_margin"), r"missing key 'parallel_margin' in \[validity\]"),
         (setv([1.0, 1.0, 1.0], "validity", "test_load"), r"test_load: expected shape \(4,\)"),
         (drop("schema"), r"not a gains file"),

@@ -30,8 +30,11 @@ def test_spec_controller_load_and_stiffness(tmp_path):
     assert load_spec(f).velocity_cutoff_hz is None
     f.write_text('[tune]\nvelocity_cutoff_hz = 25.0\nvelocity = "jacobian"\n')
     cfg = load_spec(f).controller_config()
-    assert (cfg.cutoff_hz, cfg.velocity, cfg.structure) == (25.0, "jacobian", "predicted")
-    assert cfg.friction_compensation  # the default
+    assert (cfg.cutoff_hz, cfg.velocity, cfg.structure) == (25.0, "jacobian", "predicted_rate")
+    assert cfg.friction_compensation and cfg.torque_rounding == "error_feedback"  # the defaults
+    f.write_text('[tune]\ntorque_rounding = "stochastic"\n')
+    with pytest.raises(ValueError, match="torque_rounding must be one of"):
+        load_spec(f)
     f.write_text("[tune]\nfriction_compensation = false\n")
     assert not load_spec(f).controller_config().friction_compensation
     f.write_text("[tune]\nfriction_compensation = 1\n")

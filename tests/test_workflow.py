@@ -25,14 +25,14 @@ def _spec_file(tmp_path):
 def test_ragnar_tune_and_sweep_end_to_end(tmp_path, capsys, params):
     spec = _spec_file(tmp_path)
     out = tmp_path / "out"
-    assert main(["tune", "--spec", str(spec), "--out", str(out), "--controller", "predicted"]) == 0
+    assert main(["tune", "--spec", str(spec), "--out", str(out), "--controller", "predicted_rate"]) == 0
     text = capsys.readouterr().out
     assert "report" in text and "tuned" in text and "worst" in text and "region:" in text
     gf = load_gains(out / "gains.toml")
     assert gf.gains.damping_law == "scheduled" and gf.control_period_s == 0.002
     assert gf.delays_s == (0.0, 0.002, 0.004)
     s = load_spec(spec)
-    assert gf.controller == s.replace(controller="predicted").controller_config()
+    assert gf.controller == s.replace(controller="predicted_rate").controller_config()
     assert (gf.serial_margin, gf.parallel_margin) == (s.serial_margin, s.parallel_margin)
     assert gf.test_load == tuple(abs(w) for w in s.wrench)
     assert gf.compensated_delay_s == s.compensated_delay_s
