@@ -8,7 +8,9 @@
                [--velocity-cutoff-hz HZ] [--compensated-delay-ms MS]
 
 The controller is the gains file's (``[controller]``: structure, velocity source and low-pass,
-compensated delay, friction compensation with the ``--params`` model's friction); ``--velocity-cutoff-hz`` and ``--compensated-delay-ms`` override it, with a
+compensated delay, friction compensation with the ``--params`` model's friction, the torque rounding: with
+``error_feedback`` the residual of each per-mille rounding goes into the next request); ``--velocity-cutoff-hz`` and
+``--compensated-delay-ms`` override it, with a
 warning that the run is not the verified design. The runner enforces the file's validity: the
 workspace box, the singularity margins (a pose estimate below them trips, a start pose below
 them is never enabled) and, on paced runs, the verified delays (the measured SYNC-to-torque

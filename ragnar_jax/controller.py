@@ -2,7 +2,9 @@
 
     tau = J^T (h_hat + g_hat + K_v (z_dot_ref - z_dot_hat) + K_p e)  [+ f_hat(theta_dot_hat)]
 
-(the bracket: `ControllerConfig.friction_compensation`, the model's joint friction.)
+(the bracket: `ControllerConfig.friction_compensation`, the model's joint friction.) Where the
+law is evaluated is `ControllerConfig.structure` (STRUCTURES); how its torque becomes a per-mille
+command, `torque_request` (TORQUE_ROUNDINGS).
 
 A pure function of its state: `ControllerState` holds everything the report's MATLAB
 `persistent` variables held (the last estimate, which also warm-starts FK, and the previous
