@@ -8,7 +8,8 @@ command, `torque_request` (TORQUE_ROUNDINGS).
 
 A pure function of its state: `ControllerState` holds everything the report's MATLAB
 `persistent` variables held (the last estimate, which also warm-starts FK, and the previous
-sample for the velocity estimate), and `simulate` carries it through `lax.scan`. Arrays are
+sample for the velocity estimate) and what the last torque rounding left over, and `simulate`
+carries it through `lax.scan`. Arrays are
 in the structure-of-arrays layout, (4, B) per joint or axis.
 """
 
@@ -261,7 +262,7 @@ def rate_compensated_damping(kv, kp, mass, delay, lag: float, hold: float):
     """Diagonal damping K_v' for a rate estimate late by delay + lag + hold (s).
 
     A damping force on a rate late by s acts like -K_v s z_ddot: the mass it sees is
-    M - K_v s (and the predicted spring's K tau (tau / 2 + lag)), so a later rate gives a
+    M - K_v s (less the predicted spring's K delay (delay / 2 + lag)), so a later rate gives a
     better damped, slower step. K_v' keeps K_v^2 / M_eff (the damping ratio squared times
     4 K) what it is at delay 0: K_v'^2 + c (delay + lag + hold) K_v' - c (M - K delay
     (delay / 2 + lag)) = 0, c = K_v^2 / (M - K_v (lag + hold)); K_v' = K_v at delay 0.
