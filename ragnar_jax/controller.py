@@ -258,20 +258,23 @@ def velocity_lag(config: ControllerConfig, period: float) -> float:
     return lag
 
 
-def rate_compensated_damping(kv, kp, mass, delay, lag: float, hold: float):
+def rate_compensated_damping(kv, kp, mass, delay, lag: float, hold: float, friction=0.0):
     """Diagonal damping K_v' for a rate estimate late by delay + lag + hold (s).
 
     A damping force on a rate late by s acts like -K_v s z_ddot: the mass it sees is
     M - K_v s (less the predicted spring's K delay (delay / 2 + lag)), so a later rate gives a
-    better damped, slower step. K_v' keeps K_v^2 / M_eff (the damping ratio squared times
-    4 K) what it is at delay 0: K_v'^2 + c (delay + lag + hold) K_v' - c (M - K delay
-    (delay / 2 + lag)) = 0, c = K_v^2 / (M - K_v (lag + hold)); K_v' = K_v at delay 0.
-    kv, kp, mass (4, B) or broadcastable; delay (B,) or a scalar.
+    better damped, slower step; friction compensated at that rate adds B s, B = `friction` the
+    task-space slope diag(J^-T F' J^-1) of the compensated friction. K_v' keeps K_v^2 / M_eff
+    (the damping ratio squared times 4 K) what it is at delay 0: K_v'^2 + c (delay + lag +
+    hold) K_v' - c (M + B (delay + lag + hold) - K delay (delay / 2 + lag)) = 0,
+    c = K_v^2 / (M - (K_v - B) (lag + hold)); K_v' = K_v at delay 0.
+    kv, kp, mass, friction (4, B) or broadcastable; delay (B,) or a scalar.
     """
     floor = 0.1 * mass  # the expansion is meaningless past it; keeps the root real
-    c = kv * kv / jnp.maximum(mass - kv * (lag + hold), floor)
+    c = kv * kv / jnp.maximum(mass - (kv - friction) * (lag + hold), floor)
     b = c * (delay + lag + hold)
-    q = jnp.maximum(mass - kp * delay * (0.5 * delay + lag), floor)
+    q = jnp.maximum(mass + friction * (delay + lag + hold) - kp * delay * (0.5 * delay + lag),
+                    floor)
     # the root is K_v at delay 0 up to rounding; the law there is today's to the bit
     return jnp.where(delay == 0, kv, 2.0 * c * q / (b + jnp.sqrt(b * b + 4.0 * c * q)))
 
@@ -331,18 +334,24 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
     rate = -vel if reference_velocity is None else reference_velocity - vel  # z_dot_ref - z_dot_hat
     diag = soa_model.stack_rows([tm.mass[(k, k)] for k in range(4)])
     lag, hold = velocity_lag(config, period), 0.5 * period
+    fric = 0.0
+    if rated and config.friction_compensation:  # diag(J^-T F' J^-1)
+        slope = soa_model.friction_slope(params, tm.theta_dot)
+        fric = soa_model.stack_rows([sum(tm.inv_jac[k][i] ** 2 * slope[i] for i in range(4))
+                                     for k in range(4)])
     if law == "modal":
         kv = modal_damping_entries(tm.mass, [kp[k] for k in range(4)], zeta[0])
         if rated:  # each row and column scaled by the square root of its diagonal's ratio
             kd = soa_model.stack_rows([kv[k][k] for k in range(4)])
-            r = jnp.sqrt(rate_compensated_damping(kd, kp, diag, compensated_delay, lag, hold) / kd)
+            r = jnp.sqrt(rate_compensated_damping(kd, kp, diag, compensated_delay, lag, hold, fric)
+                         / kd)
             kv = [[kv[i][j] * r[i] * r[j] for j in range(4)] for i in range(4)]
         damp = [kv[i][0] * rate[0] + kv[i][1] * rate[1] + kv[i][2] * rate[2] + kv[i][3] * rate[3]
                 for i in range(4)]
     else:
         kv = damping_gains(law, kp, zeta, mass_home, diag)
         if rated:
-            kv = rate_compensated_damping(kv, kp, diag, compensated_delay, lag, hold)
+            kv = rate_compensated_damping(kv, kp, diag, compensated_delay, lag, hold, fric)
         damp = kv * rate
     comp = ([tm.coriolis[k] + gravity[k] for k in range(4)] if feedforward is None
             else [feedforward[k] for k in range(4)])

@@ -272,6 +272,13 @@ def friction(params: RobotParams, theta_dot):
             + f.viscous[i] * w for i, w in zip(ARMS, theta_dot)]
 
 
+def friction_slope(params: RobotParams, theta_dot):
+    """d friction / d theta_dot per arm (N m s/rad) at the joint rates `theta_dot[i]`."""
+    f = params.friction
+    return [f.coulomb[i] * f.rate * jnp.exp(-f.rate * jnp.abs(w)) + f.viscous[i]
+            for i, w in zip(ARMS, theta_dot)]
+
+
 def acceleration(params: RobotParams, ar: Arms, z, zd, tau, wrench, with_friction=True):
     """z_ddot, 4 x (B,), and the smallest IK discriminant (B,).
 

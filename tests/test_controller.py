@@ -85,10 +85,11 @@ def test_each_structure_is_the_report_law_when_the_compensated_delay_is_zero(par
     assert np.max(np.abs(moved - today)) > 1e-4  # a delay does change the law
 
 
-def test_rate_compensated_damping_keeps_the_damping_ratio_on_the_mass_a_late_rate_leaves():
-    """K_v'^2 / M_eff(K_v', tau) = K_v^2 / M_eff(K_v, 0), M_eff(k, tau) = M - k (tau + lag +
-    hold) - K tau (tau / 2 + lag): the delay-0 damping ratio at every compensated delay, and
-    less damping for a later rate."""
+@pytest.mark.parametrize("friction", [0.0, 0.8])
+def test_rate_compensated_damping_keeps_the_damping_ratio_on_the_mass_a_late_rate_leaves(friction):
+    """K_v'^2 / M_eff(K_v', tau) = K_v^2 / M_eff(K_v, 0), M_eff(k, tau) = M - (k - B) (tau + lag
+    + hold) - K tau (tau / 2 + lag), B the compensated friction's slope: the delay-0 damping
+    ratio at every compensated delay, and less damping for a later rate."""
     from ragnar_jax.controller import rate_compensated_damping
 
     kp = np.array([27.0, 26.0, 25.0, 0.4])[:, None]
@@ -96,8 +97,9 @@ def test_rate_compensated_damping_keeps_the_damping_ratio_on_the_mass_a_late_rat
     kv = 2 * 0.65 * np.sqrt(kp * mass)
     lag, hold = 0.0064, 0.001
     tau = np.array([0.0, 0.005, 0.02])
-    got = np.asarray(rate_compensated_damping(kv, kp, mass, tau, lag, hold))
-    m_eff = lambda k, t: mass - k * (t + lag + hold) - kp * t * (t / 2 + lag)  # noqa: E731
+    fric = friction * np.array([1.0, 1.0, 1.0, 0.001])[:, None]
+    got = np.asarray(rate_compensated_damping(kv, kp, mass, tau, lag, hold, fric))
+    m_eff = lambda k, t: mass - (k - fric) * (t + lag + hold) - kp * t * (t / 2 + lag)  # noqa: E731
     np.testing.assert_allclose(got ** 2 / m_eff(got, tau), np.broadcast_to(kv ** 2 / m_eff(kv, 0.0), got.shape),
                                rtol=1e-10)
     np.testing.assert_array_equal(got[:, 0], kv[:, 0])
@@ -126,6 +128,18 @@ def test_predicted_gravity_is_gravity_at_the_predicted_pose(params):
     jac = np.asarray(task_jacobian(params, pose)[0])
     # tau = J^T f with z_dot = J theta_dot: the change of the task force maps through J^T
     np.testing.assert_allclose(moved - today, jac.T @ (g(pose + tau_c * vel) - g(pose)), rtol=1e-6, atol=1e-9)
+
+
+def test_friction_slope_is_the_derivative_of_the_friction(params):
+    import jax
+
+    from ragnar_jax import soa_model
+    from ragnar_jax.params import with_report_friction
+
+    rough = with_report_friction(params)
+    w = jnp.array([0.05, -0.3, 2.0, -0.01])
+    _, dfdw = jax.jvp(lambda v: jnp.stack(soa_model.friction(rough, list(v))), (w,), (jnp.ones(4),))
+    np.testing.assert_allclose(np.stack(soa_model.friction_slope(rough, list(w))), dfdw, rtol=1e-12)
 
 
 def test_friction_compensation_adds_the_models_friction_at_the_estimated_joint_rates(params):
