@@ -185,3 +185,26 @@ def test_error_feedback_commands_average_to_the_requests(params):
     for c, rounded in ((cfg, False), (ControllerConfig(), True)):
         same, request = torque_request(drive, c, state, tau, rounded)
         assert same is state and request is tau
+
+
+def test_predicted_rate_keeps_the_overshoot_over_the_delay(params):
+    """Steps on x, y and phi at 0 and 20 ms of delay, each compensated, ideal sensors: with the
+    damping acting on a rate 20 ms late, `predicted` loses 2-3 points of overshoot (a better
+    damped step); `predicted_rate` keeps it within a point."""
+    from ragnar_jax.simulate import simulate_batch, stack_scenarios, step_scenario
+
+    gains = Gains(np.array([27.8, 25.8, 27.2, 0.395]), np.array([0.67, 0.69, 0.69, 0.64]), "scheduled")
+    pose = (-0.07, 0.0, -0.45, 0.0)
+    steps = [(0, 0.5), (1, -0.5), (3, 0.04)]
+    scn = stack_scenarios([step_scenario(pose, np.eye(4)[a] * w, measurement_delay=d, compensated_delay=d,
+                                         max_delay=0.02, duration=1.2, record_every=600)
+                           for a, w in steps for d in (0.0, 0.02)])
+    change = {}
+    for structure in ("predicted", "predicted_rate"):
+        run = simulate_batch(params, gains, scn, config=ControllerConfig(structure=structure, cutoff_hz=25.0))
+        assert not np.any(np.asarray(run.diverged))
+        os_ = [np.asarray(run.dz_max[i, a] if w > 0 else -run.dz_min[i, a]) / (abs(w) / gains.kp[a]) - 1
+               for i, (a, w) in enumerate(s for s in steps for _ in (0, 1))]
+        change[structure] = np.array(os_[1::2]) - np.array(os_[0::2])
+    assert np.all(change["predicted"] < -0.015)
+    assert np.all(np.abs(change["predicted_rate"]) < 0.01)
