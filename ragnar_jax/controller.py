@@ -333,26 +333,25 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
     err = err.at[3].set(wrap(err[3]))
     rate = -vel if reference_velocity is None else reference_velocity - vel  # z_dot_ref - z_dot_hat
     diag = soa_model.stack_rows([tm.mass[(k, k)] for k in range(4)])
-    lag, hold = velocity_lag(config, period), 0.5 * period
-    fric = 0.0
-    if rated and config.friction_compensation:  # diag(J^-T F' J^-1)
-        slope = soa_model.friction_slope(params, tm.theta_dot)
-        fric = soa_model.stack_rows([sum(tm.inv_jac[k][i] ** 2 * slope[i] for i in range(4))
-                                     for k in range(4)])
+    if rated:  # the diagonal damping re-solved for the late rate (`rate_compensated_damping`)
+        fric = 0.0
+        if config.friction_compensation:  # diag(J^-T F' J^-1)
+            slope = soa_model.friction_slope(params, tm.theta_dot)
+            fric = soa_model.stack_rows([sum(tm.inv_jac[k][i] ** 2 * slope[i] for i in range(4))
+                                         for k in range(4)])
+        late = lambda kv: rate_compensated_damping(  # noqa: E731
+            kv, kp, diag, compensated_delay, velocity_lag(config, period), 0.5 * period, fric)
     if law == "modal":
         kv = modal_damping_entries(tm.mass, [kp[k] for k in range(4)], zeta[0])
         if rated:  # each row and column scaled by the square root of its diagonal's ratio
             kd = soa_model.stack_rows([kv[k][k] for k in range(4)])
-            r = jnp.sqrt(rate_compensated_damping(kd, kp, diag, compensated_delay, lag, hold, fric)
-                         / kd)
+            r = jnp.sqrt(late(kd) / kd)
             kv = [[kv[i][j] * r[i] * r[j] for j in range(4)] for i in range(4)]
         damp = [kv[i][0] * rate[0] + kv[i][1] * rate[1] + kv[i][2] * rate[2] + kv[i][3] * rate[3]
                 for i in range(4)]
     else:
         kv = damping_gains(law, kp, zeta, mass_home, diag)
-        if rated:
-            kv = rate_compensated_damping(kv, kp, diag, compensated_delay, lag, hold, fric)
-        damp = kv * rate
+        damp = (late(kv) if rated else kv) * rate
     comp = ([tm.coriolis[k] + gravity[k] for k in range(4)] if feedforward is None
             else [feedforward[k] for k in range(4)])
     force = [comp[k] + damp[k] + kp[k] * err[k] for k in range(4)]
