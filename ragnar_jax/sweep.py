@@ -17,6 +17,7 @@ On a CPU, `XLA_FLAGS=--xla_force_host_platform_device_count=N` splits one host i
 from __future__ import annotations
 
 import math
+from typing import Callable, NamedTuple
 
 import jax
 import numpy as np
@@ -51,18 +52,15 @@ def _pad(tree, n):
     return jax.tree_util.tree_map(pad, tree)
 
 
-def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
-          controller_params: RobotParams | None = None,
-          config: ControllerConfig = ControllerConfig(), chunk: int = 4096,
-          devices=None, progress: bool | None = None, dtype=None) -> Trajectory:
-    """Run every scenario (leaves with a leading axis N) under `gains`.
+class _Plan(NamedTuple):
+    """What `sweep` and `precompile` run: N, the chunk count, chunk i's arguments of
+    `closed_loop_jit` (padded and sharded) by index."""
+    n: int
+    n_chunks: int
+    chunk_args: Callable  # i -> the arguments of closed_loop_jit for chunk i
 
-    gains kp / zeta are (4,) for all scenarios or (N, 4), one row per scenario (use
-    `product` for every gains-scenario pair). Returns a Trajectory of numpy arrays with
-    leading axis N. chunk is rounded up to a multiple of the device count. dtype=float32
-    runs the whole simulation in single precision (faster; the benchmark `bench_sweep`
-    compares its overshoots with float64), default float64.
-    """
+
+def _plan(params, gains, scenarios, controller_params, config, chunk, devices, dtype) -> _Plan:
     check_inputs(gains, scenarios)
     cparams = params if controller_params is None else controller_params
     n = batch_size(scenarios)
@@ -80,23 +78,52 @@ def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
     real = np.float64 if dtype is None else dtype
     gains_all = Gains(np.asarray(gains.kp, real), np.asarray(gains.zeta, real),
                       gains.damping_law)
-    n_chunks = math.ceil(n / size)
     friction = has_friction(params)
-    show = n_chunks > 1 if progress is None else progress
+
+    def chunk_args(i):
+        sl = slice(i * size, min(n, (i + 1) * size))
+        part = shard(_pad(_take(scenarios, sl), size))
+        g = shard(_pad(_take(gains_all, sl), size)) if per_row else gains_all
+        return params, cparams, g, part, config, friction
+
+    return _Plan(n, math.ceil(n / size), chunk_args)
+
+
+def sweep(params: RobotParams, gains: Gains, scenarios: Scenario, *,
+          controller_params: RobotParams | None = None,
+          config: ControllerConfig = ControllerConfig(), chunk: int = 4096,
+          devices=None, progress: bool | None = None, dtype=None) -> Trajectory:
+    """Run every scenario (leaves with a leading axis N) under `gains`.
+
+    gains kp / zeta are (4,) for all scenarios or (N, 4), one row per scenario (use
+    `product` for every gains-scenario pair). Returns a Trajectory of numpy arrays with
+    leading axis N. chunk is rounded up to a multiple of the device count. dtype=float32
+    runs the whole simulation in single precision (faster; the benchmark `bench_sweep`
+    compares its overshoots with float64), default float64.
+    """
+    plan = _plan(params, gains, scenarios, controller_params, config, chunk, devices, dtype)
+    show = plan.n_chunks > 1 if progress is None else progress
     outs = []
     from tqdm.auto import tqdm
 
-    for i in tqdm(range(n_chunks), desc="sweep", unit="chunk", disable=not show):
-        sl = slice(i * size, min(n, (i + 1) * size))
-        part = shard(_pad(_take(scenarios, sl), size))
-        g = gains_all
-        if per_row:
-            g = shard(_pad(_take(gains_all, sl), size))
-        traj = closed_loop_jit(params, cparams, g, part, config, friction)  # sharded by its inputs
+    for i in tqdm(range(plan.n_chunks), desc="sweep", unit="chunk", disable=not show):
+        traj = closed_loop_jit(*plan.chunk_args(i))  # sharded by its inputs
         outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x), traj))
-    keep = lambda xs: np.concatenate(xs, axis=0)[:n]  # noqa: E731
+    keep = lambda xs: np.concatenate(xs, axis=0)[:plan.n]  # noqa: E731
     fields = {k: keep([o._asdict()[k] for o in outs]) for k in Trajectory._fields if k != "t"}
     return Trajectory(t=np.asarray(outs[0].t), **fields)
+
+
+def precompile(params: RobotParams, gains: Gains, scenarios: Scenario, *,
+               controller_params: RobotParams | None = None,
+               config: ControllerConfig = ControllerConfig(), chunk: int = 4096,
+               devices=None, dtype=None) -> None:
+    """Compile what `sweep` with the same arguments runs, without running it: a later `sweep`
+    of the same shapes, dtypes and static settings (the gains' values and the scenarios'
+    may differ) reuses the compiled chunk. XLA compiles on one core and releases the GIL,
+    so a thread can compile a sweep while another core works."""
+    plan = _plan(params, gains, scenarios, controller_params, config, chunk, devices, dtype)
+    closed_loop_jit.lower(*plan.chunk_args(0)).compile()
 
 
 def product(gains: Gains, scenarios: Scenario):

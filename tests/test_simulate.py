@@ -11,7 +11,7 @@ import ragnar_jax as rj
 from ragnar_jax import metrics
 from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.simulate import Status, simulate, simulate_batch, stack_scenarios, step_scenario
-from ragnar_jax.sweep import product, sweep
+from ragnar_jax.sweep import precompile, product, sweep
 
 HOME = np.array([0.0, 0.0, -0.45, 0.0])
 POSE = np.array([0.1, -0.1, -0.4, 0.1])
@@ -164,6 +164,30 @@ def test_sweep_chunks_and_pads(params):
     np.testing.assert_allclose(both.pose[:3], full.pose, rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="rows for"):
         sweep(params, Gains(np.ones((2, 4)), np.ones((2, 4))), stacked)
+
+
+_COMPILE_EVENTS: list = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda name, secs, **kw: _COMPILE_EVENTS.append(name) if name.startswith("/jax/core/compile/")
+    else None)
+
+
+def test_precompile_leaves_the_sweep_nothing_to_compile(params):
+    # a duration no other test uses, so the first trace of this shape is precompile's
+    def scenarios(poses, w):
+        return stack_scenarios([step_scenario(q, w, duration=0.038) for q in poses])
+
+    _COMPILE_EVENTS.clear()
+    precompile(params, GAINS, scenarios([HOME, POSE, HOME], [0.2, 0.0, 0.0, 0.0]), chunk=2)
+    assert "/jax/core/compile/jaxpr_trace_duration" in _COMPILE_EVENTS
+    # other values of the same shapes: the sweep traces and compiles nothing
+    other = scenarios([POSE, HOME, POSE], [0.0, -0.2, 0.1, 0.0])
+    gains = Gains(2 * GAINS.kp, np.full(4, 0.5), GAINS.damping_law)
+    _COMPILE_EVENTS.clear()
+    got = sweep(params, gains, other, chunk=2, progress=False)
+    assert _COMPILE_EVENTS == []
+    want = simulate_batch(params, gains, other)
+    np.testing.assert_allclose(got.pose, np.asarray(want.pose), rtol=1e-12, atol=1e-12)
 
 
 SHARD_SCRIPT = r"""
