@@ -29,6 +29,7 @@ delay mismatch beside it.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 from typing import NamedTuple
 
@@ -42,7 +43,7 @@ import ragnar_jax as rj
 from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.integrate import has_friction
 from ragnar_jax.simulate import Scenario, closed_loop
-from ragnar_jax.sweep import batch_sharding, sweep
+from ragnar_jax.sweep import batch_sharding, precompile, sweep
 from ragnar_jax.workspace import reachable_poses
 
 from .journals import REPORT_SIGNS
@@ -68,6 +69,7 @@ class TuneResult(NamedTuple):
     ideal_metrics: dict  # the same held-out set with ideal sensors
     mismatch_metrics: dict  # the deployed chain with the actual delay off by +- the mismatch
     smallest_load: np.ndarray  # (4,) N, N, N, N m; inf where no tried load holds
+    baseline_metrics: dict | None = None  # the `baseline` gains on the held-out set
 
 
 def step_reach(spec: TuneSpec) -> np.ndarray:
@@ -352,9 +354,7 @@ def metrics_on_sets(params, gains: Gains, sets, spec: TuneSpec,
     """`metrics_on_set` on each of several scenario sets with the same static settings, in one
     sweep (one compilation)."""
     config = spec.controller_config() if config is None else config
-    scn = concat_sets(sets).scenarios
-    n = len(scn.start_pose)
-    chunk = math.ceil(n / math.ceil(n / 4096))  # the fewest chunks of at most 4096, least padding
+    scn, chunk = _sweep_of(sets)
     traj = sweep(params, gains, scn, config=config, progress=progress, chunk=chunk)
     out, start = [], 0
     for sset in sets:
@@ -363,6 +363,23 @@ def metrics_on_sets(params, gains: Gains, sets, spec: TuneSpec,
         part = traj._replace(**{k: v[sl] for k, v in traj._asdict().items() if k != "t"})
         out.append(_summary(params, gains, sset, spec, part))
     return out
+
+
+def _sweep_of(sets) -> tuple:
+    """The scenarios of sets taken together, and the chunk size they run in: the fewest
+    chunks of at most 4096, with the least padding."""
+    scn = concat_sets(sets).scenarios
+    n = len(scn.start_pose)
+    return scn, math.ceil(n / math.ceil(n / 4096))
+
+
+def precompile_sets(params, gains: Gains, sets, spec: TuneSpec,
+                    config: ControllerConfig | None = None) -> None:
+    """Compile the sweep `metrics_on_sets` runs on these sets, for gains of this shape and
+    law (their values do not matter), without running it."""
+    config = spec.controller_config() if config is None else config
+    scn, chunk = _sweep_of(sets)
+    precompile(params, gains, scn, config=config, chunk=chunk)
 
 
 def _summary(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec, traj) -> dict:
@@ -465,22 +482,44 @@ class Verification(NamedTuple):
     extra: list  # metrics of the extra sets, in order
 
 
-def verify(params, gains: Gains, spec: TuneSpec, train_poses, config=None,
-           progress: bool = False, extra=()) -> Verification:
-    """The held-out check: the deployed chain (exact rounding), ideal sensors, and the delay
-    mismatch, on the same held-out poses and delays. `extra` sets (the spec's chain, recorded,
-    as `scenario_set(..., record=True)` makes them) run in the same sweep."""
-    held = heldout_set(params, spec, train_poses)
-    sets = [held]
+def verification_sets(params, spec: TuneSpec, train_poses) -> tuple:
+    """The sets `verify` runs: (the held-out set and its delay mismatches on the spec's chain,
+    the held-out set on ideal sensors; None when the spec's chain is ideal)."""
+    chain = [heldout_set(params, spec, train_poses)]
     if spec.delay_mismatch_s > 0:
-        sets += [heldout_set(params, spec, train_poses, mismatch=m)
-                 for m in (spec.delay_mismatch_s, -spec.delay_mismatch_s)]
-    got = metrics_on_sets(params, gains, sets + list(extra), spec, config, progress)
-    got, more = got[:len(sets)], got[len(sets):]
-    ideal = metrics_on_set(params, gains, heldout_set(params, spec, train_poses, quantise=False),
-                           spec, config, progress) if spec.quantise else got[0]
+        chain += [heldout_set(params, spec, train_poses, mismatch=m)
+                  for m in (spec.delay_mismatch_s, -spec.delay_mismatch_s)]
+    ideal = heldout_set(params, spec, train_poses, quantise=False) if spec.quantise else None
+    return chain, ideal
+
+
+def _sweeps(sets: tuple, extra) -> list:
+    """The sweeps of `verify`, each a list of sets that run together."""
+    chain, ideal = sets
+    return [chain + list(extra)] + ([[ideal]] if ideal is not None else [])
+
+
+def precompile_verification(params, gains: Gains, spec: TuneSpec, sets: tuple, config=None,
+                            extra=()) -> None:
+    """Compile every sweep `verify` runs, for gains of this shape and law; a thread can do
+    it while the tuner trains (see `precompile_sets`)."""
+    for group in _sweeps(sets, extra):
+        precompile_sets(params, gains, group, spec, config)
+
+
+def verify(params, gains: Gains, spec: TuneSpec, sets: tuple, config=None,
+           progress: bool = False, extra=()) -> Verification:
+    """The held-out check on `verification_sets`: the deployed chain (exact rounding), ideal
+    sensors, and the delay mismatch, on the same held-out poses and delays. `extra` sets (the
+    spec's chain, recorded, as `scenario_set(..., record=True)` makes them) run in the same
+    sweep."""
+    chain, ideal_set = sets
+    got = metrics_on_sets(params, gains, _sweeps(sets, extra)[0], spec, config, progress)
+    got, more = got[:len(chain)], got[len(chain):]
+    ideal = (metrics_on_set(params, gains, ideal_set, spec, config, progress)
+             if ideal_set is not None else got[0])
     mismatch = merge_metrics(got[1:]) if len(got) > 1 else merge_metrics(got[:1])
-    return Verification(held, got[0], ideal, mismatch, more)
+    return Verification(chain[0], got[0], ideal, mismatch, more)
 
 
 def load_sets(spec: TuneSpec, poses) -> tuple:
@@ -523,16 +562,53 @@ def first_poses(m: dict, n_rows: int) -> dict:
 # ---------------------------------------------------------------- the tuner
 
 def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig | None = None,
-         progress: bool = True, load_search: bool = True) -> TuneResult:
+         progress: bool = True, load_search: bool = True, baseline: tuple | None = None
+         ) -> TuneResult:
     """Find kp and zeta for uniform overshoot; verify on a held-out set with exact metrics
     (the deployed chain, ideal sensors and the delay mismatch), and find the smallest load
-    that holds (`load_search`; else inf). config defaults to the spec's controller."""
-    from tqdm.auto import tqdm
-
+    that holds (`load_search`; else inf). config defaults to the spec's controller.
+    baseline (gains, config), e.g. the report's gains under today's controller: scored on
+    the same held-out set and chain, into `baseline_metrics`."""
     spec = spec.check()
     config = spec.controller_config() if config is None else config
     train_poses = sample_poses(params, spec, spec.poses, seed=spec.seed)
     train = training_set(spec, train_poses)
+    sets = verification_sets(params, spec, train_poses)
+    extra = [scenario_set(spec, train_poses, list(spec.delays_s), record=True)]
+    sub = heldout_poses(params, spec, train_poses)[: spec.load_poses]
+    scales, loads = load_sets(spec, sub) if load_search else ([], [])
+    extra += loads
+    # XLA compiles the training's objective on one core: meanwhile a thread scores the
+    # baseline, which needs nothing of the tune, and compiles the verification's sweeps
+    # (they need the gains' shape, not their values). The baseline goes first: a run holds
+    # the devices, so it must be done before the training's steps start.
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="beside-training")
+    like = Gains(np.ones(4), np.full(4, 0.7), spec.damping_law)  # any values of this shape
+    ahead = [pool.submit(metrics_on_set, params, baseline[0], sets[0][0], spec, baseline[1])
+             if baseline is not None else None,
+             pool.submit(precompile_verification, params, like, spec, sets, config, extra)]
+    try:
+        gains, history = _train(params, spec, train, config, progress)
+        base, _ = [f.result() if f is not None else None for f in ahead]  # re-raises
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+    check = verify(params, gains, spec, sets, config, progress, extra)
+    train_metrics = check.extra[0]
+    load = np.full(4, np.inf)
+    if load_search:
+        rows = len(sub) * len(heldout_delays(spec)) * len(spec.axes)
+        by_scale = dict(zip(scales, check.extra[1:]))
+        by_scale[1.0] = first_poses(check.deployed, rows)  # the held-out poses come first
+        load = smallest_load(spec, by_scale)
+    return TuneResult(gains, history, train_metrics, check.deployed, spec, check.heldout,
+                      check.ideal, check.mismatch, load, base)
+
+
+def _train(params, spec: TuneSpec, train: ScenarioSet, config: ControllerConfig,
+           progress: bool) -> tuple:
+    """The optimiser's loop on the training set: (the best gains, the history)."""
+    from tqdm.auto import tqdm
+
     tr = transform_for(spec)
     value_and_grad = make_objective(params, spec, train, config)
     u = jnp.asarray(tr.inverse(spec.initial_kp(), spec.initial_zeta()))
@@ -561,20 +637,8 @@ def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig | None
         u = optax.apply_updates(u, updates)
     bar.close()
     g = tr.gains(best[1])
-    gains = Gains(np.asarray(g.kp, np.float64), np.asarray(g.zeta, np.float64), spec.damping_law)
-    train_rec = scenario_set(spec, train_poses, list(spec.delays_s), record=True)
-    sub = heldout_poses(params, spec, train_poses)[: spec.load_poses]
-    scales, loads = load_sets(spec, sub) if load_search else ([], [])
-    check = verify(params, gains, spec, train_poses, config, progress, [train_rec] + loads)
-    train_metrics = check.extra[0]
-    load = np.full(4, np.inf)
-    if load_search:
-        rows = len(sub) * len(heldout_delays(spec)) * len(spec.axes)
-        by_scale = dict(zip(scales, check.extra[1:]))
-        by_scale[1.0] = first_poses(check.deployed, rows)  # the held-out poses come first
-        load = smallest_load(spec, by_scale)
-    return TuneResult(gains, history, train_metrics, check.deployed, spec, check.heldout,
-                      check.ideal, check.mismatch, load)
+    return (Gains(np.asarray(g.kp, np.float64), np.asarray(g.zeta, np.float64),
+                  spec.damping_law), history)
 
 
 def summary_row(name: str, gains: Gains, m: dict) -> dict:

@@ -111,10 +111,10 @@ def run_tune(params, spec: TuneSpec, out: Path, command: str, progress: bool = T
 def tune_and_write(params, spec: TuneSpec, out: Path, command: str, progress: bool = True):
     """`run_tune`, returning (the summary, the TuneResult)."""
     out.mkdir(parents=True, exist_ok=True)
-    res = tune(params, spec, progress=progress)
     report = Gains.report()
     # the report's gains under today's controller, on the same held-out chain
-    base = metrics_on_set(params, report, res.heldout, spec, ControllerConfig())
+    res = tune(params, spec, progress=progress, baseline=(report, ControllerConfig()))
+    base = res.baseline_metrics
     rows = [summary_row("report", report, base),
             summary_row("tuned", res.gains, res.heldout_metrics),
             summary_row("tuned, ideal", res.gains, res.ideal_metrics),

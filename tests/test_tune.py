@@ -3,8 +3,9 @@
 import numpy as np
 
 from design.spec import TuneSpec, closed_form_zeta
-from design.tune import (heldout_set, sample_poses, scenario_set, smallest_load, training_set,
-                         tune)
+from design.tune import (heldout_set, metrics_on_set, sample_poses, scenario_set, smallest_load,
+                         training_set, tune)
+from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.dynamics import dynamics_terms
 
 HOME = np.array([0.0, 0.0, -0.45, 0.0])
@@ -45,8 +46,13 @@ def test_same_seed_same_gains_and_heldout_is_new(params):
     before = loss_and_gradient._cache_size()
     a = tune(params, spec, progress=False)
     compiled = loss_and_gradient._cache_size()
-    b = tune(params, spec, progress=False)
+    b = tune(params, spec, progress=False, baseline=(Gains.report(), ControllerConfig()))
     assert compiled - before <= 1 and loss_and_gradient._cache_size() == compiled  # compiled once
+    # the baseline, scored beside the training, is the report's gains on the same held-out runs
+    assert a.baseline_metrics is None
+    want = metrics_on_set(params, Gains.report(), b.heldout, spec, ControllerConfig())
+    np.testing.assert_array_equal(b.baseline_metrics["overshoot"], want["overshoot"])
+    assert b.baseline_metrics["worst_abs_error"] == want["worst_abs_error"]
     np.testing.assert_array_equal(a.gains.kp, b.gains.kp)
     np.testing.assert_array_equal(a.gains.zeta, b.gains.zeta)
     np.testing.assert_array_equal(a.smallest_load, b.smallest_load)
