@@ -12,7 +12,8 @@ limit and not settling within the horizon (final error outside the 2 % band).
 
 Gradients: forward mode, so the memory does not grow with the horizon, where reverse mode
 would store every step (or need checkpointing and a second pass). Every scenario runs under
-its own copy of the parameters, so a jvp gives each run its own tangent: by default
+its own copy of the parameters, once per tangent, so one jvp gives each run its own
+tangents: by default
 (`gradient = "axis"`) two, the stepped axis's kp and zeta, which leaves out how a step on one
 axis depends on the other axes' gains (the diagonal law couples them only through M_z) and
 costs two tangents instead of eight; `gradient = "full"` is one tangent per parameter, exact. The optimiser is optax: Adam with gradient clipping inside `apply_if_finite`, or
@@ -269,27 +270,31 @@ def axis_tangents(spec: TuneSpec, axis) -> np.ndarray:
 def loss_and_gradient(u, params, scn, axis, step, spec, config, friction=True):
     """Loss, its aux figures and its gradient by forward mode.
 
-    Every scenario runs under its own copy of the parameters, so one jvp gives each run's
-    derivative along its own tangent. gradient = "axis" (the default): two tangents, each
-    run's own axis's kp and zeta; the derivatives of a run with respect to the other axes'
-    gains (the coupling of the diagonal law through M_z) are left out. gradient = "full":
-    one jvp per parameter, the exact gradient.
+    The batch holds one copy of the scenarios per tangent, every run under its own copy of
+    the parameters, so one jvp gives each run its derivative along its copy's tangent.
+    gradient = "axis" (the default): two tangents, each run's own axis's kp and zeta; the
+    derivatives of a run with respect to the other axes' gains (the coupling of the
+    diagonal law through M_z) are left out. gradient = "full": one tangent per parameter,
+    the exact gradient. (A doubled batch traces and compiles faster than a vmap of the jvp
+    over the tangents, and runs as fast.)
     """
     n_rows = axis.shape[0]
-    rows = jnp.broadcast_to(u, (n_rows, u.shape[0]))
     if spec.gradient == "axis":
-        tangents = jnp.asarray(axis_tangents(spec, np.arange(4)), u.dtype)[:, axis]  # (2, S, n)
+        tangents = jnp.asarray(axis_tangents(spec, np.arange(4)), u.dtype)[:, axis]  # (k, S, n)
     else:
         eye = jnp.eye(u.shape[0], dtype=u.dtype)
         tangents = jnp.broadcast_to(eye[:, None, :], (u.shape[0], n_rows, u.shape[0]))
-
-    def jvp(t):
-        return jax.jvp(lambda r: _row_metrics(r, params, scn, axis, step, spec, config, friction),
-                       (rows,), (t,), has_aux=True)
-
-    (metrics, dmetrics, div) = jax.vmap(jvp, out_axes=(None, 0, None))(tangents)
+    k = tangents.shape[0]
+    copies = lambda x: jnp.concatenate([x] * k)  # noqa: E731  (S, ...) -> (k S, ...)
+    rows = jnp.broadcast_to(u, (k * n_rows, u.shape[0]))
+    metrics, dmetrics, div = jax.jvp(
+        lambda r: _row_metrics(r, params, jax.tree_util.tree_map(copies, scn), copies(axis),
+                               copies(step), spec, config, friction),
+        (rows,), (tangents.reshape(k * n_rows, -1),), has_aux=True)
+    metrics = [m[:n_rows] for m in metrics]  # every copy runs the same primal
+    div = div[:n_rows]
     # d metric_s / d u = sum over tangents of (the run's derivative along it) x (its direction)
-    jac = [jnp.einsum("ks,ksn->sn", d, tangents) for d in dmetrics]
+    jac = [jnp.einsum("ks,ksn->sn", d.reshape(k, n_rows), tangents) for d in dmetrics]
     (val, aux), (g_u, *g_m) = jax.value_and_grad(
         lambda v, os, fe, tq: _loss_of_metrics(v, os, fe, tq, div, axis, spec),
         argnums=(0, 1, 2, 3), has_aux=True)(u, *metrics)
