@@ -92,6 +92,9 @@ class TuneSpec:
     train_horizon_s: float | None = None  # of the training runs (None: horizon_s)
     dt: float = 0.001
     control_period_s: float = 0.002
+    # the plant step of the training runs (None: one control period); the held-out checks
+    # always run at dt
+    train_dt: float | None = None
     # decision variables
     kp_init: tuple = (28.0, 26.0, 26.0, 0.4)
     kp_free: tuple = (True, True, True, True)
@@ -201,6 +204,14 @@ class TuneSpec:
         if self.train_horizon_s is not None and not (
                 math.isfinite(self.train_horizon_s) and self.train_horizon_s > 0):
             pos("train_horizon_s", self.train_horizon_s)
+        if self.train_dt is not None:
+            if not (math.isfinite(self.train_dt) and self.train_dt > 0):
+                pos("train_dt", self.train_dt)
+            n = self.control_period_s / self.train_dt
+            if abs(n - round(n)) > 1e-9 * n:
+                raise ValueError(f"train_dt = {self.train_dt} s must divide control_period_s = "
+                                 f"{self.control_period_s} s (a whole number of plant steps "
+                                 "per control period)")
         if self.optimizer not in ("adam", "lbfgs"):
             raise ValueError(f"optimizer must be 'adam' or 'lbfgs', got {self.optimizer!r}")
         if self.precision not in ("float64", "float32"):
@@ -211,6 +222,9 @@ class TuneSpec:
 
     def training_horizon(self) -> float:
         return self.horizon_s if self.train_horizon_s is None else self.train_horizon_s
+
+    def training_dt(self) -> float:
+        return self.control_period_s if self.train_dt is None else self.train_dt
 
     def kp_lower(self) -> np.ndarray:
         """The lower kp bound per axis: kp_min, raised to |wrench| / max_deflection."""

@@ -24,7 +24,9 @@ torque, the spec's velocity filter and controller structure), with every scenari
 its nominal delay and mismatch scenarios at the nominal delay +- delay_mismatch_s. Rounding has
 a zero derivative, so training rounds with a straight-through tangent (`sampled.quantiser`: the
 same values, tangent 1); the held-out check rounds exactly, and runs ideal sensors and the
-delay mismatch beside it.
+delay mismatch beside it. Training integrates the plant at `train_dt` (by default one control
+period, half the sequential steps of the held-out check's dt), a surrogate as the rounding's
+tangent is: the held-out figures are always those of the plant at dt.
 """
 
 from __future__ import annotations
@@ -127,13 +129,15 @@ def _divisor_near(n: int, x: float) -> int:
 
 def scenario_set(spec: TuneSpec, poses, delays, record: bool = False, *,
                  quantise: bool | None = None, straight_through: bool = False, mismatch: float = 0.0,
-                 load_scale: float = 1.0, horizon_s: float | None = None) -> ScenarioSet:
+                 load_scale: float = 1.0, horizon_s: float | None = None,
+                 dt: float | None = None) -> ScenarioSet:
     """Every pose x delay x stepped axis, one step at t = 0, reference held at the pose.
     record=True keeps about 100 samples of every run (for plots); otherwise one.
 
     Each scenario compensates its nominal delay d (tau_c = d) and runs the actual delay
     max(d + mismatch, 0); quantise (default: the spec's) with straight-through rounding for
-    training; the step is the spec's load times load_scale; horizon_s defaults to the spec's.
+    training; the step is the spec's load times load_scale; horizon_s and the plant step dt
+    default to the spec's.
     The delay lines are sized for the
     largest delay plus the spec's mismatch, so every set of a spec has the same static fields.
     """
@@ -150,7 +154,8 @@ def scenario_set(spec: TuneSpec, poses, delays, record: bool = False, *,
     actual = np.maximum(delay + mismatch, 0.0)
     periods = int(round((spec.horizon_s if horizon_s is None else horizon_s)
                         / spec.control_period_s))
-    scn = Scenario(start, start, wrench, z, actual, z, z, delay, dt=spec.dt,
+    scn = Scenario(start, start, wrench, z, actual, z, z, delay,
+                   dt=spec.dt if dt is None else dt,
                    control_period=spec.control_period_s,
                    duration=periods * spec.control_period_s,
                    quantise=spec.quantise if quantise is None else quantise,
@@ -466,9 +471,9 @@ def heldout_set(params, spec: TuneSpec, train_poses, **kw) -> ScenarioSet:
 def training_set(spec: TuneSpec, poses) -> ScenarioSet:
     """Nominal delays, and the actual delay off by +- delay_mismatch_s (the minus side only
     where the nominal delay is > 0, else it repeats the nominal run); the deployed chain with
-    straight-through rounding, over the training horizon."""
+    straight-through rounding, over the training horizon at the training's plant step."""
     delays = list(spec.delays_s)
-    kw = dict(straight_through=True, horizon_s=spec.training_horizon())
+    kw = dict(straight_through=True, horizon_s=spec.training_horizon(), dt=spec.training_dt())
     sets = [scenario_set(spec, poses, delays, **kw)]
     if spec.delay_mismatch_s > 0:
         sets.append(scenario_set(spec, poses, delays, mismatch=spec.delay_mismatch_s, **kw))

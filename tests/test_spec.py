@@ -66,3 +66,10 @@ def test_the_default_design_filters_the_velocity_and_checks_its_options():
         TuneSpec(gradient="reverse").check()
     with pytest.raises(ValueError, match="train_horizon_s must be > 0"):
         TuneSpec(train_horizon_s=0.0).check()
+    # training integrates the plant at one control period unless told; it must divide it
+    assert spec.training_dt() == spec.control_period_s
+    assert spec.replace(train_dt=spec.dt).training_dt() == spec.dt
+    with pytest.raises(ValueError, match="train_dt = 0.0015 s must divide control_period_s"):
+        TuneSpec(train_dt=0.0015).check()
+    with pytest.raises(ValueError, match="train_dt must be > 0"):
+        TuneSpec(train_dt=-0.001).check()

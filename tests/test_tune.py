@@ -80,6 +80,9 @@ def test_training_set_compensates_the_nominal_delay_and_trains_the_mismatch(para
     ts = training_set(spec, poses)
     scn = ts.scenarios
     assert scn.quantise and scn.straight_through
+    # the training's plant steps once per control period, the held-out check at dt
+    assert scn.dt == spec.control_period_s and scn.substeps == 1
+    assert heldout_set(params, spec, poses).scenarios.dt == spec.dt
     np.testing.assert_array_equal(scn.compensated_delay, ts.delay)  # tau_c = the nominal delay
     off = np.round(np.asarray(scn.measurement_delay) - ts.delay, 9)
     # nominal, +5 ms everywhere, -5 ms where the nominal delay is > 0 (clipped at 0)
