@@ -383,15 +383,6 @@ def _sweep_of(sets) -> tuple:
     return scn, math.ceil(n / math.ceil(n / 4096))
 
 
-def precompile_sets(params, gains: Gains, sets, spec: TuneSpec,
-                    config: ControllerConfig | None = None) -> None:
-    """Compile the sweep `metrics_on_sets` runs on these sets, for gains of this shape and
-    law (their values do not matter), without running it."""
-    config = spec.controller_config() if config is None else config
-    scn, chunk = _sweep_of(sets)
-    precompile(params, gains, scn, config=config, chunk=chunk)
-
-
 def _summary(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec, traj) -> dict:
     os, final_err, torque, div = (np.asarray(x) for x in
                                   scenario_metrics(params, traj, sset.scenarios.start_pose,
@@ -494,12 +485,14 @@ class Verification(NamedTuple):
 
 def verification_sets(params, spec: TuneSpec, train_poses) -> tuple:
     """The sets `verify` runs: (the held-out set and its delay mismatches on the spec's chain,
-    the held-out set on ideal sensors; None when the spec's chain is ideal)."""
-    chain = [heldout_set(params, spec, train_poses)]
+    the held-out set on ideal sensors; None when the spec's chain is ideal). The held-out
+    poses are drawn once for all of them."""
+    poses, delays = heldout_poses(params, spec, train_poses), heldout_delays(spec)
+    held = lambda **kw: scenario_set(spec, poses, delays, record=True, **kw)  # noqa: E731
+    chain = [held()]
     if spec.delay_mismatch_s > 0:
-        chain += [heldout_set(params, spec, train_poses, mismatch=m)
-                  for m in (spec.delay_mismatch_s, -spec.delay_mismatch_s)]
-    ideal = heldout_set(params, spec, train_poses, quantise=False) if spec.quantise else None
+        chain += [held(mismatch=m) for m in (spec.delay_mismatch_s, -spec.delay_mismatch_s)]
+    ideal = held(quantise=False) if spec.quantise else None
     return chain, ideal
 
 
@@ -511,10 +504,12 @@ def _sweeps(sets: tuple, extra) -> list:
 
 def precompile_verification(params, gains: Gains, spec: TuneSpec, sets: tuple, config=None,
                             extra=()) -> None:
-    """Compile every sweep `verify` runs, for gains of this shape and law; a thread can do
-    it while the tuner trains (see `precompile_sets`)."""
+    """Compile every sweep `verify` runs, for gains of this shape and law (their values do
+    not matter), without running them; a thread can do it while the tuner trains."""
+    config = spec.controller_config() if config is None else config
     for group in _sweeps(sets, extra):
-        precompile_sets(params, gains, group, spec, config)
+        scn, chunk = _sweep_of(group)
+        precompile(params, gains, scn, config=config, chunk=chunk)
 
 
 def verify(params, gains: Gains, spec: TuneSpec, sets: tuple, config=None,
@@ -585,7 +580,7 @@ def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig | None
     train = training_set(spec, train_poses)
     sets = verification_sets(params, spec, train_poses)
     extra = [scenario_set(spec, train_poses, list(spec.delays_s), record=True)]
-    sub = heldout_poses(params, spec, train_poses)[: spec.load_poses]
+    sub = sets[0][0].poses[: spec.load_poses]  # the first held-out poses
     scales, loads = load_sets(spec, sub) if load_search else ([], [])
     extra += loads
     # XLA compiles the training's objective on one core: meanwhile a thread scores the
@@ -594,12 +589,13 @@ def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig | None
     # the devices, so it must be done before the training's steps start.
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="beside-training")
     like = Gains(np.ones(4), np.full(4, 0.7), spec.damping_law)  # any values of this shape
-    ahead = [pool.submit(metrics_on_set, params, baseline[0], sets[0][0], spec, baseline[1])
-             if baseline is not None else None,
-             pool.submit(precompile_verification, params, like, spec, sets, config, extra)]
+    base = (pool.submit(metrics_on_set, params, baseline[0], sets[0][0], spec, baseline[1])
+            if baseline is not None else None)
+    compiled = pool.submit(precompile_verification, params, like, spec, sets, config, extra)
     try:
         gains, history = _train(params, spec, train, config, progress)
-        base, _ = [f.result() if f is not None else None for f in ahead]  # re-raises
+        compiled.result()  # re-raises what failed in the thread
+        base = base.result() if base is not None else None
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
     check = verify(params, gains, spec, sets, config, progress, extra)
