@@ -60,3 +60,17 @@ def per_configuration(core):
 def soa(x):
     """(N, 4) -> tuple of 4 (N,) arrays, the structure-of-arrays layout of `soa_model`."""
     return tuple(x[:, k] for k in range(4))
+
+
+@jax.custom_jvp
+def seed_tangents(tree, like):
+    """`tree` itself. Under a jvp where `like` (or tree) has a tangent, every leaf of tree
+    leaves with one (zeros where it had none): a scan started from it then finds its carry's
+    tangents at the first pass, where a carry that starts without them makes JAX's scan jvp
+    trace the body once more to find them, in every nested scan."""
+    return tree
+
+
+@seed_tangents.defjvp
+def _seed_tangents_jvp(primals, tangents):
+    return primals[0], tangents[0]

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import soa_model
-from .batching import as_batch, flat_batch, is_traced, soa
+from .batching import as_batch, flat_batch, is_traced, seed_tangents, soa
 from .types import Array, RobotParams
 
 
@@ -47,7 +47,7 @@ def rk4(deriv, x, dt, unroll: bool = False):
         k, aux = deriv(_TM(lambda p, q: p + cb[0] * q, x, k_prev))
         return (k, _TM(lambda s, q: s + cb[1] * q, acc, k)), aux
 
-    zero = _TM(jnp.zeros_like, x)
+    zero = seed_tangents(_TM(jnp.zeros_like, x), x)
     (_, acc), aux = jax.lax.scan(stage, (zero, zero), coeffs)
     return _TM(lambda p, s: p + s, x, acc), aux
 

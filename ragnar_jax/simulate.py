@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import sampled, soa_model
-from .batching import as_batch, is_traced
+from .batching import as_batch, is_traced, seed_tangents
 from .controller import (ControllerConfig, Gains, control_update, home_masses, init_state,
                          torque_request)
 from .integrate import has_friction, plant_step
@@ -265,6 +265,7 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
         act=sampled.delay_line(n_line, zero4) if delayed else None,
         cmd=zero4, status=jnp.zeros(batch, jnp.int32), t_div=jnp.full(batch, jnp.inf, dtype),
         dz_max=zero4, dz_min=zero4, peak_tau=zero4, k=jnp.zeros((), jnp.int32))
+    carry = seed_tangents(carry, (kp, zeta))
 
     def period_step(c: _Carry, _):
         if delayed:

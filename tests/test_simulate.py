@@ -116,6 +116,22 @@ def test_straight_through_rounding_has_the_exact_values_and_a_unit_tangent(param
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_seed_tangents_is_the_identity_and_passes_every_tangent():
+    """batching.seed_tangents: the value, the tangents it was given (zeros where a leaf had
+    none, an integer leaf's float0), and reverse mode through it."""
+    from ragnar_jax.batching import seed_tangents
+
+    def f(a):
+        out = seed_tangents((jnp.zeros(3), jnp.zeros((), jnp.int32), 2.0 * a), a)
+        return out[0] + out[2], out[1]
+
+    (value, count), (tangent, _) = jax.jvp(f, (1.5,), (1.0,))
+    np.testing.assert_array_equal(np.asarray(value), 3.0)
+    np.testing.assert_array_equal(np.asarray(tangent), 2.0)
+    assert int(count) == 0
+    assert float(jax.grad(lambda a: seed_tangents(a * a, a))(3.0)) == 6.0
+
+
 def test_known_unstable_case_is_flagged_not_nan(params):
     """MODEL.md section 5: the listing law, kp = (12, 8, 4, 4), zeta 0.8, 2 ms, no delay."""
     s = step_scenario(POSE, 0.2 * np.array([1.0, -1.0, -1.0, 1.0]), duration=2.0)
