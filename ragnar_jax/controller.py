@@ -363,16 +363,17 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
     return ControllerState(pose, vel, theta, state.command_residual), ControlOutput(tau, residual, ok)
 
 
-def torque_request(drive, config: ControllerConfig, state: ControllerState, tau, rounded: bool,
+def torque_request(drive, config: ControllerConfig, state: ControllerState, tau, rounded,
                    straight_through: bool = False):
     """What the runner asks the drive for, given the law's torque tau (4, B) N m: tau itself,
-    or with `error_feedback` and `rounded` (the commands are rounded to per-mille steps) tau
-    plus the residual of the last request, which then becomes what rounding this one leaves
-    (within half a step, whatever the saturation). The drive's rounding of the request is
-    `sampled.torque_command`'s. Returns (state, request)."""
-    if not (rounded and config.torque_rounding == "error_feedback"):
+    or with `error_feedback` and `rounded` (the commands are rounded to per-mille steps; a
+    bool or per column, see `sampled.where_rounded`) tau plus the residual of the last
+    request, which then becomes what rounding this one leaves (within half a step, whatever
+    the saturation); where a column is not rounded its residual stays 0. The drive's rounding
+    of the request is `sampled.torque_command`'s. Returns (state, request)."""
+    if rounded is False or config.torque_rounding != "error_feedback":
         return state, tau
     request = tau + state.command_residual
     step = sampled.arm_nm_per_permille(drive.rated_torque, drive.belt_ratio)
     left = request - step * sampled.quantiser(straight_through)(request / step)
-    return state._replace(command_residual=left), request
+    return state._replace(command_residual=sampled.where_rounded(rounded, left, 0.0)), request

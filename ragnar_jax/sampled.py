@@ -41,13 +41,22 @@ def quantiser(straight_through: bool):
     return round_straight_through if straight_through else jnp.round
 
 
-def encoder_theta(drive: Drive, theta, quantise: bool, straight_through: bool = False):
-    """What the encoders report, as arm angles (rad): rounded to whole counts if `quantise`
-    (with the straight-through tangent if `straight_through`, see `quantiser`)."""
-    if not quantise:
+def where_rounded(quantise, rounded, exact):
+    """`rounded` where the chain rounds, else `exact`: quantise a Python bool, or a (B,)
+    boolean array (one flag per batch column of (..., B) signals, as `Scenario.quantised`)."""
+    if isinstance(quantise, bool):
+        return rounded if quantise else exact
+    return jnp.where(quantise, rounded, exact)
+
+
+def encoder_theta(drive: Drive, theta, quantise, straight_through: bool = False):
+    """What the encoders report, as arm angles (rad): rounded to whole counts where
+    `quantise` (a bool or per column, see `where_rounded`; with the straight-through tangent
+    if `straight_through`, see `quantiser`)."""
+    if quantise is False:
         return theta
     scale = counts_per_arm_rad(drive.counts_per_rev, drive.belt_ratio)
-    return quantiser(straight_through)(theta * scale) / scale
+    return where_rounded(quantise, quantiser(straight_through)(theta * scale) / scale, theta)
 
 
 def arm_nm_per_permille(rated_torque_nm, belt_ratio):
@@ -55,17 +64,18 @@ def arm_nm_per_permille(rated_torque_nm, belt_ratio):
     return rated_torque_nm * belt_ratio / 1000.0
 
 
-def torque_command(drive: Drive, tau, quantise: bool, straight_through: bool = False):
+def torque_command(drive: Drive, tau, quantise, straight_through: bool = False):
     """Arm torque the drive delivers for a request tau (N m): saturated at 0x6072, and
-    rounded to whole per-mille steps of rated torque (0x6071 is INT16) if `quantise`.
+    rounded to whole per-mille steps of rated torque (0x6071 is INT16) where `quantise` (a
+    bool or per column, see `where_rounded`).
 
     Saturation is on the per-mille value, as in the drive; returns arm torques (N m).
     straight_through: the rounding's tangent is 1 (see `quantiser`).
     """
     step = arm_nm_per_permille(drive.rated_torque, drive.belt_ratio)
     permille = tau / step
-    if quantise:
-        permille = quantiser(straight_through)(permille)
+    if quantise is not False:
+        permille = where_rounded(quantise, quantiser(straight_through)(permille), permille)
     limit = drive.max_torque_permille
     return jnp.clip(permille, -limit, limit) * step
 

@@ -49,7 +49,10 @@ class Scenario:
       start_pose (4,), reference (4,) pose m / rad; wrench (4,) [Fx, Fy, Fz, M_phi] N, N m,
       applied from wrench_time (s); measurement_delay and actuation_delay (s); payload (kg)
       added to the plant's end effector only (the controller does not know it);
-      compensated_delay (s, None: 0) the delay a predicting controller structure makes up for.
+      compensated_delay (s, None: 0) the delay a predicting controller structure makes up for;
+      quantised (bool, None: every scenario as `quantise` says) with quantise on, the
+      scenarios where it is False run ideal sensors and commands, so one compiled program
+      runs the deployed and the ideal chain side by side.
     Static fields set the computation: dt and control_period (s, a whole multiple of dt),
     duration (s, a whole number of control periods), quantise (encoder counts and per-mille
     torque steps), straight_through (with quantise: the same values, but the rounding passes
@@ -69,6 +72,7 @@ class Scenario:
     actuation_delay: Array
     payload: Array
     compensated_delay: Array | None = None
+    quantised: Array | None = None
     dt: float = field(default=1e-3, metadata=_static)
     control_period: float = field(default=2e-3, metadata=_static)
     duration: float = field(default=2.0, metadata=_static)
@@ -132,7 +136,27 @@ class Scenario:
             if name in ("measurement_delay", "actuation_delay") and np.any(arr > self.max_delay * (1 + 2 * rounding) + 1e-12):
                 raise ValueError(f"scenario.{name} = {arr.max()} s exceeds max_delay = "
                                  f"{self.max_delay} s; raise max_delay (it sizes the delay line)")
+        if self.quantised is not None and not is_traced(self.quantised):
+            flags = np.asarray(self.quantised)
+            batch = np.shape(self.start_pose)[:-1]
+            if flags.shape != batch:
+                raise ValueError(f"scenario.quantised: expected shape {batch} (one flag per "
+                                 f"scenario), got {flags.shape}")
+            if not np.all((flags == 0) | (flags == 1)):
+                raise ValueError(f"scenario.quantised: expected booleans (one per scenario), got "
+                                 f"{flags.tolist()}")
+            if flags.any() and not self.quantise:
+                raise ValueError("scenario.quantised marks scenarios to round, but quantise is "
+                                 "off; set quantise=True (quantised then picks the rows that "
+                                 "round)")
         return self
+
+    def rounding(self):
+        """Where the chain rounds, for `sampled.where_rounded`: the static `quantise`, or
+        per scenario (B,) bool where `quantised` is given and quantise is on."""
+        if not self.quantise or self.quantised is None:
+            return bool(self.quantise)
+        return jnp.asarray(self.quantised) != 0
 
 
 def step_scenario(start_pose, wrench=(0.0, 0.0, 0.0, 0.0), *, reference=None,
@@ -254,7 +278,8 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
 
     # the controller has been running at rest at the start pose before t = 0: its state and
     # the delay lines hold that rest (the actuation line takes the first command, see below)
-    theta0 = _measure(params, ar_p, start, scn.quantise)
+    rounds = scn.rounding()
+    theta0 = _measure(params, ar_p, start, rounds)
     pose0, _ = soa_model.fk_newton(cparams, ar_c, jnp.cos(theta0), jnp.sin(theta0), tuple(start),
                                  config.fk_iterations + 5)
     ctrl0 = init_state(cparams, jnp.stack(pose0), theta0)
@@ -271,7 +296,7 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
         if delayed:
             theta_m = sampled.delay_read(c.meas, d_meas)
         else:
-            theta_m = _measure(params, ar_p, c.z, scn.quantise, scn.straight_through)
+            theta_m = _measure(params, ar_p, c.z, rounds, scn.straight_through)
         ctrl, out = control_update(cparams, ar_c, law, kp, zeta, m_home, config, c.ctrl, theta_m, ref,
                                    period, tau_c)
         ok = c.status == 0
@@ -279,9 +304,9 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
         t_now = c.k.astype(dtype) * period
         t_div = jnp.where(ok & (status != 0), t_now, c.t_div)
         running = status == 0
-        ctrl, request = torque_request(cparams.drive, config, ctrl, out.tau, scn.quantise,
+        ctrl, request = torque_request(cparams.drive, config, ctrl, out.tau, rounds,
                                        scn.straight_through)
-        sent = sampled.torque_command(drive, request, scn.quantise, scn.straight_through)
+        sent = sampled.torque_command(drive, request, rounds, scn.straight_through)
         cmd = jnp.where(running, sent, 0.0)
         ctrl = jax.tree_util.tree_map(lambda new, old: jnp.where(running, new, old), ctrl, c.ctrl)
 
@@ -308,7 +333,7 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
             dz_max, dz_min = jnp.maximum(dz_max, dz), jnp.minimum(dz_min, dz)
             peak = jnp.maximum(peak, jnp.where(keep, jnp.abs(tau), 0.0))
             if delayed:
-                meas = sampled.delay_push(meas, _measure(params, ar_p, z, scn.quantise,
+                meas = sampled.delay_push(meas, _measure(params, ar_p, z, rounds,
                                                          scn.straight_through))
             return (z, zd, meas, act, status, t_div, dz_max, dz_min, peak), None
 

@@ -116,6 +116,39 @@ def test_straight_through_rounding_has_the_exact_values_and_a_unit_tangent(param
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_rounding_per_scenario_runs_each_chain_as_its_own_sweep_would(params):
+    """Scenario.quantised: one batch where some rows round and some run ideal sensors gives
+    each row the run its own chain gives (with the residual-carrying torque rounding, a
+    delay line and the velocity filter, every place the chain rounds)."""
+    cfg = ControllerConfig(structure="predicted_rate", cutoff_hz=25.0,
+                           torque_rounding="error_feedback")
+    kw = dict(duration=0.3, measurement_delay=0.004, max_delay=0.006, compensated_delay=0.004)
+    rows = [step_scenario(q, [0.2, -0.2, -0.2, 0.02], **kw) for q in (POSE, HOME, POSE)]
+    quantised = stack_scenarios(rows).replace(quantise=True)
+    ideal = quantised.replace(quantise=False)
+    mixed = quantised.replace(quantised=np.array([True, False, False]))
+    got = simulate_batch(params, GAINS, mixed.check(), config=cfg)
+    want_q = simulate_batch(params, GAINS, quantised, config=cfg)
+    want_i = simulate_batch(params, GAINS, ideal, config=cfg)
+    assert not np.allclose(np.asarray(want_q.pose[0]), np.asarray(want_i.pose[0]), atol=1e-7)
+    for name in ("pose", "tau", "dz_max", "final_pose"):  # equal up to float64 rounding
+        g = np.asarray(getattr(got, name))
+        np.testing.assert_allclose(g[0], np.asarray(getattr(want_q, name))[0], rtol=1e-9,
+                                   atol=1e-12)
+        np.testing.assert_allclose(g[1:], np.asarray(getattr(want_i, name))[1:], rtol=1e-9,
+                                   atol=1e-12)
+    from ragnar_jax import sampled
+
+    step = float(sampled.arm_nm_per_permille(params.drive.rated_torque, params.drive.belt_ratio))
+    counts = np.asarray(got.tau) / step
+    np.testing.assert_allclose(counts[0], np.round(counts[0]), atol=1e-9)  # the rounded row
+    assert not np.allclose(counts[1], np.round(counts[1]), atol=1e-6)
+    with pytest.raises(ValueError, match="quantise is off"):
+        ideal.replace(quantised=np.array([True, False, False])).check()
+    with pytest.raises(ValueError, match=r"expected shape \(3,\)"):
+        quantised.replace(quantised=np.array([True, False])).check()
+
+
 def test_seed_tangents_is_the_identity_and_passes_every_tangent():
     """batching.seed_tangents: the value, the tangents it was given (zeros where a leaf had
     none, an integer leaf's float0), and reverse mode through it."""
