@@ -24,7 +24,7 @@ torque, the spec's velocity filter and controller structure), with every scenari
 its nominal delay and mismatch scenarios at the nominal delay +- delay_mismatch_s. Rounding has
 a zero derivative, so training rounds with a straight-through tangent (`sampled.quantiser`: the
 same values, tangent 1); the held-out check rounds exactly, and runs ideal sensors and the
-delay mismatch beside it. Training integrates the plant at `train_dt` (by default one control
+delay mismatch beside it, in the same sweep (`Scenario.quantised` says which runs round). Training integrates the plant at `train_dt` (by default one control
 period, half the sequential steps of the held-out check's dt), a surrogate as the rounding's
 tangent is: the held-out figures are always those of the plant at dt.
 """
@@ -210,20 +210,22 @@ def transform_for(spec: TuneSpec) -> Transform:
 
 # ---------------------------------------------------------------- metrics and objective
 
-def scenario_metrics(params, traj, start_pose, axis, step, kp):
+def scenario_metrics(params, traj, start_pose, axis, step, kp, xp=jnp):
     """Exact step metrics per scenario from a run of scenarios starting at start_pose (S, 4),
-    stepped on `axis` (S,) by `step` (S,), under kp (4,) or one row per scenario (S, 4): overshoot (fraction), final error (fraction of the
-    static deflection), peak torque / limit, diverged."""
-    s = jnp.arange(len(axis))
-    axis = jnp.asarray(axis)
-    kp = jnp.asarray(kp)
-    target = jnp.asarray(step) / (kp[axis] if kp.ndim == 1 else kp[s, axis])  # (4,) or (S, 4)
+    stepped on `axis` (S,) by `step` (S,), under kp (4,) or one row per scenario (S, 4):
+    overshoot (fraction), final error (fraction of the static deflection), peak torque /
+    limit, diverged. xp: the array namespace, jnp inside a traced objective, np on a finished
+    sweep's numpy results (eager jnp would compile every operation for every batch size)."""
+    s = xp.arange(len(axis))
+    axis = xp.asarray(axis)
+    kp = xp.asarray(kp)
+    target = xp.asarray(step) / (kp[axis] if kp.ndim == 1 else kp[s, axis])  # (4,) or (S, 4)
     up = target > 0
-    peak = jnp.where(up, traj.dz_max[s, axis], -traj.dz_min[s, axis])
-    overshoot = peak / jnp.abs(target) - 1.0
-    final = traj.final_pose[s, axis] - jnp.asarray(start_pose)[s, axis]
-    final_err = jnp.abs(final - target) / jnp.abs(target)
-    torque = jnp.max(traj.peak_tau, axis=-1) / rj.arm_torque_limit(params)
+    peak = xp.where(up, traj.dz_max[s, axis], -traj.dz_min[s, axis])
+    overshoot = peak / xp.abs(target) - 1.0
+    final = traj.final_pose[s, axis] - xp.asarray(start_pose)[s, axis]
+    final_err = xp.abs(final - target) / xp.abs(target)
+    torque = xp.max(traj.peak_tau, axis=-1) / xp.asarray(rj.arm_torque_limit(params))
     return overshoot, final_err, torque, traj.diverged
 
 
@@ -384,9 +386,10 @@ def _sweep_of(sets) -> tuple:
 
 
 def _summary(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec, traj) -> dict:
-    os, final_err, torque, div = (np.asarray(x) for x in
-                                  scenario_metrics(params, traj, sset.scenarios.start_pose,
-                                                   sset.axis, sset.step, jnp.asarray(gains.kp)))
+    traj = traj._replace(**{k: np.asarray(getattr(traj, k))
+                            for k in ("dz_max", "dz_min", "final_pose", "peak_tau", "diverged")})
+    os, final_err, torque, div = scenario_metrics(params, traj, sset.scenarios.start_pose,
+                                                  sset.axis, sset.step, gains.kp, xp=np)
     target = np.asarray(spec.target_overshoot)[sset.axis]
     err = np.abs(os - target)
     ok = ~div
@@ -488,28 +491,42 @@ def verification_sets(params, spec: TuneSpec, train_poses) -> tuple:
     the held-out set on ideal sensors; None when the spec's chain is ideal). The held-out
     poses are drawn once for all of them."""
     poses, delays = heldout_poses(params, spec, train_poses), heldout_delays(spec)
-    held = lambda **kw: scenario_set(spec, poses, delays, record=True, **kw)  # noqa: E731
+    held = lambda ds=delays, **kw: scenario_set(spec, poses, ds, record=True, **kw)  # noqa
     chain = [held()]
     if spec.delay_mismatch_s > 0:
-        chain += [held(mismatch=m) for m in (spec.delay_mismatch_s, -spec.delay_mismatch_s)]
+        # the minus side only where the nominal delay is > 0 (at 0 it repeats the nominal run)
+        chain.append(held(mismatch=spec.delay_mismatch_s))
+        positive = [d for d in delays if d > 0]
+        if positive:
+            chain.append(held(positive, mismatch=-spec.delay_mismatch_s))
     ideal = held(quantise=False) if spec.quantise else None
     return chain, ideal
 
 
-def _sweeps(sets: tuple, extra) -> list:
-    """The sweeps of `verify`, each a list of sets that run together."""
+def rounding_per_row(sset: ScenarioSet, rounded: bool) -> ScenarioSet:
+    """sset with its rounding set per scenario (`Scenario.quantised`), so that quantised and
+    ideal sets run in one sweep, under one compiled program."""
+    scn = sset.scenarios.replace(quantise=True, quantised=np.full(len(sset.axis), rounded))
+    return sset._replace(scenarios=scn)
+
+
+def _sweep_sets(sets: tuple, extra) -> list:
+    """The sets `verify` runs in its one sweep: the chain's, the extra sets, and the ideal set
+    last (each row rounding or not as its set says)."""
     chain, ideal = sets
-    return [chain + list(extra)] + ([[ideal]] if ideal is not None else [])
+    group = list(chain) + list(extra)
+    if ideal is None:
+        return group
+    return [rounding_per_row(s, True) for s in group] + [rounding_per_row(ideal, False)]
 
 
 def precompile_verification(params, gains: Gains, spec: TuneSpec, sets: tuple, config=None,
                             extra=()) -> None:
-    """Compile every sweep `verify` runs, for gains of this shape and law (their values do
-    not matter), without running them; a thread can do it while the tuner trains."""
+    """Compile the sweep `verify` runs, for gains of this shape and law (their values do not
+    matter), without running it; a thread can do it while the tuner trains."""
     config = spec.controller_config() if config is None else config
-    for group in _sweeps(sets, extra):
-        scn, chunk = _sweep_of(group)
-        precompile(params, gains, scn, config=config, chunk=chunk)
+    scn, chunk = _sweep_of(_sweep_sets(sets, extra))
+    precompile(params, gains, scn, config=config, chunk=chunk)
 
 
 def verify(params, gains: Gains, spec: TuneSpec, sets: tuple, config=None,
@@ -519,10 +536,9 @@ def verify(params, gains: Gains, spec: TuneSpec, sets: tuple, config=None,
     spec's chain, recorded, as `scenario_set(..., record=True)` makes them) run in the same
     sweep."""
     chain, ideal_set = sets
-    got = metrics_on_sets(params, gains, _sweeps(sets, extra)[0], spec, config, progress)
+    got = metrics_on_sets(params, gains, _sweep_sets(sets, extra), spec, config, progress)
+    ideal = got.pop() if ideal_set is not None else got[0]
     got, more = got[:len(chain)], got[len(chain):]
-    ideal = (metrics_on_set(params, gains, ideal_set, spec, config, progress)
-             if ideal_set is not None else got[0])
     mismatch = merge_metrics(got[1:]) if len(got) > 1 else merge_metrics(got[:1])
     return Verification(chain[0], got[0], ideal, mismatch, more)
 
@@ -620,6 +636,13 @@ def _train(params, spec: TuneSpec, train: ScenarioSet, config: ControllerConfig,
     u = jnp.asarray(tr.inverse(spec.initial_kp(), spec.initial_zeta()))
     opt = optimizer_for(spec)
     state = opt.init(u)
+
+    @jax.jit  # one compile for the update and the gains, not one per eager operation
+    def advance(grad, state, u):
+        updates, state = opt.update(grad, state, u)
+        return optax.apply_updates(u, updates), state
+
+    gains_of = jax.jit(lambda u: (tr.gains(u).kp, tr.gains(u).zeta))
     history, best = [], (np.inf, u)
     stale = 0
     bar = tqdm(range(spec.steps), desc=f"tune {spec.damping_law}/{config.structure}",
@@ -627,10 +650,10 @@ def _train(params, spec: TuneSpec, train: ScenarioSet, config: ControllerConfig,
     for step in bar:
         val, (worst, mean, ndiv), grad = value_and_grad(u)
         val = float(val)
-        g = tr.gains(u)
+        kp, zeta = gains_of(u)
         history.append({"loss": val, "worst": float(worst), "mean": float(mean),
-                        "divergences": int(ndiv), "kp": np.asarray(g.kp).tolist(),
-                        "zeta": np.asarray(g.zeta).tolist()})
+                        "divergences": int(ndiv), "kp": np.asarray(kp).tolist(),
+                        "zeta": np.asarray(zeta).tolist()})
         bar.set_postfix(loss=f"{val:.4f}", worst=f"{100 * float(worst):.2f}pp",
                         div=int(ndiv))
         if np.isfinite(val) and val < best[0] - 1e-5:
@@ -639,8 +662,8 @@ def _train(params, spec: TuneSpec, train: ScenarioSet, config: ControllerConfig,
             stale += 1
             if stale >= spec.patience:
                 break
-        updates, state = opt.update(grad, state, u)
-        u = optax.apply_updates(u, updates)
+        # host copies: the inputs keep one sharding, so `advance` compiles once
+        u, state = jax.device_get(advance(np.asarray(grad), state, u))
     bar.close()
     g = tr.gains(best[1])
     return (Gains(np.asarray(g.kp, np.float64), np.asarray(g.zeta, np.float64),

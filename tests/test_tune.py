@@ -7,6 +7,7 @@ from design.tune import (heldout_set, metrics_on_set, sample_poses, scenario_set
                          training_set, tune)
 from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.dynamics import dynamics_terms
+from ragnar_jax.simulate import closed_loop_jit
 
 HOME = np.array([0.0, 0.0, -0.45, 0.0])
 
@@ -43,9 +44,12 @@ def test_same_seed_same_gains_and_heldout_is_new(params):
     from design.tune import loss_and_gradient
 
     spec = TuneSpec(**SMALL)
-    before = loss_and_gradient._cache_size()
+    before, sweeps = loss_and_gradient._cache_size(), closed_loop_jit._cache_size()
     a = tune(params, spec, progress=False)
     compiled = loss_and_gradient._cache_size()
+    # the held-out check (the deployed chain, ideal sensors, the delay mismatch, the training
+    # poses and the load search) is one program
+    assert closed_loop_jit._cache_size() - sweeps <= 1
     b = tune(params, spec, progress=False, baseline=(Gains.report(), ControllerConfig()))
     assert compiled - before <= 1 and loss_and_gradient._cache_size() == compiled  # compiled once
     # the baseline, scored beside the training, is the report's gains on the same held-out runs
