@@ -24,9 +24,10 @@ torque, the spec's velocity filter and controller structure), with every scenari
 its nominal delay and mismatch scenarios at the nominal delay +- delay_mismatch_s. Rounding has
 a zero derivative, so training rounds with a straight-through tangent (`sampled.quantiser`: the
 same values, tangent 1); the held-out check rounds exactly, and runs ideal sensors and the
-delay mismatch beside it, in the same sweep (`Scenario.quantised` says which runs round). Training integrates the plant at `train_dt` (by default one control
-period, half the sequential steps of the held-out check's dt), a surrogate as the rounding's
-tangent is: the held-out figures are always those of the plant at dt.
+delay mismatch beside it, in the same sweep (`Scenario.quantised` says which runs round).
+Training integrates the plant at `train_dt` (by default one control period, half the
+sequential steps of the held-out check's dt), a surrogate as the rounding's tangent is: the
+held-out figures are always those of the plant at dt.
 """
 
 from __future__ import annotations
