@@ -109,7 +109,7 @@ class TuneSpec:
     # "axis": each run's derivative along its own axis's kp and zeta only (two tangents);
     # "full": every parameter (one tangent each, the exact gradient)
     gradient: str = "axis"
-    steps: int = 16
+    steps: int = 12
     learning_rate: float = 0.06
     patience: int = 6
     temperature: float = 0.004  # soft maximum over scenarios, in overshoot fraction
