@@ -387,8 +387,6 @@ def _sweep_of(sets) -> tuple:
 
 
 def _summary(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec, traj) -> dict:
-    traj = traj._replace(**{k: np.asarray(getattr(traj, k))
-                            for k in ("dz_max", "dz_min", "final_pose", "peak_tau", "diverged")})
     os, final_err, torque, div = scenario_metrics(params, traj, sset.scenarios.start_pose,
                                                   sset.axis, sset.step, gains.kp, xp=np)
     target = np.asarray(spec.target_overshoot)[sset.axis]
@@ -601,8 +599,8 @@ def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig | None
     scales, loads = load_sets(spec, sub) if load_search else ([], [])
     extra += loads
     # XLA compiles the training's objective on one core: meanwhile a thread scores the
-    # baseline, which needs nothing of the tune, and compiles the verification's sweeps
-    # (they need the gains' shape, not their values). The baseline goes first: a run holds
+    # baseline, which needs nothing of the tune, and compiles the verification's sweep
+    # (it needs the gains' shape, not their values). The baseline goes first: a run holds
     # the devices, so it must be done before the training's steps start.
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="beside-training")
     like = Gains(np.ones(4), np.full(4, 0.7), spec.damping_law)  # any values of this shape
@@ -643,7 +641,10 @@ def _train(params, spec: TuneSpec, train: ScenarioSet, config: ControllerConfig,
         updates, state = opt.update(grad, state, u)
         return optax.apply_updates(u, updates), state
 
-    gains_of = jax.jit(lambda u: (tr.gains(u).kp, tr.gains(u).zeta))
+    @jax.jit
+    def gains_of(u):
+        g = tr.gains(u)
+        return g.kp, g.zeta
     history, best = [], (np.inf, u)
     stale = 0
     bar = tqdm(range(spec.steps), desc=f"tune {spec.damping_law}/{config.structure}",
