@@ -15,10 +15,13 @@ are errors that name the key and say what was expected.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import os
+import signal
 import tempfile
+import threading
 import tomllib
 import zipfile
 import zlib
@@ -56,7 +59,10 @@ def params_from_dict(data: dict, *, source: str = "parameters") -> RobotParams:
     if not isinstance(data, dict):
         raise ValueError(f"{source}: expected a table of sections, got {type(data).__name__}")
     data = dict(data)
-    schema = data.pop("schema", PARAMS_SCHEMA)
+    if "schema" not in data:
+        raise ValueError(f"{source}: not a robot parameter file (no schema key; expected "
+                         f"schema = {PARAMS_SCHEMA!r} on its first line)")
+    schema = data.pop("schema")
     if schema != PARAMS_SCHEMA:
         raise ValueError(f"{source}: schema must be {PARAMS_SCHEMA!r}, got {schema!r}")
     if not isinstance(data.pop("provenance", {}), dict):  # where the numbers came from
@@ -122,12 +128,48 @@ def save_params(params: RobotParams, path, provenance: dict | None = None) -> No
     data = params_to_dict(params)
     if provenance is not None:
         data["provenance"] = provenance
-    _write_atomic(path, tomli_w.dumps(data).encode())
+    write_atomic(path, tomli_w.dumps(data).encode())
 
 
 def params_digest(params: RobotParams) -> str:
     """sha256 of the canonical TOML form of the parameters (for provenance and checks)."""
     return hashlib.sha256(tomli_w.dumps(params_to_dict(params)).encode()).hexdigest()
+
+
+# ---------------------------------------------------------------- verified content
+
+#: The provenance key that holds, per top-level key of a gains or plan file, the sha256 of the
+#: content the tool verified; a key whose content no longer matches was edited by hand.
+VERIFIED_KEY = "verified_sha256"
+
+
+def verified_digests(data: dict) -> dict:
+    """sha256 of each top-level key's canonical TOML (all but [provenance]) of a file's dict."""
+    return {key: hashlib.sha256(tomli_w.dumps({key: value}).encode()).hexdigest()
+            for key, value in data.items() if key != "provenance"}
+
+
+def edited_keys(data: dict, source: str):
+    """The top-level keys of a parsed gains or plan file whose content differs from what was
+    verified (a sorted tuple, () if none), or None if the file states no digests (written by
+    an older version). ValueError if the digests table is malformed."""
+    prov = data.get("provenance")
+    stated = prov.get(VERIFIED_KEY) if isinstance(prov, dict) else None
+    if stated is None:
+        return None
+    if not isinstance(stated, dict) or not all(
+            isinstance(v, str) and len(v) == 64 for v in stated.values()):
+        raise ValueError(f"{source}: provenance.{VERIFIED_KEY} must be a table of sha256 "
+                         f"digests (64 hex digits) per top-level key")
+    own = verified_digests(data)
+    return tuple(sorted(k for k in set(own) | set(stated) if own.get(k) != stated.get(k)))
+
+
+def _with_digests(data: dict) -> dict:
+    """`data` with provenance.verified_sha256 set from its own content."""
+    data = dict(data)
+    data["provenance"] = {**data["provenance"], VERIFIED_KEY: verified_digests(data)}
+    return data
 
 
 # ---------------------------------------------------------------- gains files
@@ -145,8 +187,11 @@ class GainsFile:
     validity: delays_s (tuple of s), the workspace box (lower, upper (4,)), the singularity
         margins (serial, parallel measures) and the test load per axis (N, N, N, N m; None if
         not stated) it was verified with.
-    provenance: params_sha256, tool_version, created (ISO 8601), command.
+    provenance: params_sha256, tool_version, created (ISO 8601), command, and the digests of
+        the verified content (`VERIFIED_KEY`).
     metrics: held-out overshoot figures (fractions; 0.01 = 1 percentage point), see `tune`.
+    edited: as read, the top-level keys whose content differs from what was verified (() when
+        none; None for a file without digests).
     """
 
     gains: Gains
@@ -164,6 +209,7 @@ class GainsFile:
     serial_margin: float = 0.0
     parallel_margin: float = 0.0
     test_load: tuple | None = None
+    edited: tuple | None = ()  # keys edited since verification (`edited_keys`); None: no digests
 
 
 # [metrics]: figures of the deployed chain (quantised), and of ideal sensors beside them
@@ -180,6 +226,7 @@ _METRIC_KEYS = {
     "smallest_load": (4,),
 }
 _COUNT_METRICS = ("divergences", "ideal_divergences")
+_PROVENANCE_KEYS = ("params_sha256", "tool_version", "created", "command", VERIFIED_KEY)
 _CONTROLLER_KEYS = ("structure", "compensated_delay_s", "velocity", "velocity_cutoff_hz",
                     "fk_iterations", "friction_compensation", "torque_rounding")
 _VALIDITY_KEYS = ("delays_s", "workspace_lower", "workspace_upper", "serial_margin",
@@ -253,7 +300,7 @@ def gains_file_to_dict(gf: GainsFile) -> dict:
                 "parallel_margin": float(gf.parallel_margin)}
     if gf.test_load is not None:
         validity["test_load"] = [float(v) for v in gf.test_load]
-    return {
+    return _with_digests({
         "schema": GAINS_SCHEMA,
         "damping_law": g.damping_law,
         "kp": np.asarray(g.kp, dtype=np.float64).tolist(),
@@ -265,7 +312,7 @@ def gains_file_to_dict(gf: GainsFile) -> dict:
                        "created": gf.created, "command": gf.command},
         "metrics": {k: (np.asarray(v).tolist() if k not in _COUNT_METRICS else int(v))
                     for k, v in gf.metrics.items()},
-    }
+    })
 
 
 def gains_file_from_dict(data: dict, *, source: str = "gains file") -> GainsFile:
@@ -331,8 +378,8 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
     prov = _require(data, "provenance", "the top level", source)
     if not isinstance(prov, dict):
         raise ValueError(f"{source}: [provenance] must be a table")
-    _check_keys(prov, ("params_sha256", "tool_version", "created", "command"), "[provenance]",
-                source)
+    _check_keys(prov, _PROVENANCE_KEYS, "[provenance]", source)
+    edited = edited_keys(data, source)
     sha = _string(_require(prov, "params_sha256", "[provenance]", source), "params_sha256", source)
     if len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
         raise ValueError(f"{source}: provenance.params_sha256 must be 64 hex digits, got {sha!r}")
@@ -354,7 +401,7 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
         command=_string(_require(prov, "command", "[provenance]", source), "command", source),
         metrics=metrics, controller=controller, compensated_delay_s=compensated,
         serial_margin=margins[0],
-        parallel_margin=margins[1], test_load=load)
+        parallel_margin=margins[1], test_load=load, edited=edited)
 
 
 def load_gains(path) -> GainsFile:
@@ -367,22 +414,99 @@ def save_gains(gf: GainsFile, path) -> None:
     """Write a gains file that `load_gains` reads back exactly."""
     data = gains_file_to_dict(gf)
     gains_file_from_dict(data, source="gains to save")  # never write a file we would reject
-    Path(path).write_text(tomli_w.dumps(data))
+    write_atomic(path, tomli_w.dumps(data).encode())
 
 
 # ---------------------------------------------------------------- provenance, signal logs
 
-def _write_atomic(path, data: bytes) -> None:
-    """Write `data` to a temporary file beside `path`, then rename it over `path`."""
+def write_atomic(path, data: bytes) -> None:
+    """Write `data` to a temporary file beside `path`, then rename it over `path`: a failure
+    leaves the previous file (or none). The file gets the mode of the file it replaces, or that
+    of any new file (0o666 less the umask), not the temporary file's private 0o600."""
     path = Path(path)
+    try:
+        mode = path.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        mode = 0o666 & ~_umask()
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, mode)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    current = os.umask(0)
+    os.umask(current)
+    return current
+
+
+@contextlib.contextmanager
+def staged_output(out):
+    """A folder to write the files of `out` into, so that `out` ends complete or untouched.
+
+    The block writes into a staging folder beside `out` (created at once, so an unwritable
+    `out` is found before any work). When the block ends without an exception, each staged
+    file replaces its namesake in `out` (created if missing; other files there are kept), with
+    Ctrl-C held off for those renames; otherwise the staging folder is removed and `out` is
+    as it was. Yields the staging folder's Path."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"output folder {out} exists and is not a folder")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.staging-"))
+    except OSError as err:
+        raise ValueError(f"cannot write the output folder {out}: {err.strerror or err}") from None
+    try:
+        os.chmod(stage, 0o777 & ~_umask())
+        yield stage
+        with _interrupts_deferred():
+            if not out.exists():
+                os.rename(stage, out)
+                return
+            for src in sorted(stage.rglob("*")):
+                dst = out / src.relative_to(stage)
+                if src.is_dir():
+                    dst.mkdir(exist_ok=True)
+                else:
+                    os.replace(src, dst)
+    finally:
+        if stage.exists():
+            _remove_tree(stage)
+
+
+def _remove_tree(folder: Path) -> None:
+    import shutil
+
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _interrupts_deferred():
+    """SIGINT and SIGTERM received in the block take effect after it (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received = []
+    handlers = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        handlers[sig] = signal.signal(sig, lambda s, f: received.append(s))
+    try:
+        yield
+    finally:
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
+        if received:
+            if received[0] == signal.SIGINT:
+                raise KeyboardInterrupt
+            os.kill(os.getpid(), received[0])
 
 
 def load_provenance(path) -> dict:
@@ -426,7 +550,7 @@ def save_signals(path, arrays: dict, meta: dict) -> None:
     data.update({f"meta_{key}": np.asarray(value) for key, value in meta.items()})
     buf = io.BytesIO()
     np.savez(buf, **data)
-    _write_atomic(path, buf.getvalue())
+    write_atomic(path, buf.getvalue())
 
 
 def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
@@ -542,6 +666,7 @@ class PlanFile:
     metrics: dict = field(default_factory=dict)
     controller: ControllerConfig = ControllerConfig()
     compensated_delay_s: float = 0.0
+    edited: tuple | None = ()  # keys edited since verification (`edited_keys`); None: no digests
 
 
 #: [metrics] of a plan file: scalars >= 0 (s, m, N, fractions, counts)
@@ -559,7 +684,7 @@ def plan_file_to_dict(pf: PlanFile) -> dict:
         raise ValueError(f"plan file: plan must be a ragnar_jax.plan.Plan, got {type(p).__name__}")
     m = p.motion
     lst = lambda a: np.asarray(a, dtype=np.float64).tolist()  # noqa: E731
-    return {
+    return _with_digests({
         "schema": PLAN_SCHEMA,
         "control_period_s": float(p.control_period),
         "damping_law": p.damping_law,
@@ -578,7 +703,7 @@ def plan_file_to_dict(pf: PlanFile) -> dict:
                        "created": pf.created, "command": pf.command},
         "metrics": {k: (int(v) if k in ("divergences", "held_out_pairs") else float(v))
                     for k, v in pf.metrics.items()},
-    }
+    })
 
 
 def _table(data: dict, key: str, where: str, source: str, allowed) -> dict:
@@ -680,8 +805,8 @@ def _parse_plan(data: dict, params: RobotParams, source: str) -> PlanFile:
                            source)
     payloads = _seconds_list(_require(val, "payloads_kg", "[validity]", source),
                              "validity.payloads_kg", source)
-    prov = _table(data, "provenance", "the top level", source,
-                  ("params_sha256", "tool_version", "created", "command"))
+    prov = _table(data, "provenance", "the top level", source, _PROVENANCE_KEYS)
+    edited = edited_keys(data, source)
     sha = _string(_require(prov, "params_sha256", "[provenance]", source), "params_sha256", source)
     if len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
         raise ValueError(f"provenance.params_sha256 must be 64 hex digits, got {sha!r}")
@@ -703,7 +828,8 @@ def _parse_plan(data: dict, params: RobotParams, source: str) -> PlanFile:
                                     source),
                     command=_string(_require(prov, "command", "[provenance]", source), "command",
                                     source),
-                    metrics=metrics, controller=controller, compensated_delay_s=compensated)
+                    metrics=metrics, controller=controller, compensated_delay_s=compensated,
+                    edited=edited)
 
 
 def load_plan(path, params: RobotParams | None = None) -> PlanFile:
@@ -719,4 +845,4 @@ def save_plan(path, plan_file: PlanFile, params: RobotParams | None = None) -> N
     written (ValueError). Atomic."""
     data = plan_file_to_dict(plan_file)
     plan_file_from_dict(data, params, source="plan to save")
-    _write_atomic(path, tomli_w.dumps(data).encode())
+    write_atomic(path, tomli_w.dumps(data).encode())

@@ -139,3 +139,27 @@ def test_malformed_files_are_rejected_naming_the_problem(params, tmp_path):
         load_gains(_write(tmp_path, text='schema = "ragnar-params/1"\n'))
     with pytest.raises(ValueError, match="cannot read"):
         load_gains(tmp_path / "missing.toml")
+
+
+def test_a_saved_file_is_intact_and_an_edit_names_the_key(params, tmp_path):
+    save_gains(sample(params), tmp_path / "gains.toml")
+    assert load_gains(tmp_path / "gains.toml").edited == ()
+    text = (tmp_path / "gains.toml").read_text()
+    assert "verified_sha256" in text
+    edited = text.replace("kp = [\n    3.1,", "kp = [\n    2.7e9,")
+    assert edited != text
+    (tmp_path / "gains.toml").write_text(edited)
+    assert load_gains(tmp_path / "gains.toml").edited == ("kp",)
+    data = gains_file_to_dict(sample(params))
+    data["provenance"]["created"] = "2027-01-01T00:00:00+00:00"  # provenance is not verified content
+    data["validity"]["parallel_margin"] = 0.0
+    assert load_gains(_write(tmp_path, data)).edited == ("validity",)
+
+
+def test_a_file_without_digests_reads_as_unchecked(params, tmp_path):
+    data = gains_file_to_dict(sample(params))
+    del data["provenance"]["verified_sha256"]
+    assert load_gains(_write(tmp_path, data)).edited is None
+    data["provenance"]["verified_sha256"] = {"kp": "abc"}
+    with pytest.raises(ValueError, match="verified_sha256 must be a table of sha256 digests"):
+        load_gains(_write(tmp_path, data))

@@ -44,6 +44,19 @@ def test_round_trip(tmp_path, plan_file):
         (plan_file.delays_s, plan_file.payloads_kg, plan_file.metrics)
     io.save_plan(tmp_path / "again.toml", back)
     assert (tmp_path / "again.toml").read_text() == path.read_text()
+    assert back.edited == ()
+
+
+def test_an_edited_plan_names_what_was_edited(tmp_path, plan_file):
+    data = io.plan_file_to_dict(plan_file)
+    data["schedule"]["kp"][0][2] = 4000.0
+    data["provenance"]["command"] = "edited by hand"  # provenance is not verified content
+    path = tmp_path / "plan.toml"
+    path.write_text(tomli_w.dumps(data))
+    assert io.load_plan(path).edited == ("schedule",)
+    del data["provenance"]["verified_sha256"]
+    path.write_text(tomli_w.dumps(data))
+    assert io.load_plan(path).edited is None
 
 
 def test_malformed_plans_refused(tmp_path, plan_file):
