@@ -99,7 +99,7 @@ def main() -> None:
         print(f"  worst error of the identifiable: {worst['inertial']:.2f} % (masses, "
               f"inertias; target 5 %), {worst['friction']:.2f} % (friction; target 10 %)")
         print(f"  torque residual RMS {1e3 * rep.rms_prior_nm:.2f} mN m (prior) -> "
-              f"{1e3 * rep.rms_fit_nm:.2f} mN m")
+              f"{1e3 * rep.rms_fit_nm:.2f} mN m; {rep.solver}")
 
     t0 = time.perf_counter()
     hil_logs = [load_signals(hil_virtual_log(out, hidden, seed), drive=prior.drive) for seed in (0, 1)]
@@ -110,7 +110,8 @@ def main() -> None:
     print(f"recovered vs hidden, two virtual-Ragnar logs:\n{table}")
     print(f"  worst error of the identifiable: {worst['inertial']:.2f} % (masses, inertias; target 5 %), "
           f"{worst['friction']:.2f} % (friction; target 10 %)")
-    print(f"  torque residual RMS {1e3 * rep_hil.rms_prior_nm:.2f} mN m (prior) -> {1e3 * rep_hil.rms_fit_nm:.2f} mN m")
+    print(f"  torque residual RMS {1e3 * rep_hil.rms_prior_nm:.2f} mN m (prior) -> "
+          f"{1e3 * rep_hil.rms_fit_nm:.2f} mN m; {rep_hil.solver}")
 
     print("\nre-tuned gains on the hidden robot (model identified from one 20 s offline log):")
     retune_comparison(prior, load_params(out / "identified_1log.toml"), hidden)

@@ -18,30 +18,38 @@ them (the filter of a product is not the product of the filtered signals).
 
 Why an inverse-dynamics residual and not simulation error over windows: the robot is fully
 actuated, so every logged sample gives four equations without integrating anything; the
-residual is linear in every mass, inertia and friction coefficient (the nonlinearity left is
-the reparametrisation that keeps them physical), so the fit has one minimum and its Jacobian
-gives the identifiability analysis directly; and a simulation of the closed loop would need the
-controller, the delays and the quantisation right too, and drifts (the impedance controller is
-soft) so that windows must be short anyway.
+residual is linear in every mass, inertia and friction coefficient, so the fit is a linear
+least-squares problem with one minimum and its Jacobian gives the identifiability analysis
+directly; and a simulation of the closed loop would need the controller, the delays and the
+quantisation right too, and drifts (the impedance controller is soft) so that windows must be
+short anyway.
 
 The filtered samples are thinned to about two per cutoff period (`decimate`) so that the
 residuals are roughly independent and the standard errors below are honest.
 
 Identifiability: the Jacobian of the residual with respect to the physical parameters, its
 columns scaled by each parameter's typical magnitude (`Parameter.scale`, or the prior if
-larger), gives the Fisher information. Parameters whose relative standard error exceeds
-`max_rel_se` are dropped one at a time, the worst first (a parameter with no information,
-such as friction on an arm that never moved, has an infinite one), and keep their prior
-values. Only the rest are fitted: Levenberg-Marquardt (optimistix), in variables where the
-parameters stay physical (masses and inertias scale * exp(u), friction scale * softplus(u)).
-The report gives, at the solution, each parameter's standard error, the correlations, and the
-singular directions of the scaled Jacobian (which combinations the data pins down best and
-worst).
+larger), gives the Fisher information; its singular value decomposition gives the standard
+errors. One noise level serves the selection, the fit's scaling and the report: the RMS
+residual of the unbounded least-squares fit of every candidate, over the samples less the
+numerical rank. Parameters whose relative standard error exceeds `max_rel_se` are dropped one
+at a time, the worst first (a parameter with no information, such as friction on an arm that
+never moved, has an infinite one), and keep their prior values.
+
+Fit: the rest are fitted as what the problem is, a bounded linear least-squares problem
+(masses and inertias at least `Parameter.lower`, friction at least 0), on the column-scaled,
+noise-scaled Jacobian, by scipy's bounded-variable least squares (`lsq_linear`, method
+"bvls": an active-set method that ends at the exact solution). A solve that does not reach
+first-order optimality is an error, not a result. The report gives each parameter's standard
+error, the correlations, and the singular directions of the scaled Jacobian (which
+combinations the data pins down best and worst).
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,12 +58,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from scipy import signal as sps
+from scipy.optimize import lsq_linear
 
 import ragnar_jax as rj
 from ragnar_jax import identification as idn
-from ragnar_jax.io import Signals, load_signals, save_params
+from ragnar_jax.io import Signals, load_signals, save_params, staged_output
 from ragnar_jax.kinematics import forward_kinematics, forward_kinematics_cold
 from ragnar_jax.sampled import arm_nm_per_permille
 from ragnar_jax.types import RobotParams
@@ -78,7 +86,6 @@ class IdentifyOptions:
     edge_s: float = 0.3
     max_rel_se: float = 0.1
     names: tuple = idn.PARAMETER_NAMES
-    max_steps: int = 100
 
     def check(self) -> "IdentifyOptions":
         if not self.cutoff_hz > 0:
@@ -257,16 +264,18 @@ class Report:
     prior: np.ndarray  # (n,)
     value: np.ndarray  # (n,) identified (prior where not identifiable)
     identifiable: np.ndarray  # (n,) bool
-    std_error: np.ndarray  # (n,) at the solution (over the identifiable set; inf otherwise)
-    rel_std_error: np.ndarray  # (n,) against max(|prior|, scale)
+    std_error: np.ndarray  # (n,) of the identifiable set; inf otherwise
+    rel_std_error: np.ndarray  # (n,) against max(|prior|, scale): the selection's (of a
+    # dropped parameter, the one it was dropped for)
     correlation: np.ndarray  # (k, k) among the identifiable ones
     singular_values: np.ndarray  # of the column-scaled Jacobian of the identifiable set
     directions: np.ndarray  # (k, k) right singular vectors, rows
     rms_prior_nm: float  # torque residual RMS with the prior
     rms_fit_nm: float  # with the identified values
     samples: int  # thinned samples used (4 residuals each)
-    solver_steps: int
-    solver_result: str
+    solver_iterations: int  # of the bounded least-squares solver (0: the unbounded solution
+    # was within the bounds, or nothing to fit)
+    solver: str  # how the fit ended, e.g. "converged (lsq_linear bvls, ...)"
     wall_s: float
     params: RobotParams = field(repr=False, default=None)
 
@@ -282,7 +291,7 @@ class Report:
                          f"{'identified' if ok else 'unidentifiable: kept prior'}")
         lines.append(f"torque residual RMS: {1e3 * self.rms_prior_nm:.2f} mN m with the prior, "
                      f"{1e3 * self.rms_fit_nm:.2f} mN m identified ({self.samples} samples x 4 "
-                     f"arms; {self.solver_steps} LM steps, {self.solver_result})")
+                     f"arms; {self.solver})")
         ids = [n for n, ok in zip(self.names, self.identifiable) if ok]
         if len(ids) > 1:
             corr = self.correlation.copy()
@@ -332,53 +341,110 @@ def _stacked(params, names, values, parts):
     return np.concatenate(rs), np.concatenate(js)
 
 
-def _linearised(u, args):
-    """Scaled residual of the fitted parameters in solver variables u."""
-    r0, jac, prior, keep, sigma, kinds, scales = args
-    step = jnp.where(keep, idn.to_physical(kinds, scales, u) - prior, 0.0)
-    return (r0 + jac @ step) / sigma
-
-
 def _reference_scale(names, prior):
     scales = np.array([idn.parameter(n).scale for n in names])
     return np.maximum(np.abs(prior), scales)
 
 
+#: Singular values below this fraction of the largest carry no usable information: they set
+#: the numerical rank of the noise estimate.
+RANK_RCOND = 1e-8
+
+
+def noise_level(jac_scaled, residual) -> float:
+    """Noise standard deviation (the residual's unit) from the unbounded least-squares fit of
+    every column of jac_scaled (m, n) to residual (m,): the RMS of what is left over m less
+    the numerical rank. SVD, truncated at RANK_RCOND."""
+    u, sv, _ = np.linalg.svd(jac_scaled, full_matrices=False)
+    rank = int(np.sum(sv > RANK_RCOND * sv[0])) if sv.size and sv[0] > 0 else 0
+    left = residual - u[:, :rank] @ (u[:, :rank].T @ residual)
+    return float(np.linalg.norm(left) / np.sqrt(max(residual.size - rank, 1)))
+
+
+def _scaled_covariance(jac_scaled):
+    """(singular values (k,), right singular vectors (k, k) as rows, covariance (k, k)) of a
+    column-scaled Jacobian (m, k), the covariance for unit noise: V diag(1 / (s^2 + eps)) V^T.
+    eps, 1e-12 of the mean of s^2, gives a direction with no information an error of about
+    1e6 times the noise to the parameters in it, and nothing to the others."""
+    _, sv, vt = np.linalg.svd(jac_scaled, full_matrices=False)
+    eps = 1e-12 * max(float(np.mean(sv ** 2)), 1e-300)
+    return sv, vt, (vt.T / (sv ** 2 + eps)) @ vt
+
+
 def _rel_std_errors(jac_scaled, sigma):
-    """Relative standard errors (k,) from a column-scaled Jacobian (m, k): sigma times the
-    root of the diagonal of the inverse information matrix, regularised by 1e-12 of its mean
-    eigenvalue so that a direction with no information gives an error of about 1e6 sigma
-    to the parameters in it, and nothing to the others."""
+    """Relative standard errors (k,) from a column-scaled Jacobian (m, k) and the noise
+    level sigma (see `_scaled_covariance`)."""
     if jac_scaled.shape[1] == 0:
         return np.zeros(0)
-    info = jac_scaled.T @ jac_scaled
-    eps = 1e-12 * max(np.trace(info) / info.shape[0], 1e-300)
-    cov = np.linalg.inv(info + eps * np.eye(info.shape[0]))
-    return sigma * np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return sigma * np.sqrt(np.diag(_scaled_covariance(jac_scaled)[2]))
 
 
 def select_identifiable(jac, ref_scale, sigma, max_rel_se):
-    """Boolean mask (n,): drop the parameter with the largest relative standard error while
-    any exceeds max_rel_se. jac (m, n) physical; ref_scale (n,)."""
+    """(mask (n,) bool, relative standard errors (n,)): drop the parameter with the largest
+    relative standard error while any exceeds max_rel_se. jac (m, n) physical; ref_scale (n,).
+    A kept parameter's error is that of the final set, a dropped one's the one it was dropped
+    for (inf for a column with no information at all)."""
     keep = np.ones(jac.shape[1], bool)
+    rel = np.full(jac.shape[1], np.inf)
     scaled = jac * ref_scale[None, :]
     # a column with no information at all (e.g. an arm that never moved) goes first
     norms = np.linalg.norm(scaled, axis=0)
     keep &= norms > 1e-12 * max(norms.max(), 1e-300)
     while keep.any():
         idx = np.flatnonzero(keep)
-        rel = _rel_std_errors(scaled[:, idx], sigma)
-        worst = int(np.argmax(rel))
-        if rel[worst] <= max_rel_se:
+        rel_k = _rel_std_errors(scaled[:, idx], sigma)
+        worst = int(np.argmax(rel_k))
+        if rel_k[worst] <= max_rel_se:
+            rel[idx] = rel_k
             break
+        rel[idx[worst]] = rel_k[worst]
         keep[idx[worst]] = False
-    return keep
+    return keep, rel
+
+
+#: First-order optimality the bounded fit must reach: the largest KKT violation |a_j^T r|
+#: relative to max_j |a_j| |b| (a cosine; rounding leaves about 1e-15).
+LSQ_TOL = 1e-10
+#: Active-set iterations the solver may take after its start (n <= 15 parameters).
+LSQ_MAX_ITER = 200
+
+
+class BoundedFit(NamedTuple):
+    """The solution of `bounded_lstsq`: x (n,), the solver's iterations, its relative
+    first-order optimality (see LSQ_TOL) and which variables ended at their lower bound."""
+
+    x: np.ndarray
+    iterations: int
+    optimality: float
+    at_bound: np.ndarray
+
+    def summary(self) -> str:
+        how = (f"{self.iterations} iterations, {int(self.at_bound.sum())} at a bound"
+               if self.iterations else "the unbounded solution, within the bounds")
+        return f"converged (lsq_linear bvls: {how}; optimality {self.optimality:.1e})"
+
+
+def bounded_lstsq(a, b, lower, max_iter: int | None = None) -> BoundedFit:
+    """x (n,) minimising |a x - b| subject to x >= lower (n,), for a (m, n), b (m,): scipy's
+    bounded-variable least squares, to LSQ_TOL. ValueError if it did not converge."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    unit = max(float(np.max(np.linalg.norm(a, axis=0))) * float(np.linalg.norm(b)), 1e-300)
+    res = lsq_linear(a, b, bounds=(np.asarray(lower, np.float64), np.inf), method="bvls",
+                     tol=LSQ_TOL * unit, max_iter=LSQ_MAX_ITER if max_iter is None else max_iter)
+    optimality = float(res.optimality) / unit
+    if res.status <= 0 or not optimality <= LSQ_TOL:
+        raise ValueError(f"the bounded least-squares fit did not converge ({res.message} "
+                         f"after {res.nit} iterations, relative optimality {optimality:.2e}, "
+                         f"needed {LSQ_TOL:g})")
+    return BoundedFit(np.asarray(res.x), int(res.nit), optimality,
+                      np.asarray(res.active_mask) != 0)
 
 
 def identify(params: RobotParams, logs: list[Signals], opts: IdentifyOptions = IdentifyOptions()
              ) -> tuple[Report, list[Prepared]]:
     """Fit the identifiable parameters of `opts.names` to the logs; `params` is the prior.
-    Returns (Report with the identified RobotParams, the prepared logs)."""
+    Returns (Report with the identified RobotParams, the prepared logs). ValueError if a log
+    is unusable or the fit does not converge."""
     opts.check()
     t0 = time.perf_counter()
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), params)
@@ -386,67 +452,45 @@ def identify(params: RobotParams, logs: list[Signals], opts: IdentifyOptions = I
     names = tuple(opts.names)
     prior = idn.values_of(params, names)
     ref = _reference_scale(names, prior)
+    lower = np.array([idn.parameter(n).lower for n in names])
     m = sum(4 * int(p.keep.size) for p in parts)
     r_prior, jac = _stacked(params, names, prior, parts)
-    # noise level from a linear least-squares fit of all candidates (the residual is linear
-    # in them), truncated where the data carry no information
-    dx, *_ = np.linalg.lstsq(jac, -r_prior, rcond=1e-8)
-    rank = np.linalg.matrix_rank(jac * ref[None, :], tol=None)
-    sigma0 = float(np.linalg.norm(r_prior + jac @ dx) / np.sqrt(max(m - rank, 1)))
-    keep = select_identifiable(jac, ref, sigma0, opts.max_rel_se)
-    fit_names = tuple(n for n, k in zip(names, keep) if k)
+    sigma = noise_level(jac * ref[None, :], r_prior)
+    keep, rel = select_identifiable(jac, ref, sigma, opts.max_rel_se)
     value = prior.copy()
-    steps, result = 0, "nothing to fit"
-    if fit_names:
+    iterations, solver = 0, "nothing to fit"
+    if keep.any():
         # The residual is linear in every candidate (masses, inertias and friction
         # coefficients enter M, h, g and f linearly), so r(p) = r(prior) + J (p - prior)
-        # holds exactly and the fit runs on that form: no model evaluation per step. It is
-        # checked against the model at the solution below. The parameters left out keep
-        # their columns, zeroed, so that one compiled solver serves every selection.
-        kinds = tuple(idn.parameter(n).kind for n in names)
-        scales = tuple(idn.parameter(n).scale for n in names)
-        u0 = jnp.asarray(idn.from_physical(kinds, scales, prior))
-        args = (jnp.asarray(r_prior), jnp.asarray(jac * keep[None, :]), jnp.asarray(prior),
-                jnp.asarray(keep), sigma0, kinds, scales)
-        sol = _solve(u0, args, opts.max_steps)
-        value[keep] = np.asarray(idn.to_physical(kinds, scales, sol.value))[keep]
-        steps = int(sol.stats["num_steps"])
-        result = ("converged" if sol.result == optx.RESULTS.successful
-                  else f"stopped after {steps} steps")
-    r_fit, jac = _stacked(params, names, value, parts)
+        # holds exactly: min |r| over the kept parameters x = p / ref is min |A x - b|, in
+        # units of the noise. It is checked against the model at the solution below.
+        a = jac[:, keep] * ref[keep][None, :] / sigma
+        b = (a @ (prior[keep] / ref[keep])) - r_prior / sigma
+        fit = bounded_lstsq(a, b, lower[keep] / ref[keep])
+        value[keep] = np.maximum(fit.x * ref[keep], lower[keep])
+        iterations, solver = fit.iterations, fit.summary()
+    r_fit, _ = _stacked(params, names, value, parts)
     predicted = r_prior + jac @ (value - prior)
     if not np.allclose(r_fit, predicted, rtol=1e-6, atol=1e-9):
         raise RuntimeError("the torque residual is not linear in the fitted parameters "
                            f"(off by {np.max(np.abs(r_fit - predicted)):.3g} N m); "
-                           "the linearised fit does not apply")
+                           "the linear fit does not apply")
     k = int(keep.sum())
-    sigma = float(np.linalg.norm(r_fit) / np.sqrt(max(m - k, 1)))
     se = np.full(len(names), np.inf)
-    rel = np.full(len(names), np.inf)
     corr = np.zeros((k, k))
     sv, vt = np.zeros(k), np.zeros((k, k))
     if k:
-        scaled = jac[:, keep] * ref[keep][None, :]
-        _, sv, vt = np.linalg.svd(scaled, full_matrices=False)
-        cov = sigma ** 2 * (vt.T / sv ** 2) @ vt  # in scaled units
-        rel[keep] = np.sqrt(np.diag(cov))
+        # the covariance the selection used (same Jacobian, same noise level)
+        sv, vt, cov = _scaled_covariance(jac[:, keep] * ref[keep][None, :])
         se[keep] = rel[keep] * ref[keep]
         d = np.sqrt(np.diag(cov))
         corr = cov / np.outer(d, d)
-    rel_all = _rel_std_errors(jac * ref[None, :], sigma)  # of the unfitted, for the report
-    rel[~keep] = rel_all[~keep] if rel_all.size else np.inf
     identified = rj.validate_params(jax.tree_util.tree_map(
         np.asarray, idn.with_values(params, names, jnp.asarray(value))))
     report = Report(names, prior, value, keep, se, rel, corr, sv, vt,
                     float(np.sqrt(np.mean(r_prior ** 2))), float(np.sqrt(np.mean(r_fit ** 2))),
-                    m // 4, steps, result, time.perf_counter() - t0, identified)
+                    m // 4, iterations, solver, time.perf_counter() - t0, identified)
     return report, parts
-
-
-def _solve(u0, args, max_steps):
-    solver = optx.LevenbergMarquardt(rtol=1e-9, atol=1e-9)
-    return optx.least_squares(_linearised, solver, u0, args=args, max_steps=max_steps,
-                              throw=False)
 
 
 def predicted_torques(params: RobotParams, part: Prepared) -> np.ndarray:
@@ -458,35 +502,61 @@ def predicted_torques(params: RobotParams, part: Prepared) -> np.ndarray:
 
 # ---------------------------------------------------------------- the command
 
+def check_writable_file(path: Path) -> None:
+    """ValueError naming `path` unless a file can be written there: it is not a folder, and
+    the nearest folder above it that exists is a writable folder (missing ones are created
+    when the file is written). Creates nothing."""
+    path = Path(path)
+    try:
+        if path.is_dir():
+            raise ValueError(f"cannot write the parameter file {path}: it is a folder; give a "
+                             f"file path such as {path / 'identified.toml'}")
+        above = next(p for p in (path.parent, *path.parent.parents) if p.exists())
+        if not above.is_dir():
+            raise ValueError(f"cannot write the parameter file {path}: {above} is a file, "
+                             f"not a folder")
+        with tempfile.TemporaryFile(dir=above):  # the real test of writability
+            pass
+    except OSError as err:
+        raise ValueError(f"cannot write the parameter file {path}: "
+                         f"{err.strerror or err}") from None
+
+
 def run_identify(prior: RobotParams, signal_paths, out: Path, command: str,
                  plots: Path | None = None, opts: IdentifyOptions = IdentifyOptions()) -> Report:
     """Read the logs, identify, write `out` (ragnar-params/1 with [provenance]) and, if asked,
-    the plots; print the report. Nothing is written unless everything before succeeded."""
-    logs = [load_signals(p, drive=prior.drive) for p in signal_paths]
-    report, parts = identify(prior, logs, opts)
-    print(report.table())
-    provenance = {
-        "tool": "ragnar identify", "tool_version": rj.__version__,
-        "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "command": command,
-        "signals": [{"file": str(p.source), "sha256": p.sha256, "cycles": int(p.cycles)}
-                    for p in parts],
-        **report.provenance(),
-    }
+    the plots into the folder `plots`; print the report. Both outputs are checked for
+    writability before any work, and nothing is written unless everything before succeeded
+    (the plots are staged and replace their namesakes only at the end)."""
     out = Path(out)
-    if plots is not None:
-        from . import identify_plots
+    check_writable_file(out)
+    with contextlib.ExitStack() as stack:
+        stage = None if plots is None else stack.enter_context(staged_output(plots))
+        logs = [load_signals(p, drive=prior.drive) for p in signal_paths]
+        report, parts = identify(prior, logs, opts)
+        print(report.table())
+        if stage is not None:
+            from . import identify_plots
 
-        plots = Path(plots)
-        plots.mkdir(parents=True, exist_ok=True)
-        path = identify_plots.torque_fit(prior, report.params, parts[0],
-                                         predicted_torques(prior, parts[0]),
-                                         predicted_torques(report.params, parts[0]),
-                                         plots / "identify_torques.png")
-        print(f"wrote {path}")
-        angles = predicted_angles([prior, report.params], logs[0], opts)
-        path = identify_plots.angle_fit(angles, plots / "identify_angles.png")
-        print(f"wrote {path}")
-    save_params(report.params, out, provenance=provenance)
+            identify_plots.torque_fit(prior, report.params, parts[0],
+                                      predicted_torques(prior, parts[0]),
+                                      predicted_torques(report.params, parts[0]),
+                                      stage / "identify_torques.png")
+            angles = predicted_angles([prior, report.params], logs[0], opts)
+            identify_plots.angle_fit(angles, stage / "identify_angles.png")
+        provenance = {
+            "tool": "ragnar identify", "tool_version": rj.__version__,
+            "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "command": command,
+            "signals": [{"file": str(p.source), "sha256": p.sha256, "cycles": int(p.cycles)}
+                        for p in parts],
+            **report.provenance(),
+        }
+        # last in the block: a failure here leaves the plots unstaged and `out` as it was
+        out.parent.mkdir(parents=True, exist_ok=True)
+        save_params(report.params, out, provenance=provenance)
+    if plots is not None:
+        for name in ("identify_torques.png", "identify_angles.png"):
+            print(f"wrote {Path(plots) / name}")
     print(f"wrote {out}")
     return report

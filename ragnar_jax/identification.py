@@ -31,9 +31,16 @@ class Parameter(NamedTuple):
     section: str
     key: str
     index: int | None  # None for a scalar field
-    kind: str  # "positive" (log-parametrised) or "non_negative" (softplus-parametrised)
+    kind: str  # "positive" (masses, inertias) or "non_negative" (friction coefficients)
     scale: float  # typical magnitude (SI): relative standard errors are taken against
-    # max(|prior|, scale), and the softplus of a non-negative parameter is in these units
+    # max(|prior|, scale)
+
+    @property
+    def lower(self) -> float:
+        """The smallest physical value a fit may give: 0 for a non-negative parameter, a
+        millionth of the typical magnitude for a positive one (a mass or inertia of 0 would
+        make the mass matrix singular)."""
+        return 1e-6 * self.scale if self.kind == "positive" else 0.0
 
 
 def _fields():
@@ -89,31 +96,6 @@ def with_values(params: RobotParams, names, values) -> RobotParams:
         sections[p.section][p.key] = leaf
     return params._replace(inertia=type(params.inertia)(**sections["inertia"]),
                            friction=type(params.friction)(**sections["friction"]))
-
-
-# ---------------------------------------------------------------- reparametrisation
-
-def to_physical(kinds, scales, u):
-    """Unbounded solver variables u (n,) -> physical values: positive ones are
-    scale * exp(u), non-negative ones scale * softplus(u). kinds, scales: static tuples."""
-    out = []
-    for j, (kind, scale) in enumerate(zip(kinds, scales)):
-        out.append(scale * (jnp.exp(u[j]) if kind == "positive" else jax.nn.softplus(u[j])))
-    return jnp.stack(out)
-
-
-def from_physical(kinds, scales, values, floor: float = 0.05) -> np.ndarray:
-    """Inverse of `to_physical`; a non-negative value below floor * scale starts at the floor
-    (softplus reaches 0 only at -inf)."""
-    out = []
-    for kind, scale, v in zip(kinds, scales, np.asarray(values, dtype=np.float64)):
-        r = v / scale
-        if kind == "positive":
-            out.append(np.log(r))
-        else:
-            r = max(r, floor)
-            out.append(r + np.log(-np.expm1(-r)))  # softplus^-1
-    return np.asarray(out)
 
 
 # ---------------------------------------------------------------- inverse dynamics
