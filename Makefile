@@ -15,13 +15,12 @@ $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
-# The rehearsal steps the design's x load at a pose whose step stays inside the file's
-# singularity margins (home's parallel measure, 0.057, is below the 0.1 the gains hold to; at
-# x = -0.07 it is 0.157, and 0.13 at the end of the step).
+# The rehearsal steps the design's x load on the virtual Ragnar, at the file's period, from the
+# nearest pose to home whose step stays inside the file's singularity margins (home's parallel
+# measure, 0.057, is below the 0.1 the gains hold to; ragnar hil's start line names the pose).
 demo: $(STAMP)
 	$(BIN)/ragnar tune --out out/tune
-	$(BIN)/ragnar hil --gains out/tune/gains.toml --virtual --period-ms 2 --duration 2 \
-		--start-pose -0.07 0 -0.45 0 --wrench 0.5 0 0 0
+	$(BIN)/ragnar hil --gains out/tune/gains.toml --virtual --duration 2 --wrench 0.5 0 0 0
 
 # The model tests mostly wait for XLA, which compiles on one thread: two worker processes, each
 # taking whole files (a module's fixtures are built once). The HIL tests run after them, on two

@@ -2,7 +2,7 @@
 
     ragnar hil (--gains gains.toml | --excite excite.toml | --plan plan.toml [--tracking-bound X Y Z PHI])
                [--interface socketcan --channel can0 --bitrate 1000000 | --virtual [--virtual-params P]]
-               [--duration 10] [--period-ms 1] [--dry-run] [--log run.blf] [--signals run.npz]
+               [--duration 10] [--period-ms MS] [--dry-run] [--log run.blf] [--signals run.npz]
                [--params robot.toml] [--force] [--wrench FX FY FZ MPHI] [--wrench-at S]
                [--node-ids 1 2 3 4] [--realtime]
                [--velocity-cutoff-hz HZ] [--compensated-delay-ms MS]
@@ -36,11 +36,17 @@ tracking error, see ``hil.plan.tracking_bound``). The virtual robot presses on t
 and carries its part; at the end the place error and the peak contact force read from the
 signal log are printed beside the offline simulation and the plan file's own figures.
 
-Everything is checked before a frame is sent: the gains file must parse, its control period must
-equal ``--period-ms`` and its robot parameters (sha256) those of ``--params`` (``--force``
-overrides the parameter check only). Exit codes: 0 a clean run, 1 a safety trip or an error
-during the run (drives disabled either way), 2 refused before any frame was sent, 130 stopped
-by Ctrl-C / SIGINT / SIGTERM (drives disabled, logs complete).
+Everything is checked before a frame is sent: the gains file must parse, be as ``ragnar tune``
+verified it (``GainsFile.edited``; a plan file as ``ragnar plan`` did), run at its own control
+period (``--period-ms``, if given, must equal it) and have the robot parameters (sha256) of
+``--params`` (``--force`` runs an edited file or other parameters anyway, with a warning); the
+start pose must lie inside the file's singularity margins (the virtual robot starts at home, or at
+the nearest pose that clears them, see ``start_pose_inside``); the folders of ``--log`` and
+``--signals`` are created if missing and must be writable. The signal log is written atomically,
+with the run's provenance in its meta (``provenance_meta``); if it cannot be written where asked,
+it goes to the system temp folder and the summary says where. Exit codes: 0 a clean run, 1 a safety
+trip or an error during the run (drives disabled either way), 2 refused before any torque was sent,
+130 stopped by Ctrl-C / SIGINT / SIGTERM (drives disabled, logs complete).
 
 Without ``--virtual`` or ``--interface`` the bus comes from python-can's own configuration
 (``~/.canrc``, ``CAN_INTERFACE`` ...). ``--virtual`` runs the virtual Ragnar (``hil.virtual``
@@ -54,7 +60,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
+import io
 import math
+import os
+import shlex
 import sys
 import tempfile
 import uuid
@@ -64,17 +74,34 @@ import numpy as np
 
 LOG_SUFFIXES = (".asc", ".blf", ".log")
 DEFAULT_WRENCH = (0.2, 0.0, 0.0, 0.0)
+# The virtual robot's default start: the first pose of an x/y grid about home (z and phi of home),
+# nearest first, whose measures are START_HEADROOM times the file's margins and stay above the
+# margins over the wrench step's path (to STEP_OVERSHOOT times the static deflection).
+START_HEADROOM = 1.3
+STEP_OVERSHOOT = 1.5
+START_GRID_STEP_M = 0.01
+START_GRID_RADIUS_M = 0.1
 
 
 class Refused(Exception):
     """The run cannot start; nothing has been sent. Exit code 2."""
 
+    suffix = "nothing was sent"
+
+
+class NotEnabled(Refused):
+    """The drives were brought up, but not enabled: no torque was sent. Exit code 2."""
+
+    suffix = "the drives were not enabled, no torque was sent"
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="ragnar hil", description="Run designed gains on the robot's drives, or on the virtual Ragnar.",
-        epilog="exit codes: 0 a clean run, 1 a safety trip or an error (drives disabled), 2 refused before any "
-               "frame was sent, 130 stopped by Ctrl-C / SIGINT / SIGTERM. See the README, section \"Running on the robot\".")
+        epilog="exit codes: 0 a clean run, 1 a safety trip or an error at run time, or a signal log that could not "
+               "be written where asked (drives disabled; the summary and the logs are kept), 2 refused input (before "
+               "any torque was sent), 130 stopped by Ctrl-C / SIGINT / SIGTERM. See the README, section \"Running on "
+               "the robot\".")
     task = p.add_mutually_exclusive_group(required=True)
     task.add_argument("--gains", help="gains file (schema ragnar-gains/2 or /1, from `ragnar tune`): hold a pose")
     task.add_argument("--excite", metavar="SPEC",
@@ -89,14 +116,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bitrate", type=int, help="bit rate, bit/s (default: the interface's configuration; the "
                                                "bus-time model assumes 1000000)")
     p.add_argument("--duration", type=float, help="run time, s (default 10; with --excite, the spec's)")
-    p.add_argument("--period-ms", type=float, default=1.0, help="control period, ms; must equal the gains "
-                                                               "file's (default 1)")
+    p.add_argument("--period-ms", type=float, metavar="MS",
+                   help="control period, ms (default: the gains, plan or excitation file's; given, it must equal it)")
     p.add_argument("--dry-run", action="store_true", help="drives stay SWITCHED ON, zero torque is sent")
-    p.add_argument("--log", help="every CAN frame, format by suffix: .asc, .blf or .log")
-    p.add_argument("--signals", help="signal log (.npz): t, counts, pose estimate, torques, timing")
+    p.add_argument("--log", help="every CAN frame, format by suffix: .asc, .blf or .log (missing folders are "
+                                 "created, as mkdir -p; checked writable before anything is sent)")
+    p.add_argument("--signals", help="signal log (.npz): t, counts, pose estimate, torques, timing, and where the run "
+                                     "came from (meta_*); written atomically (missing folders are created, as "
+                                     "mkdir -p; if it cannot be written, it goes to the system temp folder)")
     p.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
-    p.add_argument("--force", action="store_true", help="run although the gains were designed for other "
-                                                         "robot parameters")
+    p.add_argument("--force", action="store_true", help="run, with a warning, although the gains (or plan) file "
+                                                         "was designed for other robot parameters, or was edited "
+                                                         "after ragnar tune (ragnar plan) verified it")
     p.add_argument("--node-ids", type=int, nargs=4, default=[1, 2, 3, 4], metavar="ID",
                    help="CANopen node ids of arms 1..4 (default 1 2 3 4)")
     p.add_argument("--zero-offset-counts", type=int, nargs=4, default=[0, 0, 0, 0], metavar="N",
@@ -119,8 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "parameters' max_torque_permille, also written to 0x6072)")
     p.add_argument("--start-pose", type=float, nargs=4, metavar=("X", "Y", "Z", "PHI"),
                    help="the pose at power on, m/rad: the pose estimate starts from it instead of the cold start "
-                        "(needed where the arm angles fit two poses, near the singular band); with --virtual the "
-                        "virtual robot starts there (default: cold start; the virtual robot at home 0 0 -0.45 0)")
+                        "(needed where the arm angles fit two poses, near the singular band); it must lie inside "
+                        "the file's singularity margins. With --virtual the virtual robot starts there (default: "
+                        "cold start; the virtual robot at home 0 0 -0.45 0, or, where home is below the file's "
+                        "margins, at the nearest pose that clears them, as the start line says)")
     p.add_argument("--tracking-bound", type=float, nargs=4, metavar=("X", "Y", "Z", "PHI"),
                    help="with --plan: the largest |estimate - reference| per axis, m and rad, beyond which the run "
                         "trips (default: from the plan file's worst tracking error, see hil.plan)")
@@ -164,7 +197,7 @@ def _check_args(args: argparse.Namespace) -> None:
         raise Refused("--channel and --bitrate select a real bus; --virtual uses its own")
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise Refused(f"--duration must be positive, got {args.duration}")
-    if not (math.isfinite(args.period_ms) and args.period_ms > 0):
+    if args.period_ms is not None and not (math.isfinite(args.period_ms) and args.period_ms > 0):
         raise Refused(f"--period-ms must be positive, got {args.period_ms}")
     if args.log is not None and Path(args.log).suffix.lower() not in LOG_SUFFIXES:
         raise Refused(f"--log {args.log}: the format comes from the suffix, one of {', '.join(LOG_SUFFIXES)}")
@@ -207,21 +240,15 @@ def load_inputs(args: argparse.Namespace):
             gf = load_gains(args.gains)
     except ValueError as err:
         raise Refused(str(err)) from None
-    period_s = args.period_ms / 1e3
-    streamed = args.excite if args.excite is not None else args.plan
-    if streamed is not None and abs(gf.control_period_s - period_s) > 1e-9 * period_s:
-        field = "period_s" if args.excite is not None else "control_period_s"
-        raise Refused(f"{streamed} runs at a {1e3 * gf.control_period_s:g} ms control period ({field}), this run "
-                      f"is {args.period_ms:g} ms (--period-ms): run at --period-ms {1e3 * gf.control_period_s:g}")
+    if args.gains is not None:
+        _check_edited(args.gains, gf.edited, "ragnar tune", args.force)
+    elif args.plan is not None:
+        _check_edited(args.plan, args.plan_file.edited, "ragnar plan", args.force)
+    args.period_s = period_s = _run_period(args, gf)
     if args.plan is not None:
         from ragnar_jax.plan import sample_times
 
         args.duration = len(sample_times(args.plan_file.plan, period_s)) * period_s
-    if abs(gf.control_period_s - period_s) > 1e-9 * period_s:
-        raise Refused(
-            f"{args.gains} was designed for a {1e3 * gf.control_period_s:g} ms control period, this run is "
-            f"{args.period_ms:g} ms (--period-ms): run at --period-ms {1e3 * gf.control_period_s:g} or tune "
-            f"the gains for {args.period_ms:g} ms")
     source = "the built-in robot" if args.params is None else args.params
     digest = params_digest(params)
     if gf.params_sha256 != digest:
@@ -231,6 +258,36 @@ def load_inputs(args: argparse.Namespace):
             raise Refused(msg + ": give the parameter file it was designed with (--params), or --force")
         print(f"ragnar hil: warning: {msg}; running anyway (--force)", file=sys.stderr)
     return params, gf, source
+
+
+def _run_period(args: argparse.Namespace, gf) -> float:
+    """The run's control period, s: the file's; ``--period-ms``, if given, must equal it."""
+    period_s = float(gf.control_period_s)
+    if args.period_ms is None:
+        return period_s
+    if abs(args.period_ms / 1e3 - period_s) <= 1e-9 * period_s:
+        return args.period_ms / 1e3
+    fix = f"leave --period-ms out (or give --period-ms {1e3 * period_s:g})"
+    if args.gains is None:
+        field = "period_s" if args.excite is not None else "control_period_s"
+        raise Refused(f"{args.excite or args.plan} runs at a {1e3 * period_s:g} ms control period ({field}), this run "
+                      f"is {args.period_ms:g} ms (--period-ms): {fix}")
+    raise Refused(f"{args.gains} was designed for a {1e3 * period_s:g} ms control period, this run is "
+                  f"{args.period_ms:g} ms (--period-ms): {fix}, or tune the gains for {args.period_ms:g} ms")
+
+
+def _check_edited(path: str, edited, tool: str, force: bool) -> None:
+    """Refuse a file edited after ``tool`` verified it (``edited``: the keys), unless ``force``;
+    warn where the file cannot tell (no digests: an older version wrote it)."""
+    if edited is None:
+        print(f"ragnar hil: warning: {path} cannot be checked against what {tool} verified (written by an older "
+              f"version, without digests of its content); re-run {tool} to have it checked", file=sys.stderr)
+    elif edited:
+        msg = f"{path} was edited after {tool} verified it ({', '.join(edited)})"
+        if not force:
+            raise Refused(f"{msg}; re-run {tool}, or --force to run it anyway")
+        print(f"ragnar hil: warning: {msg}; running it anyway (--force): the run is not the verified design",
+              file=sys.stderr)
 
 
 def run_controller(args: argparse.Namespace, gf):
@@ -290,8 +347,8 @@ def runner_config(args: argparse.Namespace, params, gf):
     _, compensated, _ = run_controller(args, gf)
     try:
         config = RunnerConfig(
-            node_ids=tuple(args.node_ids), period_s=args.period_ms / 1e3,
-            paced=not lockstep, tpdo_deadline_s=0.7 * args.period_ms / 1e3, dry_run=args.dry_run,
+            node_ids=tuple(args.node_ids), period_s=args.period_s,
+            paced=not lockstep, tpdo_deadline_s=0.7 * args.period_s, dry_run=args.dry_run,
             bitrate_bps=float(args.bitrate or 1_000_000), units=units, drive=drive,
             safety=SafetyConfig(torque_limit_permille=limit,
                                 workspace=WorkspaceBox(tuple(gf.workspace_lower), tuple(gf.workspace_upper)),
@@ -299,7 +356,7 @@ def runner_config(args: argparse.Namespace, params, gf):
                                 delay_range_s=(float(min(gf.delays_s)), float(max(gf.delays_s))),
                                 compensated_delay_s=compensated, tracking_bound=_tracking_bound(args)[0]),
             can_log=args.log, signal_log=args.signals,
-            spin_s=args.period_ms / 1e3 if args.busy_wait else RunnerConfig.spin_s)
+            spin_s=args.period_s if args.busy_wait else RunnerConfig.spin_s)
         config.check()
     except (ConfigError, ValueError) as err:
         raise Refused(str(err)) from None
@@ -374,18 +431,170 @@ def _compare(params, gf, controller, compensated_s: float, start_pose, wrench, k
     return lines
 
 
-def _run(args: argparse.Namespace) -> int:
+def check_outputs(args: argparse.Namespace) -> list[str]:
+    """Make the folders of ``--log`` and ``--signals`` (as mkdir -p) and check that each file can
+    be written there; Refused naming the path otherwise. Returns a line per folder created."""
+    created = []
+    for flag, value in (("--log", args.log), ("--signals", args.signals)):
+        if value is None:
+            continue
+        path = Path(value)
+        if path.is_dir():
+            raise Refused(f"{flag} {path} is a folder; give a file in it, e.g. {flag} {path / ('run' + path.suffix)}")
+        folder = path.parent
+        existed = folder.is_dir()
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, probe = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".probe")
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as err:
+            raise Refused(f"{flag} {path}: cannot write into the folder {folder} ({err.strerror or err})") from None
+        if path.exists() and not os.access(path, os.W_OK):
+            raise Refused(f"{flag} {path} exists and is not writable")
+        if not existed:
+            created.append(f"ragnar hil: created the folder {folder} (for {flag})")
+    return created
+
+
+def start_candidates(centre) -> np.ndarray:
+    """(C, 4) poses on an x/y grid (START_GRID_STEP_M, within START_GRID_RADIUS_M) about
+    ``centre``, at its z, phi 0: nearest first, ties in the order of x, then y."""
+    n = int(round(START_GRID_RADIUS_M / START_GRID_STEP_M))
+    steps = sorted((i * i + j * j, i, j) for i in range(-n, n + 1) for j in range(-n, n + 1) if i * i + j * j <= n * n)
+    centre = np.asarray(centre, dtype=np.float64)
+    return np.array([[centre[0] + i * START_GRID_STEP_M, centre[1] + j * START_GRID_STEP_M, centre[2], 0.0]
+                     for _, i, j in steps])
+
+
+def start_clears(params, poses, margins, lower, upper, deflection) -> np.ndarray:
+    """(C,) bool: pose k's (serial, parallel) measures are START_HEADROOM times ``margins`` and,
+    along the path to STEP_OVERSHOOT times the step's static ``deflection`` (4,) m/rad from it,
+    the pose stays reachable, inside the box [lower, upper] and above the margins."""
+    import ragnar_jax as rj
+
+    fractions = np.linspace(0.0, STEP_OVERSHOOT, 7)
+    path = np.asarray(poses)[:, None, :] + fractions[None, :, None] * np.asarray(deflection, dtype=np.float64)
+    flat = path.reshape(-1, 4)
+    serial, parallel = (np.asarray(m, dtype=np.float64).reshape(path.shape[:2])
+                        for m in rj.singularity_measures(params, flat))
+    reachable = np.asarray(rj.inverse_kinematics(params, flat).reachable).reshape(path.shape[:2])
+    inside = np.all((path >= np.asarray(lower)) & (path <= np.asarray(upper)), axis=-1)
+    along = (reachable & inside & (serial >= margins[0]) & (parallel >= margins[1])).all(axis=1)
+    return along & (serial[:, 0] >= START_HEADROOM * margins[0]) & (parallel[:, 0] >= START_HEADROOM * margins[1])
+
+
+def start_pose_inside(params, gf, deflection=(0.0, 0.0, 0.0, 0.0)):
+    """The nearest pose to home (``start_candidates``) that ``start_clears`` the gains file's
+    margins and box, for a step of static ``deflection`` (4,); None if none does."""
+    import ragnar_jax as rj
+
+    candidates = start_candidates(rj.HOME_POSE)
+    ok = start_clears(params, candidates, (float(gf.serial_margin), float(gf.parallel_margin)), gf.workspace_lower,
+                      gf.workspace_upper, deflection)
+    return candidates[int(np.argmax(ok))] if ok.any() else None
+
+
+def _fmt_pose(pose) -> str:
+    return " ".join(f"{v:g}" for v in np.round(np.asarray(pose, dtype=np.float64), 4) + 0.0)
+
+
+def _below_margins(params, gf, pose) -> str | None:
+    """What of ``pose`` is below the gains file's singularity margins (naming the pose), or None."""
+    import ragnar_jax as rj
+    from hil.safety import check_singularity
+
+    measures = np.asarray(rj.singularity_measures(params, pose), dtype=np.float64)
+    return check_singularity(measures, float(gf.serial_margin), float(gf.parallel_margin), pose)
+
+
+def _step_deflection(args: argparse.Namespace, gf) -> np.ndarray:
+    """The virtual wrench step's static deflection (4,) m/rad: wrench / kp (zero in a dry run)."""
+    if args.dry_run or not args.virtual or args.gains is None:  # --excite and --plan apply no wrench
+        return np.zeros(4)
+    wrench = np.asarray(args.wrench if args.wrench is not None else DEFAULT_WRENCH, dtype=np.float64)
+    return wrench / np.asarray(gf.gains.kp, dtype=np.float64).reshape(4)
+
+
+def resolve_start(args: argparse.Namespace, params, gf, default_start) -> tuple[np.ndarray, str]:
+    """(start pose (4,), why it is not the default, or ""): ``--start-pose``, else the task's
+    default; for a virtual --gains run whose home is below the file's margins, the nearest pose
+    that clears them (``start_pose_inside``). Where the robot is said to stand there (given, or
+    virtual) the pose must be reachable and inside the margins, else Refused with a suggestion."""
+    import ragnar_jax as rj
+
+    given = args.start_pose is not None
+    pose = np.asarray(args.start_pose if given else default_start, dtype=np.float64)
+    deflection = _step_deflection(args, gf)
+    why = ""
+    below = _below_margins(params, gf, pose)
+    if not given and args.virtual and args.gains is not None and below is not None:
+        found = start_pose_inside(params, gf, deflection)
+        if found is None:
+            raise Refused(f"the virtual robot cannot start at home: the {below}; and no pose within "
+                          f"{1e3 * START_GRID_RADIUS_M:g} mm of home at its height clears the margins by "
+                          f"{START_HEADROOM:g} x over the wrench step {np.round(deflection, 4).tolist()} m/rad: "
+                          "give one with --start-pose X Y Z PHI, or a smaller --wrench")
+        home = np.asarray(rj.singularity_measures(params, pose), dtype=np.float64)
+        serial, parallel = np.asarray(rj.singularity_measures(params, found), dtype=np.float64)
+        margins = (float(gf.serial_margin), float(gf.parallel_margin))
+        short = [f"{name} measure {value:.3f} is below the gains file's margin {margin:g}"
+                 for name, value, margin in zip(("serial", "parallel"), home, margins) if value < margin]
+        why = (f" (not home: its {' and its '.join(short)}; this is the nearest pose to home with {START_HEADROOM:g} x "
+               f"the margins, serial {serial:.3f} and parallel {parallel:.3f}, that stays above them over the wrench "
+               "step)")
+        pose, below = found, None
+    if given or args.virtual:
+        reason = rj.explain_unreachable(params, pose)
+        if reason is not None:
+            raise Refused(f"--start-pose: {reason}" if given else reason)
+        if below is not None:
+            where = f"--start-pose {_fmt_pose(pose)}" if given else f"the virtual robot's start {_fmt_pose(pose)}"
+            raise Refused(f"{where}: the {below}; " + _inside_hint(params, gf, deflection))
+    return pose, why
+
+
+def _inside_hint(params, gf, deflection=(0.0, 0.0, 0.0, 0.0)) -> str:
+    """Which flag starts the run inside the margins, with a pose that does."""
+    found = start_pose_inside(params, gf, deflection)
+    if found is None:
+        return "start at a pose inside the margins, given with --start-pose X Y Z PHI"
+    return (f"start at a pose inside the margins, given with --start-pose X Y Z PHI, e.g. --start-pose "
+            f"{_fmt_pose(found)} (the nearest to home with {START_HEADROOM:g} x the margins)")
+
+
+def provenance_meta(args: argparse.Namespace, params, source: str, start_pose, argv) -> dict:
+    """The signal log's provenance (``RunnerConfig.signal_meta``): the input file and its sha256,
+    the robot parameters' digest and source, the tool version, the command line and the start."""
+    import ragnar_jax as rj
+    from ragnar_jax.io import file_sha256, params_digest
+
+    kind, path = next((k, v) for k, v in (("gains", args.gains), ("plan", args.plan), ("excite", args.excite))
+                      if v is not None)
+    start = np.asarray(start_pose if start_pose is not None else np.full(4, np.nan), dtype=np.float64)
+    return {
+        "input_kind": kind, "input_path": str(path), "input_sha256": file_sha256(path),
+        "params_digest": params_digest(params), "params_source": source,
+        "params_file_sha256": "" if args.params is None else file_sha256(args.params),
+        "tool_version": rj.__version__, "command": shlex.join(["ragnar", "hil", *argv]),
+        "virtual": bool(args.virtual), "start_pose": start,
+    }
+
+
+def _run(args: argparse.Namespace, argv=()) -> int:
     _check_args(args)
     # float64, the compilation cache, and synchronous CPU dispatch (the controller's latency)
     from ragnar_jax.runtime import setup
 
     setup(sync_dispatch=True)
     import ragnar_jax as rj
-    from hil.loop import Runner, reference_from_state
+    from hil.loop import Runner, StartRefused, reference_from_state
     from hil.model import EstimateLost, make_controller
 
     params, gf, source = load_inputs(args)
     config = runner_config(args, params, gf)
+    for line in check_outputs(args):  # before the compile: a run must not end with its logs unwritable
+        print(line, flush=True)
     period_s = config.period_s
     spec = plan_file = None
     if args.excite is not None:
@@ -397,11 +606,7 @@ def _run(args: argparse.Namespace) -> int:
 
         plan_file = args.plan_file
     default_start = (rj.HOME_POSE if spec is None else spec.centre) if plan_file is None else start_of(plan_file.plan)
-    start_pose = np.asarray(args.start_pose if args.start_pose is not None else default_start, dtype=np.float64)
-    if args.start_pose is not None or args.virtual:
-        reason = rj.explain_unreachable(params, start_pose)
-        if reason is not None:
-            raise Refused(f"--start-pose: {reason}")
+    start_pose, start_why = resolve_start(args, params, gf, default_start)
 
     controller, compensated, differences = run_controller(args, gf)
     for difference in differences:
@@ -427,9 +632,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         control_step(init_state(theta_warm), theta_warm, 0.0)
     except EstimateLost as err:
-        if spec is None and plan_file is None:
-            raise
-        raise Refused(f"--start-pose: {err}") from None
+        raise Refused(f"--start-pose: {err}" if args.start_pose is not None else str(err)) from None
 
     law = gf.gains.damping_law
     if plan_file is not None:
@@ -442,7 +645,7 @@ def _run(args: argparse.Namespace) -> int:
     print(f"ragnar hil: {what} kp {np.asarray(gf.gains.kp).tolist()}, zeta "
           f"{np.asarray(gf.gains.zeta).tolist()}, {law} law) on {source}; "
           f"{describe_controller(controller, compensated)}; "
-          f"period {args.period_ms:g} ms, {args.duration:g} s; torque limit {config.safety.torque_limit_permille} per "
+          f"period {1e3 * period_s:g} ms, {args.duration:g} s; torque limit {config.safety.torque_limit_permille} per "
           f"mille; RPDO {args.rpdo}" + (", dry run" if args.dry_run else ""), flush=True)
     safety = config.safety
     margins = (f"serial {safety.serial_margin:g}, parallel {safety.parallel_margin:g}"
@@ -455,29 +658,40 @@ def _run(args: argparse.Namespace) -> int:
         f"; tracking error bound {[round(1e3 * b, 3) for b in bound]} mm, mm, mm, mrad ({bound_source})")
     print(f"ragnar hil: validity: workspace box, singularity margins {margins}; {delays}{tracking}", flush=True)
     reference_of = None if plan_file is None else reference_from_state
+    known_start = args.start_pose is not None or args.virtual
+    meta = provenance_meta(args, params, source, start_pose if known_start else None, argv)
 
-    with tempfile.TemporaryDirectory(prefix="ragnar-hil-") as tmp:
-        if (args.virtual or plan_file is not None) and config.signal_log is None:
-            config = dataclasses.replace(config, signal_log=Path(tmp) / "signals.npz")
-        if args.virtual:
-            return _run_virtual(args, params, gf, controller, compensated, config, start_pose, init_state,
-                                control_step, reference_of, sampled)
-        bus = _open_bus(args)
-        try:
-            print(f"ragnar hil: bus {bus.channel_info}; node ids {list(config.node_ids)}", flush=True)
-            report = Runner(bus, config, _announcing(control_step, args.dry_run), init_state,
-                            reference_of=reference_of).run(args.duration)
-        finally:
-            bus.shutdown()
-        code = _finish(report)
-        if plan_file is not None and report.cycles:
-            for line in _plan_figures(params, plan_file, sampled, report.signal_log, None, None):
-                print(line)
-        return code
+    try:
+        with tempfile.TemporaryDirectory(prefix="ragnar-hil-") as tmp:
+            if (args.virtual or plan_file is not None) and config.signal_log is None:
+                config = dataclasses.replace(config, signal_log=Path(tmp) / "signals.npz")
+            started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="milliseconds")
+            config = dataclasses.replace(config, signal_meta={**meta, "started_utc": started})
+            if args.virtual:
+                return _run_virtual(args, params, gf, controller, compensated, config, start_pose, init_state,
+                                    control_step, reference_of, sampled, start_why)
+            bus = _open_bus(args)
+            try:
+                print(f"ragnar hil: bus {bus.channel_info}; node ids {list(config.node_ids)}", flush=True)
+                report = Runner(bus, config, _announcing(control_step, args.dry_run), init_state,
+                                reference_of=reference_of).run(args.duration)
+            finally:
+                bus.shutdown()
+            code = _finish(report)
+            if plan_file is not None and report.cycles and report.signal_log is not None:
+                for line in _plan_figures(params, plan_file, sampled, report.signal_log, None, None):
+                    print(line)
+            return code
+    except StartRefused as err:  # the Runner's own check of the estimate at the start, before enabling
+        hint = _inside_hint(params, gf, _step_deflection(args, gf))
+        if args.start_pose is None and not args.virtual:  # a cold start: the robot stands where it stands
+            hint = ("if the robot stands elsewhere than that estimate, give its pose with --start-pose X Y Z PHI; "
+                    f"else move it, then {hint}")
+        raise NotEnabled(f"{err}; {hint}") from None
 
 
 def _run_virtual(args, params, gf, controller, compensated, config, start_pose, init_state, control_step,
-                 reference_of=None, sampled=None) -> int:
+                 reference_of=None, sampled=None, start_why="") -> int:
     import can
 
     from hil.loop import Runner
@@ -511,7 +725,8 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
         wrench = np.zeros(4)
     virtual = VirtualConfig(node_ids=config.node_ids, mode=mode, period_s=period_s, units=config.units)
     own = "" if args.virtual_params is None else f" with the parameters of {args.virtual_params}"
-    announce = (f"ragnar hil: virtual Ragnar ({mode}){own} at pose {start_pose.tolist()}; "
+    announce = (f"ragnar hil: virtual Ragnar ({mode}){own} at pose {(np.round(start_pose, 6) + 0.0).tolist()}"
+                f"{start_why}; "
                 + ("dry run: no gravity, no wrench" if args.dry_run else
                    f"wrench {wrench.tolist()} from {k_wrench * period_s:.3f} s"))
     if contact is not None:
@@ -560,11 +775,11 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
         print(f"virtual plant: {plant_error}")
     if mode == "lockstep" and report.cycles:
         print("timing: lockstep, the loop ran as fast as the emulator answered (not real time)")
-    if code == 0 and np.any(wrench) and report.cycles > k_wrench:
+    if code == 0 and np.any(wrench) and report.cycles > k_wrench and report.signal_log is not None:
         for line in _compare(params, gf, controller, compensated, start_pose, wrench, k_wrench, period_s, dt_s,
                              report.signal_log, report.cycles):
             print(line)
-    if args.plan is not None and report.cycles:
+    if args.plan is not None and report.cycles and report.signal_log is not None:
         offline = dict(params=plant_params, controller_params=params, controller=controller,
                        compensated_s=compensated, dt_s=dt_s, realtime=mode == "realtime",
                        torque_slope=config.drive.torque_slope_permille_per_s)
@@ -579,13 +794,14 @@ def _plan_figures(params, plan_file, sampled, signals_path: Path, contact_log, o
     of the same run (``offline``: the virtual robot's) and the plan file's own figures."""
     from hil.plan import contact_per_cycle, log_figures
 
-    signals = dict(np.load(signals_path))
+    with np.load(signals_path) as npz:
+        signals = dict(npz)
     n, period = len(signals["t_s"]), float(signals["meta_period_s"])
     plan = plan_file.plan
     forces = None
     if contact_log is not None:
         signals["contact_force_n"] = contact_per_cycle(contact_log, period, n)
-        np.savez(signals_path, **signals)
+        _rewrite_signals(signals_path, signals)
         log = np.asarray(contact_log, dtype=np.float64).reshape(-1, 2)
         forces = log[log[:, 0] <= n * period + 1e-9, 1]  # while the run lasted: a real-time plant runs on
     hil = log_figures(params, plan, sampled, signals["pose"], forces)
@@ -607,6 +823,20 @@ def _plan_figures(params, plan_file, sampled, signals_path: Path, contact_log, o
     return lines
 
 
+def _rewrite_signals(path: Path, signals: dict) -> None:
+    """``signals`` (the log's keys, meta_* included) back to ``path``, atomically; a failed write
+    leaves the log as the run wrote it, and says so."""
+    from ragnar_jax.io import write_atomic
+
+    buf = io.BytesIO()
+    np.savez(buf, **signals)
+    try:
+        write_atomic(path, buf.getvalue())
+    except OSError as err:
+        print(f"ragnar hil: warning: could not add the contact force to the signal log {path} "
+              f"({err.strerror or err}); it holds the run's own signals", file=sys.stderr)
+
+
 def _offline_plan(plan, offline: dict, n_cycles: int) -> list[str]:
     """The lockstep run's offline equivalent (``ragnar_jax.tracking.track``: the virtual robot's
     parameters, no delay, quantised, the drives' torque slope, the same controller, substep and
@@ -625,12 +855,16 @@ def _offline_plan(plan, offline: dict, n_cycles: int) -> list[str]:
 
 
 def _finish(report) -> int:
-    print(report.summary())
+    print(report.summary(), flush=True)
     if report.can_log is not None:
         print(f"CAN log: {report.can_log} ({report.frames_logged} frames)")
+    if report.signal_log_failed is not None:
+        where = (f"it is in {report.signal_log}" if report.signal_log is not None else "it was not written anywhere")
+        print(f"ragnar hil: error: the signal log could not be written to {report.signal_log_failed}; {where}",
+              file=sys.stderr)
     if report.trip is not None and report.trip.startswith("interrupted"):
         return 130
-    return 0 if report.clean else 1
+    return 0 if report.clean and report.signal_log_failed is None else 1
 
 
 def main(argv=None) -> int:
@@ -641,18 +875,32 @@ def main(argv=None) -> int:
     except SystemExit as exc:  # --help, or a usage error (argparse printed it)
         return int(exc.code or 0)
     try:
-        return _run(args)
+        return _run(args, argv)
     except Refused as err:
-        print(f"ragnar hil: error: {err}; nothing was sent", file=sys.stderr)
+        print(f"ragnar hil: error: {err}; {err.suffix}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("ragnar hil: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # stdout closed (`ragnar hil ... | head`): the Runner has shut the drives down
+        _quiet_stdout()
+        print("ragnar hil: stopped: its output was closed (broken pipe)", file=sys.stderr)
+        return 1
     except Exception as err:  # the Runner shut the drives down first; its summary is in the notes
         print(f"ragnar hil: error: {type(err).__name__}: {err}", file=sys.stderr)
         for note in getattr(err, "__notes__", ()):
             print(note, file=sys.stderr)
         return 1
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so the interpreter's last flush does not fail on a closed pipe."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":

@@ -46,14 +46,17 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import gc
+import io
+import os
 import queue
 import signal
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import can
 import numpy as np
@@ -148,6 +151,9 @@ class RunnerConfig:
     # from sleep starts late and runs slow; this takes a CPU, pin the process to one)
     spin_s: float = 3e-4
     late_after_s: float | None = None  # paced: a cycle this far behind schedule is late (None: half a period)
+    # where the run came from (input files, digests, command line), saved as the signal log's meta_* keys beside
+    # the runner's own (RUNNER_META_KEYS); values are numbers, strings or arrays of them (no pickled objects)
+    signal_meta: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def late_threshold_s(self) -> float:
@@ -174,6 +180,13 @@ class RunnerConfig:
                 f"software torque limit {self.safety.torque_limit_permille} per mille exceeds the drive "
                 f"limit 0x6072 = {self.drive.max_torque_permille}"
             )
+        for key, value in self.signal_meta.items():
+            if key in RUNNER_META_KEYS or not (isinstance(key, str) and key.isidentifier()):
+                raise ConfigError(f"signal_meta key {key!r} must be a name other than the runner's own "
+                                  f"{', '.join(RUNNER_META_KEYS)}")
+            if np.asarray(value).dtype.kind not in "biufcUS":
+                raise ConfigError(f"signal_meta[{key!r}] must be a number, a string or an array of them (the log "
+                                  f"is read without pickle), got {type(value).__name__}")
         tpdo, rpdo, statusword = cyclic_payload_bytes(self.drive)
         busy = bus_time(pdo_cycle_payloads(len(self.node_ids), tpdo, rpdo, statusword), self.bitrate_bps)
         if busy.worst_s >= self.period_s:
@@ -214,7 +227,8 @@ class RunReport:
     checks_off: tuple[str, ...] = ()
     bus_time: BusTime | None = None
     can_log: Path | None = None
-    signal_log: Path | None = None
+    signal_log: Path | None = None  # where the signal log was written (the fallback if the target failed)
+    signal_log_failed: str | None = None  # the configured signal log that could not be written, and why
     frames_logged: int = 0
 
     @property
@@ -223,7 +237,7 @@ class RunReport:
 
     def summary(self) -> str:
         ms = 1e3
-        lines = [
+        lines = [f"no cycle completed ({self.wall_s:.3f} s from the start to the shutdown)"] if self.cycles == 0 else [
             f"cycles {self.cycles} in {self.wall_s:.3f} s",
             f"period mean {ms * self.period_mean_s:.3f} ms, p99 {ms * self.period_p99_s:.3f} ms, "
             f"max {ms * self.period_max_s:.3f} ms, p99 error {ms * self.period_error_p99_s:.3f} ms",
@@ -247,6 +261,9 @@ class RunReport:
             lines.append(f"checks off: {', '.join(self.checks_off)}")
         if self.shutdown is not None:
             lines.append(f"shutdown: {self.shutdown.summary()}")
+        if self.signal_log_failed is not None:
+            lines.append(f"signal log: could not write {self.signal_log_failed}; "
+                         + (f"written to {self.signal_log} instead" if self.signal_log is not None else "not written"))
         return "\n".join(lines)
 
 
@@ -313,10 +330,56 @@ class SignalLog:
                 self.arrays[key][self.n] = value
         self.n += 1
 
-    def save(self, path: Path, meta: dict[str, Any]) -> None:
+    def save(self, path: Path, meta: Mapping[str, Any]) -> None:
+        """The cycles so far and ``meta`` (as meta_* keys) to ``path``, atomically: a failed write
+        leaves no partial file. OSError if it cannot be written."""
+        from ragnar_jax.io import write_atomic  # lazily: the loop itself runs without JAX
+
         data = {key: value[: self.n] for key, value in self.arrays.items()}
         data.update({f"meta_{key}": np.asarray(value) for key, value in meta.items()})
-        np.savez(path, **data)
+        buf = io.BytesIO()
+        np.savez(buf, **data)
+        write_atomic(path, buf.getvalue())
+
+
+#: The signal log's meta_* keys the runner writes itself (``RunnerConfig.signal_meta`` adds others).
+RUNNER_META_KEYS = ("period_s", "node_ids", "dry_run", "paced", "trip", "error", "torque_limit_permille",
+                    "torque_slope_permille_per_s", "counts_per_rev", "belt_ratio", "rated_torque_nm",
+                    "zero_offset_counts")
+
+
+def _runner_meta(cfg: RunnerConfig, report: RunReport) -> dict[str, Any]:
+    """The run's own meta (RUNNER_META_KEYS): how it was configured and how it ended."""
+    return {
+        "period_s": cfg.period_s, "node_ids": np.asarray(cfg.node_ids), "dry_run": cfg.dry_run,
+        "paced": cfg.paced, "trip": report.trip or "", "error": report.error or "",
+        "torque_limit_permille": cfg.safety.torque_limit_permille,
+        "torque_slope_permille_per_s": cfg.drive.torque_slope_permille_per_s,
+        "counts_per_rev": cfg.units.counts_per_rev, "belt_ratio": cfg.units.belt_ratio,
+        "rated_torque_nm": cfg.units.rated_torque_nm,
+        "zero_offset_counts": np.asarray(cfg.units.zero_offset_counts),
+    }
+
+
+def save_signal_log(signals: SignalLog, cfg: RunnerConfig, report: RunReport) -> None:
+    """The signal log to ``cfg.signal_log``; if that cannot be written, to a file in the system
+    temp folder, with ``report.signal_log_failed`` saying what failed. ``report.signal_log`` is
+    where it went (None if nowhere). Never raises OSError: the run's data is kept where it can be."""
+    meta = {**cfg.signal_meta, **_runner_meta(cfg, report)}
+    target = Path(cfg.signal_log)
+    try:
+        signals.save(target, meta)
+        report.signal_log = target
+        return
+    except OSError as err:
+        report.signal_log_failed = f"{target} ({err.strerror or err})"
+    fallback = Path(tempfile.gettempdir()) / f"ragnar-hil-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}-{target.name}"
+    try:
+        signals.save(fallback, meta)
+        report.signal_log = fallback
+    except OSError as err:
+        report.signal_log_failed += f"; nor the fallback {fallback} ({err.strerror or err})"
+        report.signal_log = None
 
 
 class _StopRequest:
@@ -469,20 +532,13 @@ class Runner:
                 gc.enable()
             report.wall_s = self.clock.now() - t_begin
             self._statistics(signals, report, cfg.period_s)
-            if cfg.signal_log is not None:
-                report.signal_log = Path(cfg.signal_log)
-                signals.save(report.signal_log, {
-                    "period_s": cfg.period_s, "node_ids": np.asarray(cfg.node_ids), "dry_run": cfg.dry_run,
-                    "paced": cfg.paced, "trip": report.trip or "", "error": report.error or "",
-                    "torque_limit_permille": cfg.safety.torque_limit_permille,
-                    "torque_slope_permille_per_s": cfg.drive.torque_slope_permille_per_s,
-                    "counts_per_rev": cfg.units.counts_per_rev, "belt_ratio": cfg.units.belt_ratio,
-                    "rated_torque_nm": cfg.units.rated_torque_nm,
-                    "zero_offset_counts": np.asarray(cfg.units.zero_offset_counts),
-                })
-            if frame_log is not None:
-                frame_log.close()
-                report.can_log, report.frames_logged = frame_log.path, frame_log.count
+            try:
+                if cfg.signal_log is not None:
+                    save_signal_log(signals, cfg, report)
+            finally:  # the CAN log is closed whatever the signal log did
+                if frame_log is not None:
+                    frame_log.close()
+                    report.can_log, report.frames_logged = frame_log.path, frame_log.count
 
     def _loop(self, drives: DriveGroup, safety: Safety, ctrl_state: Any, n_cycles: int, signals: SignalLog,
               frame_log: FrameLog | None, report: RunReport, stop: "_StopRequest") -> None:

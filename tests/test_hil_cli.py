@@ -1,5 +1,6 @@
 """`ragnar hil` (hil.cli): refusals before any frame, the virtual run against simulate, SIGINT."""
 
+import datetime
 import os
 import queue
 import re
@@ -9,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 import uuid
 from pathlib import Path
 
@@ -41,6 +43,14 @@ def write_gains(path, params, period_s=2e-3, digest=None, **fields):
     return path
 
 
+def edit_gains(path, **keys):
+    """The gains file at ``path`` with top-level ``keys`` changed by hand (its digests kept)."""
+    data = tomllib.loads(Path(path).read_text())
+    data.update(keys)
+    Path(path).write_text(tomli_w.dumps(data))
+    return path
+
+
 @pytest.fixture
 def gains_2ms(tmp_path, params):
     return write_gains(tmp_path / "gains.toml", params)
@@ -70,13 +80,13 @@ def _not_toml(tmp_path, params):
 
 
 def _wrong_period(tmp_path, params):
-    return [str(write_gains(tmp_path / "g.toml", params))], \
-        "designed for a 2 ms control period, this run is 1 ms (--period-ms)"
+    return [str(write_gains(tmp_path / "g.toml", params)), "--period-ms", "1"], \
+        "designed for a 2 ms control period, this run is 1 ms (--period-ms): leave --period-ms out"
 
 
 def _other_robot(tmp_path, params):
     robot = tmp_path / "robot.toml"
-    robot.write_text("[inertia]\neffector_mass = 0.25\n")
+    robot.write_text('schema = "ragnar-params/1"\n[inertia]\neffector_mass = 0.25\n')
     return [str(write_gains(tmp_path / "g.toml", params)), "--period-ms", "2", "--params", str(robot)], \
         "designed for robot parameters sha256"
 
@@ -86,8 +96,41 @@ def _bad_log_suffix(tmp_path, params):
         "the format comes from the suffix"
 
 
+def _edited(tmp_path, params):
+    return [str(edit_gains(write_gains(tmp_path / "g.toml", params), kp=[2.7e9, 8.0, 4.0, 0.05]))], \
+        "was edited after ragnar tune verified it (kp); re-run ragnar tune, or --force to run it anyway"
+
+
+def _signals_under_a_file(tmp_path, params):
+    (tmp_path / "a_file").write_text("")
+    return [str(write_gains(tmp_path / "g.toml", params)), "--signals", str(tmp_path / "a_file" / "run.npz")], \
+        f"--signals {tmp_path / 'a_file' / 'run.npz'}: cannot write into the folder {tmp_path / 'a_file'}"
+
+
+def _log_under_a_file(tmp_path, params):
+    (tmp_path / "a_file").write_text("")
+    return [str(write_gains(tmp_path / "g.toml", params)), "--log", str(tmp_path / "a_file" / "sub" / "run.blf")], \
+        f"--log {tmp_path / 'a_file' / 'sub' / 'run.blf'}: cannot write into the folder"
+
+
+def _signals_is_a_folder(tmp_path, params):
+    (tmp_path / "run.npz").mkdir()
+    return [str(write_gains(tmp_path / "g.toml", params)), "--signals", str(tmp_path / "run.npz")], \
+        f"--signals {tmp_path / 'run.npz'} is a folder"
+
+
+def _start_below_the_margins(tmp_path, params):
+    return [str(write_gains(tmp_path / "g.toml", params, serial_margin=0.25, parallel_margin=0.1)),
+            "--start-pose", "0", "0", "-0.45", "0"], \
+        ("--start-pose 0 0 -0.45 0: the parallel singularity measure 0.0571 below the gains file's margin 0.1 at pose "
+         "[0.0, 0.0, -0.45, 0.0] (the gains were verified only above it); start at a pose inside the margins, given "
+         "with --start-pose X Y Z PHI, e.g. --start-pose -0.06 0 -0.45 0")
+
+
 REFUSALS = {"malformed": _malformed, "not toml": _not_toml, "wrong period": _wrong_period,
-            "other robot": _other_robot, "log suffix": _bad_log_suffix}
+            "other robot": _other_robot, "log suffix": _bad_log_suffix, "edited": _edited,
+            "signals under a file": _signals_under_a_file, "log under a file": _log_under_a_file,
+            "signals is a folder": _signals_is_a_folder, "start below the margins": _start_below_the_margins}
 
 
 @pytest.mark.parametrize("case", list(REFUSALS))
@@ -100,10 +143,12 @@ def test_a_refused_gains_file_sends_no_frame(tmp_path, params, capsys, case):
         seen = sniff(sniffer)
     finally:
         sniffer.shutdown()
-    err = capsys.readouterr().err
+    captured = capsys.readouterr()
+    err = captured.err
     assert code == 2
     assert reason in err and "nothing was sent" in err, err
     assert seen == []
+    assert "loop running" not in captured.out and "cycles" not in captured.out  # no run, so no run summary
 
 
 def test_force_runs_other_parameters_and_the_sniffer_sees_it(tmp_path, params, capsys):
@@ -123,6 +168,81 @@ def test_force_runs_other_parameters_and_the_sniffer_sees_it(tmp_path, params, c
     assert seen[0] == (0x000, bytes([0x80, 1]))  # NMT pre-operational to node 1 comes first
     assert any(cob == 0x601 for cob, _ in seen)
     assert not any(cob == 0x080 for cob, _ in seen)  # no SYNC: the loop never started
+
+
+def test_force_runs_an_edited_file_with_a_warning(tmp_path, params, capsys):
+    """The positive control of the "edited" refusal: with --force the file is run (bring-up starts
+    on a bus where no drive answers: an SDO error, exit 1)."""
+    argv, _ = _edited(tmp_path, params)
+    channel = f"hil-cli-{uuid.uuid4().hex}"
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    try:
+        code = main(["--gains", *argv, "--force", "--interface", "virtual", "--channel", channel, "--duration", "0.1"])
+        seen = frames(sniff(sniffer))
+    finally:
+        sniffer.shutdown()
+    err = capsys.readouterr().err
+    assert code == 1 and "DriveSdoError" in err, err
+    assert (f"ragnar hil: warning: {argv[0]} was edited after ragnar tune verified it (kp); running it anyway "
+            "(--force)") in err
+    assert seen[0] == (0x000, bytes([0x80, 1]))  # NMT pre-operational: bring-up began
+
+
+def test_a_signal_log_write_that_fails_after_the_run_keeps_the_summary_and_the_data(tmp_path, gains_2ms, params,
+                                                                                     monkeypatch, capsys):
+    """The folder passes the check before the run and cannot be written after it (here: the check is
+    skipped, the folder is a regular file): the summary is printed, the log goes to the system temp
+    folder, and the exit code says the run failed."""
+    from ragnar_jax.io import load_signals
+
+    monkeypatch.setattr("hil.cli.check_outputs", lambda args: [])
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    (tmp_path / "a_file").write_text("")
+    target = tmp_path / "a_file" / "run.npz"
+    code = main(["--gains", str(gains_2ms), "--virtual", "--duration", "0.2", "--wrench", "0", "0", "0", "0",
+                 "--signals", str(target), "--log", str(tmp_path / "run.log")])
+    captured = capsys.readouterr()
+    assert code == 1, captured.out + captured.err
+    assert "cycles 100 " in captured.out and "trip: none" in captured.out
+    found = re.search(rf"signal log: could not write {re.escape(str(target))} \(.+\); written to (\S+) instead",
+                      captured.out)
+    assert found, captured.out
+    fallback = Path(found.group(1))
+    assert fallback.parent == tmp_path and f"it is in {fallback}" in captured.err
+    assert load_signals(fallback, drive=params.drive).t_s.size == 100
+    assert f"CAN log: {tmp_path / 'run.log'} (" in captured.out
+
+
+class _ClosedAfter:
+    """A stdout whose reader went away when ``marker`` is written (`ragnar hil ... | head`)."""
+
+    def __init__(self, marker):
+        self.marker, self.text = marker, []
+
+    def write(self, text):
+        if self.marker in text:
+            raise BrokenPipeError(32, "Broken pipe")
+        self.text.append(text)
+        return len(text)
+
+    def flush(self):
+        pass
+
+    def fileno(self):
+        raise OSError("no file descriptor")
+
+
+def test_a_closed_stdout_stops_the_run_safely_without_a_traceback(tmp_path, gains_2ms, monkeypatch, capsys):
+    signals = tmp_path / "run.npz"
+    stdout = _ClosedAfter("loop running")
+    monkeypatch.setattr(sys, "stdout", stdout)
+    code = main(["--gains", str(gains_2ms), "--virtual", "--duration", "0.2", "--signals", str(signals)])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert err == "ragnar hil: stopped: its output was closed (broken pipe)\n"
+    assert any("virtual Ragnar (lockstep)" in line for line in stdout.text)
+    s = np.load(signals)  # the Runner's shutdown ran and wrote the log
+    assert str(s["meta_error"]).startswith("BrokenPipeError")
 
 
 def test_virtual_run_prints_its_overshoot_next_to_simulate(tmp_path, gains_2ms, capsys):
@@ -254,18 +374,68 @@ def test_the_run_is_the_files_controller_and_an_override_says_so(tmp_path, param
     assert abs(hil - offline_estimate) <= 2.0, captured.out
 
 
-def test_a_start_below_the_files_singularity_margin_is_not_enabled(tmp_path, params, capsys):
-    """Home's parallel measure is 0.057; a file verified above 0.06 does not enable there."""
-    gains = write_gains(tmp_path / "g.toml", params, serial_margin=0.05, parallel_margin=0.06)
-    code = main(["--gains", str(gains), "--virtual", "--period-ms", "2", "--duration", "0.2"])
+def test_a_virtual_start_below_the_files_margins_is_refused_with_a_pose_that_clears_them(tmp_path, params, capsys):
+    """Home's parallel measure is 0.057; a file verified above 0.1 refuses --start-pose there before
+    the compile, names the flag and a pose that clears the margins, and prints no run summary."""
+    gains = write_gains(tmp_path / "g.toml", params, serial_margin=0.25, parallel_margin=0.1)
+    code = main(["--gains", str(gains), "--virtual", "--start-pose", "0", "0", "-0.45", "0", "--duration", "0.2"])
     captured = capsys.readouterr()
-    assert code == 1, captured.out + captured.err
-    assert "singularity margins serial 0.05, parallel 0.06" in captured.out
-    assert ("StartRefused: not enabling: at the start pose the parallel singularity measure 0.0571 below the gains "
-            "file's margin 0.06") in captured.err
+    assert code == 2, captured.out + captured.err
+    assert captured.err.startswith("ragnar hil: error: --start-pose 0 0 -0.45 0: the parallel singularity measure "
+                                   "0.0571 below the gains file's margin 0.1"), captured.err
+    assert "e.g. --start-pose -0.06 0 -0.45 0" in captured.err and captured.err.endswith("; nothing was sent\n")
+    assert captured.out == ""  # no start line, no summary
+
+
+def test_the_default_virtual_run_starts_inside_the_files_margins(tmp_path, params, capsys):
+    """No --period-ms, no --start-pose: a 2 ms file whose margins exclude home runs at 2 ms from
+    the nearest pose that clears them (x = -0.06 m: parallel 0.143, 1.3 x 0.1), ends cleanly, and
+    its signal log (in a folder created for it) holds where the run came from."""
+    from ragnar_jax.io import file_sha256, load_signals
+
+    gains = write_gains(tmp_path / "g.toml", params, serial_margin=0.25, parallel_margin=0.1)
+    signals = tmp_path / "new" / "folder" / "run.npz"
+    argv = ["--gains", str(gains), "--virtual", "--duration", "1.4", "--signals", str(signals)]
+    code = main(argv)
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert f"ragnar hil: created the folder {signals.parent} (for --signals)" in out
+    assert "period 2 ms, 1.4 s" in out
+    assert ("virtual Ragnar (lockstep) at pose [-0.06, 0.0, -0.45, 0.0] (not home: its parallel measure 0.057 is "
+            "below the gains file's margin 0.1; this is the nearest pose to home with 1.3 x the margins") in out
+    assert "cycles 700 " in out and "trip: none" in out and OVERSHOOT_LINE.search(out), out
+    log = load_signals(signals, drive=params.drive)
+    meta = {key: value.item() for key, value in log.meta.items() if value.ndim == 0}
+    assert meta["input_kind"] == "gains" and meta["input_path"] == str(gains)
+    assert meta["input_sha256"] == file_sha256(gains) and meta["params_digest"] == params_digest(params)
+    assert meta["params_source"] == "the built-in robot" and meta["tool_version"] == rj.__version__
+    assert meta["command"] == "ragnar hil " + " ".join(argv) and meta["virtual"] is True
+    assert datetime.datetime.fromisoformat(meta["started_utc"]).utcoffset() == datetime.timedelta(0)
+    np.testing.assert_array_equal(log.meta["start_pose"], [-0.06, 0.0, -0.45, 0.0])
+    assert log.pose[0, 0] == pytest.approx(-0.06, abs=1e-3)  # the estimate started where the robot stood
+
+
+def test_the_runners_start_check_refuses_without_a_summary(tmp_path, params, capsys):
+    """The virtual robot's platform is 40 mm off in x from the controller's model: at --start-pose
+    -0.06 (clear of the margins) the estimate is near x = -0.02, below the parallel margin, so
+    the Runner does not enable. That is a refusal (exit 2) with the flag to fix it, and no run summary."""
+    from ragnar_jax.io import save_params
+
+    geometry = params.geometry
+    shifted = tmp_path / "shifted.toml"
+    save_params(params._replace(geometry=geometry._replace(
+        attach=np.asarray(geometry.attach) + np.array([0.04, 0.0, 0.0]))), shifted)
+    gains = write_gains(tmp_path / "g.toml", params, serial_margin=0.25, parallel_margin=0.1)
+    code = main(["--gains", str(gains), "--virtual", "--virtual-params", str(shifted), "--start-pose", "-0.06", "0",
+                 "-0.45", "0", "--duration", "0.2"])
+    captured = capsys.readouterr()
+    assert code == 2, captured.out + captured.err
+    assert captured.err.startswith("ragnar hil: error: not enabling: at the start pose the parallel singularity "
+                                   "measure"), captured.err
+    assert "e.g. --start-pose -0.06 0 -0.45 0" in captured.err
+    assert captured.err.endswith("; the drives were not enabled, no torque was sent\n"), captured.err
     assert "loop running" not in captured.out
-    for node_id in (1, 2, 3, 4):  # the Runner's shutdown, in the error's notes
-        assert re.search(rf"node {node_id}: 0x\w+ \((READY TO SWITCH ON|SWITCH ON DISABLED)\)", captured.err), captured.err
+    assert "cycles" not in captured.out + captured.err and "nan" not in captured.out + captured.err
 
 
 def test_bad_overrides_are_refused(tmp_path, gains_2ms, capsys):
@@ -282,13 +452,17 @@ def test_a_v1_file_runs_the_estimate_structure_without_margins(tmp_path, params,
                                         "test"))
     data["schema"] = "ragnar-gains/1"
     del data["controller"], data["validity"]["serial_margin"], data["validity"]["parallel_margin"]
+    del data["provenance"]["verified_sha256"]  # an older version wrote no digests
     f = tmp_path / "v1.toml"
     f.write_text(tomli_w.dumps(data))
     code = main(["--gains", str(f), "--virtual", "--period-ms", "2", "--duration", "0.2"])
     captured = capsys.readouterr()
     assert code == 0, captured.out + captured.err
     assert "controller estimate, compensated delay 0 ms, velocity difference, low-pass off" in captured.out
-    assert "singularity margins none in the file" in captured.out and "warning" not in captured.err
+    assert "singularity margins none in the file" in captured.out
+    assert captured.err == (f"ragnar hil: warning: {f} cannot be checked against what ragnar tune verified (written "
+                            "by an older version, without digests of its content); re-run ragnar tune to have it "
+                            "checked\n")
     assert "checks off: watchdog, statusword age, singularity margins, delay" in captured.out
 
 

@@ -523,3 +523,56 @@ def test_lockstep_runs_record_the_delay_but_do_not_check_it(tmp_path):
                                                            delay_window_cycles=3))
     assert out.report.clean and "delay" in out.report.checks_off and out.report.warnings == []
     assert np.all(np.isfinite(out.signals["delay_s"])) and np.all(out.signals["delay_s"] >= 0)
+
+
+def test_a_signal_log_that_cannot_be_written_goes_to_the_temp_folder(tmp_path, monkeypatch):
+    """The target's folder is a regular file: the run's signals go to the system temp folder, the
+    report and its summary say so, and the CAN log is closed all the same."""
+    from dataclasses import replace
+
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    (tmp_path / "a_file").write_text("not a folder")
+    target = tmp_path / "a_file" / "run.npz"
+    config = replace(lockstep_config(tmp_path), signal_log=target)
+    init_state, control_step = make_pd()
+    with Rig() as rig:
+        report = Runner(rig.host_bus, config, control_step, init_state).run(0.05)
+    assert report.clean and report.cycles == 50, report.summary()
+    assert report.signal_log is not None and report.signal_log.parent == tmp_path and report.signal_log != target
+    assert report.signal_log_failed.startswith(f"{target} (")
+    assert (f"signal log: could not write {report.signal_log_failed}; written to {report.signal_log} instead"
+            in report.summary())
+    s = np.load(report.signal_log, allow_pickle=False)
+    assert s["counts"].shape == (50, 4) and float(s["meta_period_s"]) == PERIOD
+    assert len(read_log(config.can_log)) == report.frames_logged > 0
+
+
+def test_the_signal_log_carries_the_configured_meta_beside_the_runners_own(tmp_path):
+    from hil.loop import RUNNER_META_KEYS
+
+    provenance = {"command": "ragnar hil --gains g.toml", "input_sha256": "ab" * 32, "start_pose": np.zeros(4),
+                  "virtual": True}
+    out = run(tmp_path, duration=0.02, signal_meta=provenance)
+    assert out.report.clean, out.report.summary()
+    with np.load(out.config.signal_log, allow_pickle=False) as s:
+        meta = {key[5:] for key in s.files if key.startswith("meta_")}
+        assert meta == set(provenance) | set(RUNNER_META_KEYS)
+        assert str(s["meta_command"]) == provenance["command"] and s["meta_start_pose"].shape == (4,)
+        assert float(s["meta_period_s"]) == PERIOD
+
+
+@pytest.mark.parametrize("meta, reason", [({"period_s": 1.0}, "the runner's own"),
+                                          ({"gains": {"kp": 1.0}}, "read without pickle"),
+                                          ({"not a name": 1}, "must be a name")])
+def test_signal_meta_the_log_could_not_hold_is_refused(meta, reason):
+    with pytest.raises(ConfigError) as err:
+        RunnerConfig(signal_meta=meta).check()
+    assert reason in str(err.value)
+
+
+def test_a_report_without_cycles_prints_no_timing():
+    from hil.loop import RunReport
+
+    text = RunReport(wall_s=0.25, trip="interrupted (SIGINT)").summary()
+    assert text.splitlines()[0] == "no cycle completed (0.250 s from the start to the shutdown)"
+    assert "nan" not in text and "trip: interrupted (SIGINT)" in text
