@@ -3,8 +3,55 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 from pathlib import Path
+
+#: The exit codes of every subcommand (`ragnar hil`'s too), shown in each --help.
+EXIT_CODES = """exit codes:
+  0    done
+  1    a failure while running (a file could not be written, the output pipe closed)
+  2    refused input (a bad file or option, an --out that cannot be written); nothing written
+  130  interrupted (Ctrl-C)"""
+STAGED = """
+The files of --out are replaced together at the end: a failure or Ctrl-C before then
+leaves the folder as it was."""
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ragnar-jax")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        from ragnar_jax import __version__
+
+        return __version__
+
+
+def _writable_folder(folder) -> Path:
+    """`folder`, created if missing; ValueError naming it if no file can be written there, so
+    that a bad --out is refused before the work starts."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"{folder} exists and is not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder, prefix=".ragnar-probe-"):
+            pass
+    except OSError as err:
+        raise ValueError(f"cannot write to the folder {folder}: {err.strerror or err}") from None
+    return folder
+
+
+def _writable_file(path) -> Path:
+    """`path` if a file can be written there (its folder created if missing), else ValueError."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder; give a file name")
+    _writable_folder(path.parent)
+    return path
 
 
 def _load_params(path):
@@ -56,6 +103,7 @@ def cmd_report(args) -> int:
     from ragnar_jax.types import AXES
 
     params = _load_params(args.params)
+    _writable_folder(args.out)
     report = run_journals(params, args.journal, duration=args.duration, out_dir=args.out,
                           quantise=args.quantise, grid=args.grid, frames=args.frames)
     for n in sorted(k for k in report if isinstance(k, int)):
@@ -80,8 +128,13 @@ def cmd_draw(args) -> int:
     from design.draw import draw_robot_file
 
     params = _load_params(args.params)
-    path = draw_robot_file(params, args.pose, args.out, view=tuple(args.view))
-    print(f"wrote {path}")
+    out = _writable_file(args.out)
+    # drawn under the same name in a temporary folder beside it, then renamed over it: an
+    # interrupted or failed drawing leaves the previous file
+    with tempfile.TemporaryDirectory(dir=out.parent, prefix=f".{out.name}.") as tmp:
+        os.replace(draw_robot_file(params, args.pose, Path(tmp) / out.name,
+                                   view=tuple(args.view)), out)
+    print(f"wrote {out}")
     return 0
 
 
@@ -125,7 +178,10 @@ def cmd_identify(args) -> int:
 
     opts = IdentifyOptions(cutoff_hz=args.cutoff_hz, prefilter_hz=args.prefilter_hz,
                            max_rel_se=args.max_rel_se)
-    run_identify(_load_params(args.params), args.signals, Path(args.out),
+    out = _writable_file(args.out)
+    if args.plots is not None:
+        _writable_folder(args.plots)
+    run_identify(_load_params(args.params), args.signals, out,
                  command=" ".join(["ragnar"] + sys.argv[1:]),
                  plots=None if args.plots is None else Path(args.plots), opts=opts)
     return 0
@@ -140,17 +196,37 @@ def cmd_plan(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from design.export import export_signals
+
+    out = _writable_file(args.out)
+    rows, columns = export_signals(args.signals, out)
+    print(f"wrote {out}: {rows} cycles x {columns} columns")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ragnar_jax.controller import DAMPING_LAWS, STRUCTURES
 
-    parser = argparse.ArgumentParser(prog="ragnar", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="ragnar", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=EXIT_CODES + """
+`ragnar tune` and `ragnar plan` replace the files of their --out folder together at the end;
+`ragnar hil` has the same exit codes (see `ragnar hil --help`).""")
+    parser.add_argument("--version", action="version", version=f"ragnar {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
-    info = sub.add_parser("info", help="print the robot, its kinematics and masses at a pose")
+
+    def command(name: str, help: str, staged: bool = False) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help, description=help,
+                              epilog=EXIT_CODES + (STAGED if staged else ""),
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+
+    info = command("info", "print the robot, its kinematics and masses at a pose")
     info.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
     info.add_argument("--pose", nargs=4, type=float, default=[0.0, 0.0, -0.45, 0.0],
                       metavar=("X", "Y", "Z", "PHI"), help="pose (m, m, m, rad); default home")
     info.set_defaults(func=cmd_info)
-    report = sub.add_parser("report", help="run the report's test journals 9-12, write plots and metrics")
+    report = command("report", "run the report's test journals 9-12, write plots and metrics")
     report.add_argument("--journal", default="all", choices=["9", "10", "11", "12", "all"],
                         help="which journal (default: all)")
     report.add_argument("--out", default="out/report", help="output folder (default: out/report)")
@@ -163,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--frames", type=int, default=50, help="frames of the GIF (default: 50)")
     report.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
     report.set_defaults(func=cmd_report)
-    draw = sub.add_parser("draw", help="draw the robot in 3D at a pose into a PNG")
+    draw = command("draw", "draw the robot in 3D at a pose into a PNG")
     draw.add_argument("--pose", nargs=4, type=float, default=[0.0, 0.0, -0.45, 0.0],
                       metavar=("X", "Y", "Z", "PHI"), help="pose (m, m, m, rad); default home")
     draw.add_argument("--out", default="robot.png", help="PNG file (default: robot.png)")
@@ -171,8 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
                       metavar=("ELEV", "AZIM"), help="view angles in degrees")
     draw.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
     draw.set_defaults(func=cmd_draw)
-    tune = sub.add_parser("tune", help="design kp and zeta for uniform overshoot; write gains.toml")
-    tune.add_argument("--spec", help="tuning spec TOML (default: the built-in spec)")
+    tune = command("tune", "design kp and zeta for uniform overshoot; write gains.toml",
+                   staged=True)
+    tune.add_argument("--spec", help="tuning spec TOML, schema ragnar-tune-spec/1 (default: the "
+                                     "built-in spec)")
     tune.add_argument("--law", choices=DAMPING_LAWS,
                       help="damping law (overrides the spec)")
     tune.add_argument("--controller", choices=STRUCTURES,
@@ -180,12 +258,12 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--out", default="out/tune", help="output folder (default out/tune)")
     tune.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
     tune.set_defaults(func=cmd_tune)
-    swp = sub.add_parser("sweep", help="evaluate a gains file on the spec's held-out set")
+    swp = command("sweep", "evaluate a gains file on the spec's held-out set")
     swp.add_argument("--gains", required=True, help="gains file (schema ragnar-gains/2, or /1)")
     swp.add_argument("--spec", help="tuning spec TOML (default: the built-in spec)")
     swp.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
     swp.set_defaults(func=cmd_sweep)
-    ident = sub.add_parser("identify", help="fit masses, inertias and friction to signal logs")
+    ident = command("identify", "fit masses, inertias and friction to signal logs")
     ident.add_argument("--signals", action="append", required=True,
                        help="signal log (.npz) of a run; repeat for several")
     ident.add_argument("--params", help="prior robot parameter TOML (default: the built-in robot)")
@@ -200,31 +278,89 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--max-rel-se", type=float, default=0.1,
                        help="largest relative standard error of a fitted parameter (default 0.1)")
     ident.set_defaults(func=cmd_identify)
-    plan = sub.add_parser("plan", help="design a pick-and-place plan; write plan.toml and plots")
-    plan.add_argument("--spec", help="plan spec TOML (default: the built-in spec, the issue's cycle)")
+    plan = command("plan", "design a pick-and-place plan; write plan.toml and plots", staged=True)
+    plan.add_argument("--spec", help="plan spec TOML, schema ragnar-plan-spec/1 (default: the "
+                                     "built-in spec, the issue's cycle)")
     plan.add_argument("--out", default="out/plan", help="output folder (default out/plan)")
     plan.add_argument("--params", help="robot parameter TOML (default: the built-in robot)")
     plan.set_defaults(func=cmd_plan)
+    export = command("export", "write a signal log (.npz of ragnar hil) as CSV, one row per cycle")
+    export.add_argument("--signals", required=True, help="signal log (.npz) of a run")
+    export.add_argument("--out", required=True, help="CSV file to write")
+    export.set_defaults(func=cmd_export)
     sub.add_parser("hil", help="run the controller on the drives (see `ragnar hil --help`)",
                    add_help=False)
     return parser
 
 
 def main(argv=None) -> int:
+    """`ragnar ARGS`; returns the exit code (`EXIT_CODES`). Without `argv` it is the process's
+    own command (sys.argv): then Ctrl-C ends the process at once (see `_interrupted`)."""
+    process = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "hil":
         from hil.cli import main as hil_main  # the hardware side, imported only here
 
         return hil_main(argv[1:])
-    args = build_parser().parse_args(argv)
-    from ragnar_jax.runtime import setup  # float64, one CPU device per core, compile cache
-
-    setup()
+    name = "ragnar"
     try:
-        return args.func(args)
+        try:
+            args = build_parser().parse_args(argv)
+        finally:  # --help or --version into a closed pipe fails here, not at the exit's flush
+            sys.stdout.flush()
+        name = f"ragnar {args.command}"
+        from ragnar_jax.runtime import setup  # float64, one CPU device per core, compile cache
+
+        setup()
+        code = args.func(args)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:  # the reader left (`ragnar info | head`): nothing more to say
+        _stdout_to_devnull()
+        return 1
+    except KeyboardInterrupt:
+        return _interrupted(name, process)
     except ValueError as err:
-        print(f"ragnar {args.command}: error: {err}", file=sys.stderr)
+        print(f"{name}: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # after the checks of the input: a failure while running
+        print(f"{name}: error: {_os_error_text(err)}", file=sys.stderr)
+        return 1
+
+
+def _os_error_text(err: OSError) -> str:
+    """One line naming the file: 'out/.tune.staging-x/loss.png: No space left on device'."""
+    if err.filename is None:
+        return str(err)
+    files = f"{err.filename}" + (f" -> {err.filename2}" if err.filename2 is not None else "")
+    return f"{files}: {err.strerror or err}"
+
+
+def _stdout_to_devnull() -> None:
+    """Point stdout's descriptor at /dev/null, so that the interpreter's flush at exit does not
+    fail again on the closed pipe (as the Python docs on SIGPIPE advise)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # not a file (a test's capture)
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)
+
+
+def _interrupted(name: str, process: bool) -> int:
+    """Ctrl-C: one line, exit code 130. As the process's command it exits at once: an
+    interpreter shutdown would wait for threads still compiling beside the work (ragnar tune's)
+    and can crash in XLA while they run; every staged output was already discarded."""
+    print(f"{name}: interrupted", file=sys.stderr)
+    if process:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass  # a closed pipe: nothing left to tell
+        os._exit(130)
+    return 130
 
 
 if __name__ == "__main__":

@@ -16,17 +16,44 @@ from ragnar_jax import io, regions, trajectory as tr
 from ragnar_jax.types import RobotParams
 
 
+#: The first line of a plan spec file; the other keys are the fields of design.planning.PlanSpec.
+PLAN_SPEC_SCHEMA = "ragnar-plan-spec/1"
+
+
 def load_spec(path) -> dp.PlanSpec:
+    """The plan spec of a TOML file (`schema = "ragnar-plan-spec/1"` and any fields of
+    `PlanSpec`), or the default spec for None; ValueError naming the file and what is wrong."""
     if path is None:
         return dp.PlanSpec()
-    return dp.PlanSpec.from_dict(io.read_toml(path), source=str(path))
+    data = io.read_toml(path)
+    if "schema" not in data:
+        raise ValueError(f"{path}: not a plan spec (no schema key; expected schema = "
+                         f"{PLAN_SPEC_SCHEMA!r} on its first line)")
+    schema = data.pop("schema")
+    if schema != PLAN_SPEC_SCHEMA:
+        hint = " (that is a plan file, from ragnar plan)" if schema == io.PLAN_SCHEMA else ""
+        raise ValueError(f"{path}: schema must be {PLAN_SPEC_SCHEMA!r}, got {schema!r}{hint}")
+    return dp.PlanSpec.from_dict(data, source=str(path))
 
 
 def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ragnar plan",
              log=print, plots: bool = True) -> dict:
+    """`ragnar plan`: design, verify, and write plan.toml and the plots into `out_dir`, whose
+    files are replaced together once all are written (a failure or Ctrl-C before then leaves
+    it as it was; it is checked before the design starts). Returns the figures and the files."""
     t0 = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    with io.staged_output(out) as stage:
+        res = _design_and_write(params, spec, stage, command, log, plots)
+    files = [out / p.relative_to(stage) for p in res["files"]]
+    seconds = time.perf_counter() - t0
+    log(f"wrote {', '.join(str(p) for p in files)} in {seconds:.0f} s")
+    return {**res, "files": files, "seconds": seconds}
+
+
+def _design_and_write(params: RobotParams, spec: dp.PlanSpec, out: Path, command: str, log,
+                      plots: bool) -> dict:
+    """The plan of `spec`, verified; plan.toml and the plots written into `out`."""
     own = dp.make_task(params, spec, spec.pick, spec.place)
     n_vias = len(own.cycle.names) - 9
     train = [own] + dp.random_tasks(params, spec, spec.train_pairs - 1, spec.seed, n_vias)
@@ -71,9 +98,9 @@ def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ra
     if plots:
         from design.plan_plots import path_figure, time_figure
 
-        files.append(path_figure(params, plan, out / "path.png"))
-        files.append(time_figure(params, plan, o, spec, out / "cycle.png", per))
-    seconds = time.perf_counter() - t0
+        path_figure(params, plan, out / "path.png")
+        time_figure(params, plan, o, spec, out / "cycle.png", per)
+        files += [out / "path.png", out / "cycle.png"]
     log(f"cycle {metrics['cycle_time_s']:.3f} s"
         + (f", toppra bound {metrics['bound_time_s']:.3f} s (ratio {metrics['bound_ratio']:.2f}); "
            f"at the heaviest design payload {max(spec.payloads_kg):g} kg "
@@ -85,6 +112,5 @@ def run_plan(params: RobotParams, spec: dp.PlanSpec, out_dir, command: str = "ra
         f"worst peak force {metrics['worst_peak_force_n']:.2f} N (limit {spec.force_limit_n:g}), "
         f"peak torque {metrics['peak_torque_over_limit']:.2f} of the limit, "
         f"{metrics['divergences']} diverged")
-    log(f"wrote {', '.join(str(p) for p in files)} in {seconds:.0f} s")
     return dict(metrics=metrics, plan=plan, design=design, verification=ver, bound=bound, files=files,
-                seconds=seconds, train=train, held=held)
+                train=train, held=held)

@@ -1,5 +1,6 @@
 """What a user asks of the gains: the tuning spec (TOML or Python).
 
+    schema = "ragnar-tune-spec/1"
     [tune]
     damping_law = "scheduled"          # mass | scheduled | modal (report, listing also run)
     controller = "predicted_rate"      # estimate | predicted_gravity | predicted | predicted_rate
@@ -13,7 +14,8 @@
     kp_free = [true, true, true, true]  # false keeps kp_init on that axis
     kp_min = [...]; kp_max = [...]
 
-Every key has a default (the fields of TuneSpec); unknown keys are errors.
+The schema line is required; every key of [tune] has a default (the fields of TuneSpec);
+unknown keys are errors.
 """
 
 from __future__ import annotations
@@ -26,7 +28,12 @@ import numpy as np
 
 from ragnar_jax.controller import (DAMPING_LAWS, STRUCTURES, TORQUE_ROUNDINGS, VELOCITY_SOURCES,
                                    ControllerConfig)
+from ragnar_jax.delay import ESTIMATE_ERROR_S, UNSEEN_DELAY_S
 from ragnar_jax.io import read_toml
+
+
+#: The schema line of a tuning spec file.
+TUNE_SPEC_SCHEMA = "ragnar-tune-spec/1"
 
 
 def closed_form_zeta(overshoot: float) -> float:
@@ -58,6 +65,14 @@ class TuneSpec:
     # the delay the runner compensates when it has not measured one: one 2 ms period, what the
     # SYNC -> TPDO -> RPDO cycle adds; the lockstep rehearsal's 0 is within the mismatch
     compensated_delay_s: float = 0.002
+    # how the runner gets the delay it compensates, and what the held-out check verifies:
+    # "measured" (its running estimate of SYNC -> torque RPDO plus unseen_delay_s, clamped to
+    # the verified delays, `ragnar_jax.delay`; verified at the actual delay +-
+    # delay_estimate_error_s and with a delay that wanders) or "fixed" (compensated_delay_s
+    # whatever the bus does)
+    compensated_delay: str = "measured"
+    delay_estimate_error_s: float = ESTIMATE_ERROR_S
+    unseen_delay_s: float = UNSEEN_DELAY_S
     # the deployed chain: encoder counts and per-mille torque in training (straight-through
     # rounding) and in the held-out check (exact)
     quantise: bool = True
@@ -138,10 +153,15 @@ class TuneSpec:
                 math.isfinite(self.velocity_cutoff_hz) and self.velocity_cutoff_hz > 0):
             raise ValueError(f"velocity_cutoff_hz must be > 0 Hz (or None, 0 in TOML: off), got "
                              f"{self.velocity_cutoff_hz!r}")
-        for name in ("delay_mismatch_s", "compensated_delay_s"):
+        for name in ("delay_mismatch_s", "compensated_delay_s", "delay_estimate_error_s",
+                     "unseen_delay_s"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a delay >= 0 s, got {v!r}")
+        if self.compensated_delay not in ("measured", "fixed"):
+            raise ValueError(f"compensated_delay must be 'measured' (the runner's estimate of the "
+                             f"delay it measures) or 'fixed' (compensated_delay_s), got "
+                             f"{self.compensated_delay!r}")
         four = ("target_overshoot", "wrench", "kp_init", "kp_free", "kp_min", "kp_max",
                 "max_deflection")
         for name in four:
@@ -256,11 +276,19 @@ _TUPLES = {f.name for f in dataclasses.fields(TuneSpec)
 
 
 def spec_from_dict(data: dict, *, source: str = "spec") -> TuneSpec:
+    """The spec of a parsed spec file: `schema = TUNE_SPEC_SCHEMA` and a [tune] table."""
     if not isinstance(data, dict):
         raise ValueError(f"{source}: expected a table")
-    unknown = set(data) - {"tune"}
+    if "schema" not in data:
+        raise ValueError(f"{source}: not a tuning spec (no schema key; expected schema = "
+                         f"{TUNE_SPEC_SCHEMA!r} on its first line, before [tune])")
+    if data["schema"] != TUNE_SPEC_SCHEMA:
+        raise ValueError(f"{source}: schema must be {TUNE_SPEC_SCHEMA!r}, got {data['schema']!r}")
+    unknown = set(data) - {"schema", "tune"}
     if unknown:
         raise ValueError(f"{source}: unknown table(s) {sorted(unknown)}; expected [tune]")
+    if not isinstance(data.get("tune", {}), dict):
+        raise ValueError(f"{source}: tune must be a table ([tune]), got {data['tune']!r}")
     table = dict(data.get("tune", {}))
     names = {f.name for f in dataclasses.fields(TuneSpec)}
     unknown = sorted(set(table) - names)

@@ -1,5 +1,6 @@
 """The `ragnar tune` and `ragnar sweep` workflows: tune and verify, write the gains file and
-the plots, print the table; or score a gains file on the held-out set."""
+the plots (the output folder whole, or not at all), print the table; or score a gains file on
+the held-out set."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 import ragnar_jax as rj
 from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.integrate import has_friction
-from ragnar_jax.io import GainsFile, params_digest, save_gains
+from ragnar_jax.io import GainsFile, params_digest, save_gains, staged_output, write_atomic
 from ragnar_jax.types import AXES
 
 from . import tune_plots
@@ -109,11 +110,23 @@ def run_tune(params, spec: TuneSpec, out: Path, command: str, progress: bool = T
 
 
 def tune_and_write(params, spec: TuneSpec, out: Path, command: str, progress: bool = True):
-    """`run_tune`, returning (the summary, the TuneResult)."""
-    out.mkdir(parents=True, exist_ok=True)
+    """`run_tune`, returning (the summary, the TuneResult). `out` is checked before the tune
+    starts; its files are replaced together once all are written (a failure or Ctrl-C before
+    then leaves it as it was)."""
+    out = Path(out)
     report = Gains.report()
-    # the report's gains under today's controller, on the same held-out chain
-    res = tune(params, spec, progress=progress, baseline=(report, ControllerConfig()))
+    with staged_output(out) as stage:
+        # the report's gains under today's controller, on the same held-out chain
+        res = tune(params, spec, progress=progress, baseline=(report, ControllerConfig()))
+        summary, text = write_outputs(params, spec, res, report, command, stage)
+    print(text)
+    print(f"\nwrote {out / 'gains.toml'} and plots in {out}")
+    return summary, res
+
+
+def write_outputs(params, spec: TuneSpec, res, report: Gains, command: str, folder: Path):
+    """Write gains.toml, tune.json and the plots of a tune into `folder`: (the summary, the
+    text to print)."""
     base = res.baseline_metrics
     rows = [summary_row("report", report, base),
             summary_row("tuned", res.gains, res.heldout_metrics),
@@ -123,17 +136,18 @@ def tune_and_write(params, spec: TuneSpec, out: Path, command: str, progress: bo
     delays = sorted(set(res.heldout.delay.tolist()))
     gf = gains_file(params, spec, res.gains, res.heldout_metrics, delays, command,
                     res.ideal_metrics, res.mismatch_metrics, res.smallest_load)
-    save_gains(gf, out / "gains.toml")
+    save_gains(gf, folder / "gains.toml")
     names = ("report gains", f"tuned ({spec.damping_law}, {spec.controller})")
     target = np.asarray(spec.target_overshoot)
     tune_plots.heatmaps(res.heldout.poses, base, res.heldout_metrics, names, target,
-                        out / "heatmap_overshoot.png")
-    tune_plots.histogram(base, res.heldout_metrics, names, target, out / "histogram_overshoot.png")
-    tune_plots.loss_curve(res.history, out / "loss.png")
+                        folder / "heatmap_overshoot.png")
+    tune_plots.histogram(base, res.heldout_metrics, names, target,
+                         folder / "histogram_overshoot.png")
+    tune_plots.loss_curve(res.history, folder / "loss.png")
     tune_plots.overshoot_vs_delay(base, res.heldout_metrics, names, target,
-                                  out / "overshoot_vs_delay.png")
+                                  folder / "overshoot_vs_delay.png")
     t, runs = _responses(res.gains, res.heldout, res.heldout_metrics)
-    tune_plots.step_responses(t, runs, out / "step_responses.png")
+    tune_plots.step_responses(t, runs, folder / "step_responses.png")
     axes = {"tuned": per_axis(res.heldout_metrics, spec),
             "tuned, ideal": per_axis(res.ideal_metrics, spec),
             "tuned, delay mismatch": per_axis(res.mismatch_metrics, spec)}
@@ -143,24 +157,25 @@ def tune_and_write(params, spec: TuneSpec, out: Path, command: str, progress: bo
                    params, spec, spec.poses, seed=spec.seed)).axis), "per_axis": axes,
                "smallest_load": load.tolist(), "controller": spec.controller,
                "quantise": spec.quantise}
-    (out / "tune.json").write_text(json.dumps(summary, indent=1, default=float))
-    print(f"\nheld-out set: {len(res.heldout.axis)} scenarios ({spec.heldout_poses} new poses x "
-          f"{len(delays)} delays {[round(1e3 * d, 1) for d in delays]} ms x {len(spec.axes)} axes)")
-    print(region_text(spec, params, delays, spec.controller_config()))
-    print(format_table(rows))
-    print("\n|OS - OS*| per axis over the held-out runs (percentiles, pp):")
-    print(axis_table(axes))
-    print(f"\nsmallest load that holds {100 * spec.hold_tolerance:g} pp on the deployed chain "
-          f"(first {min(spec.load_poses, spec.heldout_poses)} held-out poses, scales "
-          f"{sorted(set(spec.load_scales) | {1.0})} of the load): "
-          f"{np.round(load, 4).tolist()} (N, N, N, N m)")
+    write_atomic(folder / "tune.json", json.dumps(summary, indent=1, default=float).encode())
+    lines = [f"\nheld-out set: {len(res.heldout.axis)} scenarios ({spec.heldout_poses} new poses "
+             f"x {len(delays)} delays {[round(1e3 * d, 1) for d in delays]} ms x "
+             f"{len(spec.axes)} axes)",
+             region_text(spec, params, delays, spec.controller_config()),
+             format_table(rows),
+             "\n|OS - OS*| per axis over the held-out runs (percentiles, pp):",
+             axis_table(axes),
+             f"\nsmallest load that holds {100 * spec.hold_tolerance:g} pp on the deployed chain "
+             f"(first {min(spec.load_poses, spec.heldout_poses)} held-out poses, scales "
+             f"{sorted(set(spec.load_scales) | {1.0})} of the load): "
+             f"{np.round(load, 4).tolist()} (N, N, N, N m)"]
     wrench = np.abs(np.asarray(spec.wrench, float))
     for a in spec.axes:
         if not wrench[a] >= load[a]:
-            print(f"warning: the {AXES[a]} load {wrench[a]:g} is below the smallest load that "
-                  f"holds the target there ({load[a]:g}; inf: none of the tried loads)")
-    print(f"\nwrote {out / 'gains.toml'} and plots in {out}")
-    return summary, res
+            lines.append(f"warning: the {AXES[a]} load {wrench[a]:g} is below the smallest load "
+                         f"that holds the target there ({load[a]:g}; inf: none of the tried "
+                         f"loads)")
+    return summary, "\n".join(lines)
 
 
 def score_gains_file(params, gf: GainsFile, spec: TuneSpec, progress: bool = True) -> list:

@@ -59,7 +59,7 @@ def test_cli_refuses_a_bad_spec(tmp_path, capsys):
     from design.cli import main
 
     spec = tmp_path / "plan.toml"
-    spec.write_text("force_limit_n = -1.0\n")
+    spec.write_text('schema = "ragnar-plan-spec/1"\nforce_limit_n = -1.0\n')
     assert main(["plan", "--spec", str(spec), "--out", str(tmp_path / "out")]) == 2
     assert "force_limit_n must be > 0" in capsys.readouterr().err
 

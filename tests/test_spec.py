@@ -3,18 +3,37 @@
 import numpy as np
 import pytest
 
-from design.spec import load_spec
+from design.spec import TUNE_SPEC_SCHEMA, load_spec
+
+HEAD = f'schema = "{TUNE_SPEC_SCHEMA}"\n'
+
+
+def test_spec_file_needs_its_schema(tmp_path):
+    f = tmp_path / "spec.toml"
+    f.write_text("[tune]\nposes = 3\n")
+    with pytest.raises(ValueError, match=r"not a tuning spec \(no schema key; expected schema = "
+                                         r"'ragnar-tune-spec/1'"):
+        load_spec(f)
+    f.write_text('schema = "ragnar-gains/2"\n[tune]\nposes = 3\n')
+    with pytest.raises(ValueError,
+                       match=r"schema must be 'ragnar-tune-spec/1', got 'ragnar-gains/2'"):
+        load_spec(f)
+    f.write_text(HEAD + "tune = 3\n")
+    with pytest.raises(ValueError, match=r"tune must be a table"):
+        load_spec(f)
+    f.write_text(HEAD + "[tune]\nposes = 3\n")
+    assert load_spec(f).poses == 3
 
 
 def test_spec_file_errors(tmp_path):
     f = tmp_path / "spec.toml"
-    f.write_text("[tune]\nposes = 3\ndelay_s = [0.0]\n")
+    f.write_text(HEAD + "[tune]\nposes = 3\ndelay_s = [0.0]\n")
     with pytest.raises(ValueError, match=r"unknown key\(s\) \['delay_s'\]"):
         load_spec(f)
-    f.write_text("[tune]\ntarget_overshoot = [5, 5, 5, 5]\n")
+    f.write_text(HEAD + "[tune]\ntarget_overshoot = [5, 5, 5, 5]\n")
     with pytest.raises(ValueError, match="target_overshoot must be below 1"):
         load_spec(f)
-    f.write_text('[tune]\ndamping_law = "pid"\n')
+    f.write_text(HEAD + '[tune]\ndamping_law = "pid"\n')
     with pytest.raises(ValueError, match="damping_law must be one of"):
         load_spec(f)
 
@@ -23,24 +42,24 @@ def test_spec_controller_load_and_stiffness(tmp_path):
     from design.spec import TuneSpec
 
     f = tmp_path / "spec.toml"
-    f.write_text('[tune]\ncontroller = "smith"\n')
+    f.write_text(HEAD + '[tune]\ncontroller = "smith"\n')
     with pytest.raises(ValueError, match="controller must be one of"):
         load_spec(f)
-    f.write_text("[tune]\nvelocity_cutoff_hz = 0\n")  # TOML has no None: 0 is off
+    f.write_text(HEAD + "[tune]\nvelocity_cutoff_hz = 0\n")  # TOML has no None: 0 is off
     assert load_spec(f).velocity_cutoff_hz is None
-    f.write_text('[tune]\nvelocity_cutoff_hz = 25.0\nvelocity = "jacobian"\n')
+    f.write_text(HEAD + '[tune]\nvelocity_cutoff_hz = 25.0\nvelocity = "jacobian"\n')
     cfg = load_spec(f).controller_config()
     assert (cfg.cutoff_hz, cfg.velocity, cfg.structure) == (25.0, "jacobian", "predicted_rate")
     assert cfg.friction_compensation and cfg.torque_rounding == "error_feedback"  # the defaults
-    f.write_text('[tune]\ntorque_rounding = "stochastic"\n')
+    f.write_text(HEAD + '[tune]\ntorque_rounding = "stochastic"\n')
     with pytest.raises(ValueError, match="torque_rounding must be one of"):
         load_spec(f)
-    f.write_text("[tune]\nfriction_compensation = false\n")
+    f.write_text(HEAD + "[tune]\nfriction_compensation = false\n")
     assert not load_spec(f).controller_config().friction_compensation
-    f.write_text("[tune]\nfriction_compensation = 1\n")
+    f.write_text(HEAD + "[tune]\nfriction_compensation = 1\n")
     with pytest.raises(ValueError, match="friction_compensation must be true or false, got 1"):
         load_spec(f)
-    f.write_text("[tune]\nwrench = [0.5, 0.5, 3.0, 0.04]\n")  # 3 N / 0.025 m = 120 N/m > 60
+    f.write_text(HEAD + "[tune]\nwrench = [0.5, 0.5, 3.0, 0.04]\n")  # 3 N / 0.025 m = 120 N/m > 60
     with pytest.raises(ValueError, match=r"needs kp >= \[25.0, 25.0, 120.0, 0.3333\]"):
         load_spec(f)
     spec = TuneSpec()

@@ -6,7 +6,7 @@ import numpy as np
 import tomli_w
 
 from design.cli import main
-from design.spec import load_spec
+from design.spec import TUNE_SPEC_SCHEMA, load_spec
 from design.tune import heldout_set, metrics_on_set, sample_poses, summary_row
 from design.workflow import score_gains_file
 from ragnar_jax.controller import ControllerConfig
@@ -16,8 +16,9 @@ from test_tune import SMALL
 
 def _spec_file(tmp_path):
     spec = tmp_path / "spec.toml"
-    lines = ["[tune]"] + [f"{k} = {list(v) if isinstance(v, tuple) else v}".replace("(", "[")
-                          for k, v in SMALL.items()]
+    lines = [f'schema = "{TUNE_SPEC_SCHEMA}"', "[tune]"] + [
+        f"{k} = {list(v) if isinstance(v, tuple) else v}".replace("(", "[")
+        for k, v in SMALL.items()]
     spec.write_text("\n".join(lines).replace("True", "true") + '\ndamping_law = "scheduled"\n')
     return spec
 
@@ -104,3 +105,51 @@ def test_a_version_1_file_sweeps_as_the_estimate_structure(tmp_path, capsys, par
     assert f"{100 * m['worst_abs_error']:7.2f}pp" in line
     rows = score_gains_file(params, load_gains(v1), spec, progress=False)
     assert rows[1] == summary_row("file", gains, m)
+
+
+def _previous_tune(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("gains.toml", "tune.json", "loss.png"):
+        (out / name).write_text(f"previous {name}\n")
+    return out
+
+
+def test_a_tune_that_fails_after_staging_its_gains_leaves_the_previous_out(tmp_path, capsys,
+                                                                          monkeypatch):
+    """gains.toml is written first, the plots after it: a failure among the plots (a full disk)
+    must not leave the new gains beside the previous tune's plots and tune.json."""
+    import errno
+
+    import design.workflow as wf
+
+    monkeypatch.setattr(wf, "tune", lambda *args, **kwargs: "a tune result")
+
+    def gains_then_full_disk(params, spec, res, report, command, folder):
+        assert res == "a tune result"
+        (folder / "gains.toml").write_text("new gains\n")
+        raise OSError(errno.ENOSPC, "No space left on device", str(folder / "loss.png"))
+
+    monkeypatch.setattr(wf, "write_outputs", gains_then_full_disk)
+    out = _previous_tune(tmp_path)
+    assert main(["tune", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert err.startswith("ragnar tune: error: ") and "loss.png: No space left on device" in err
+    assert {p.name: p.read_text() for p in out.iterdir()} == {
+        n: f"previous {n}\n" for n in ("gains.toml", "tune.json", "loss.png")}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no staging folder left
+
+    def writes(params, spec, res, report, command, folder):
+        for name in ("gains.toml", "tune.json"):
+            (folder / name).write_text(f"new {name}\n")
+        return {"rows": []}, "the tables"
+
+    monkeypatch.setattr(wf, "write_outputs", writes)
+    assert main(["tune", "--out", str(out)]) == 0
+    assert capsys.readouterr().out == (f"the tables\n\nwrote {out / 'gains.toml'} and plots in "
+                                       f"{out}\n")
+    assert {p.name: p.read_text() for p in out.iterdir()} == {
+        "gains.toml": "new gains.toml\n", "tune.json": "new tune.json\n",
+        "loss.png": "previous loss.png\n"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
