@@ -54,6 +54,20 @@ def _writable_file(path) -> Path:
     return path
 
 
+def _creatable(path: Path, file: bool) -> None:
+    """ValueError naming `path` unless it (a file, or a folder) could be written, creating nothing:
+    the nearest existing folder above it must be writable."""
+    if file and path.is_dir():
+        raise ValueError(f"{path} is a folder; give a file name")
+    if not file and path.exists() and not path.is_dir():
+        raise ValueError(f"{path} exists and is not a folder")
+    above = path.parent
+    while not above.exists():
+        above = above.parent
+    if not above.is_dir() or not os.access(above, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot write {path}: {above} is not a writable folder")
+
+
 def _load_params(path):
     from ragnar_jax import default_params
     from ragnar_jax.io import load_params
@@ -73,7 +87,7 @@ def cmd_info(args) -> int:
     home = np.asarray(args.pose, dtype=float)
     rj.check_reachable(params, home)
     np.set_printoptions(precision=4, suppress=True)
-    print(f"Ragnar 3T1R  ({'defaults of MODEL.md' if args.params is None else args.params})")
+    print(f"Ragnar 3T1R  ({'the built-in robot, docs/model.md' if args.params is None else args.params})")
     print(f"  arms       l_p = {float(g.proximal_length):.3f} m, l_d = {float(g.distal_length):.3f} m")
     for i in range(4):
         print(f"  arm {i + 1}      a = {np.asarray(g.base[i])}  alpha = {np.degrees(g.alpha[i]):6.1f} deg"
@@ -178,10 +192,10 @@ def cmd_identify(args) -> int:
 
     opts = IdentifyOptions(cutoff_hz=args.cutoff_hz, prefilter_hz=args.prefilter_hz,
                            max_rel_se=args.max_rel_se)
-    out = _writable_file(args.out)
+    _creatable(Path(args.out), file=True)  # checked before the fit; nothing is created until it ends
     if args.plots is not None:
-        _writable_folder(args.plots)
-    run_identify(_load_params(args.params), args.signals, out,
+        _creatable(Path(args.plots), file=False)
+    run_identify(_load_params(args.params), args.signals, Path(args.out),
                  command=" ".join(["ragnar"] + sys.argv[1:]),
                  plots=None if args.plots is None else Path(args.plots), opts=opts)
     return 0
