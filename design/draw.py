@@ -1,20 +1,23 @@
 """Draw the Ragnar 3T1R in 3D (the report's `draw_ragnar_rotated`) and animate a journal run.
 
 `robot_geometry` computes every drawn primitive from the kinematics (nothing is placed by
-eye), `draw_robot` puts them on a 3D axes, `animate_run` writes a GIF of a run. Matplotlib is
-used through `Figure` objects only (no pyplot, no GUI backend).
+eye), `draw_robot` puts them on a 3D axes, `robot_figure` returns the whole robot and a zoom
+as a Figure (`draw_robot_file` saves it), `animate_run` writes a GIF of a run. Matplotlib is
+used through `Figure` objects only (no pyplot, no GUI backend); files are written atomically.
 """
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
 
+from ragnar_jax.io import write_atomic
 from ragnar_jax.types import AXES
 
-from .plots import AXIS_COLOURS, LABELS, alive_mask
+from .plots import AXIS_COLOURS, LABELS, alive_mask, save_png
 
 ROD_SPACING = 0.05  # m between the two rods of a distal pair (drawing only)
 MOTOR_RADIUS = 0.032  # m (drawing only)
@@ -258,18 +261,21 @@ def _zoom(ax, g, half, view):
 
 
 def draw_robot_file(params, pose, path, view=DEFAULT_VIEW, dpi=110) -> Path:
-    """Draw the robot at `pose` into a PNG (whole robot and a zoom on the mobile platform);
-    ValueError (naming the arm and the shortfall) if the pose is unreachable."""
+    """`robot_figure` saved as a PNG at `path`; ValueError (naming the arm and the shortfall)
+    if the pose is unreachable, and then no file is written."""
+    return save_png(robot_figure(params, pose, view, dpi), path)
+
+
+def robot_figure(params, pose, view=DEFAULT_VIEW, dpi=110) -> Figure:
+    """The robot at `pose`: the whole robot and a zoom on the mobile platform; ValueError if
+    the pose is unreachable."""
     fig = Figure(figsize=(13, 6.6), dpi=dpi)
     ax = fig.add_axes((0.0, 0.08, 0.6, 0.86), projection="3d")
     draw_robot(params, pose, ax, view=view, legend="figure")
     zoom = fig.add_axes((0.58, 0.12, 0.42, 0.76), projection="3d")
     draw_robot(params, pose, zoom, view=ZOOM_VIEW, legend=False, title=False, zoom=0.14)
     zoom.set_title("mobile platform: shaft, cranks h_i, sub-platforms, tool", fontsize=10)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    return path
+    return fig
 
 
 def animate_run(params, journal: dict, k: int, path, frames: int = 50, dpi: int = 72,
@@ -336,5 +342,8 @@ def animate_run(params, journal: dict, k: int, path, frames: int = 50, dpi: int 
     anim = FuncAnimation(fig, frame, frames=len(idx), blit=False)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
+    with tempfile.TemporaryDirectory() as tmp:  # rendered aside, then written atomically
+        gif = Path(tmp) / "run.gif"
+        anim.save(gif, writer=PillowWriter(fps=fps), dpi=dpi)
+        write_atomic(path, gif.read_bytes())
     return path

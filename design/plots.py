@@ -1,18 +1,25 @@
 """Figures of the test journals and the workspace map (PNG, matplotlib without pyplot).
 
-Figures are built as `matplotlib.figure.Figure` objects and saved directly, so nothing here
-touches a GUI backend or pyplot's global state. Lengths are shown in mm and angles in mrad.
+Each figure is built by a `*_figure` function that returns a `matplotlib.figure.Figure` (shown
+in a notebook as it is); the path-taking functions beside them save it as a PNG with
+`save_png`. Nothing here touches a GUI backend or pyplot's global state. Lengths are shown in
+mm and angles in mrad.
 """
 
 from __future__ import annotations
 
+import functools
+import io
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 from matplotlib.ticker import NullFormatter
 
+from ragnar_jax.io import write_atomic
 from ragnar_jax.types import AXES
 
 LABELS = ("x", "y", "z", "φ")
@@ -24,18 +31,45 @@ RC = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fonts
       "xtick.labelsize": 9, "ytick.labelsize": 9, "axes.grid": True, "grid.alpha": 0.3}
 
 
+def styled(build):
+    """Build the figure under the journals' style (RC), leaving the caller's rcParams as they
+    were."""
+
+    @functools.wraps(build)
+    def wrapper(*args, **kwargs):
+        with matplotlib.rc_context(RC):
+            return build(*args, **kwargs)
+
+    return wrapper
+
+
 def _figure(width, height, layout="constrained"):
-    import matplotlib
-
-    with matplotlib.rc_context(RC):
-        fig = Figure(figsize=(width, height), dpi=100, layout=layout)
-    return fig
+    return Figure(figsize=(width, height), dpi=100, layout=layout)
 
 
-def _save(fig, path: Path) -> Path:
+def save_png(fig: Figure, path, **savefig_kw) -> Path:
+    """Render `fig` to PNG in memory and write it atomically (a temporary file beside `path`,
+    renamed over it): an interrupted save leaves the previous file, never half a PNG."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", **savefig_kw)
+    write_atomic(path, buf.getvalue())
     return path
+
+
+def finite_range(values, unit: str = "%", fmt: str = ".1f") -> str:
+    """'lo to hi unit' over the finite values only, or 'no finite value' (never a NaN)."""
+    v = np.asarray(values, dtype=float).ravel()
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return "no finite value"
+
+    def num(x):  # no "-0.0" for a value that rounds to zero
+        text = f"{x:{fmt}}"
+        return text.lstrip("-") if float(text) == 0 else text
+
+    return f"{num(v.min())} to {num(v.max())} {unit}"
 
 
 def alive_mask(t, run: dict):
@@ -85,7 +119,13 @@ def _wrench_text(w) -> str:
 
 
 def run_figure(journal: dict, k: int, path: Path) -> Path:
-    """The report's three plots of one run (position, error, |error|), one row per axis."""
+    """`journal_run_figure` saved as a PNG at `path`."""
+    return save_png(journal_run_figure(journal, k), path)
+
+
+@styled
+def journal_run_figure(journal: dict, k: int) -> Figure:
+    """The report's three plots of run k (position, error, |error|), one row per axis."""
     run, trace = journal["runs"][k], journal["traces"][k]
     t = np.asarray(trace["t"])
     pose = np.asarray(trace["pose"])
@@ -147,7 +187,7 @@ def run_figure(journal: dict, k: int, path: Path) -> Path:
            f"  measurement delay {delay:g} ms;  {_settings_text(journal)}")
     fig.suptitle(f"{head}\n{sub}\n{_run_line(run)}", fontsize=10,
                  color=DIVERGED if run["diverged"] else "k")
-    return _save(fig, path)
+    return fig
 
 
 def _tuple(v) -> str:
@@ -253,6 +293,12 @@ def _comparison_panel(ax, journal: dict, a: int, cmap, legend: bool) -> bool:
 
 
 def comparison_figure(journal: dict, path: Path) -> Path:
+    """`journal_comparison_figure` saved as a PNG at `path`."""
+    return save_png(journal_comparison_figure(journal), path)
+
+
+@styled
+def journal_comparison_figure(journal: dict) -> Figure:
     """The runs of a journal overlaid: per axis, deflection / (w/kp) over time (an axis no run
     loads shows its own deflection). When runs diverge early, a second row zooms on the start."""
     runs, traces = journal["runs"], journal["traces"]
@@ -285,12 +331,10 @@ def comparison_figure(journal: dict, path: Path) -> Path:
     fig.suptitle(f"{journal['title']} — {_comparison_caption(journal)}\n"
                  f"claim of the report: {journal['claim']};  {_settings_text(journal)}",
                  fontsize=10.5)
-    return _save(fig, path)
+    return fig
 
 
 def _run_colours(n):
-    import matplotlib
-
     cmap = matplotlib.colormaps["viridis"]
     return [cmap(v) for v in np.linspace(0.0, 0.85, max(n, 2))]
 
@@ -331,10 +375,14 @@ def journal_figures(journal: dict, folder: Path) -> list[Path]:
 
 
 def overshoot_heatmap(hm: dict, path: Path) -> Path:
+    """`overshoot_heatmap_figure` saved as a PNG at `path`."""
+    return save_png(overshoot_heatmap_figure(hm), path)
+
+
+@styled
+def overshoot_heatmap_figure(hm: dict) -> Figure:
     """Overshoot per axis-step over an x-y grid of start poses; diverged and unreachable cells
     are drawn as such, not as colours."""
-    import matplotlib
-
     xs, ys = SCALE * np.asarray(hm["x"]), SCALE * np.asarray(hm["y"])
     over = 100 * np.asarray(hm["overshoot"], dtype=float)
     div = np.asarray(hm["diverged"], dtype=bool)
@@ -366,16 +414,14 @@ def overshoot_heatmap(hm: dict, path: Path) -> Path:
                                 color="w" if v > 0.6 * vmax else "k")
         n_ok = int(np.isfinite(over[a]).sum())
         n_div = int(div[a].sum())
-        lo_hi = f"{finite.min():.1f} to {finite.max():.1f} %" if finite.size else "n/a"
-        ax.set_title(f"{LABELS[a]} step: overshoot {lo_hi} over {n_ok} poses"
+        ax.set_title(f"{LABELS[a]} step: overshoot {finite_range(finite)} over {n_ok} poses"
                      + (f", {n_div} diverged" if n_div else ""),
                      color=DIVERGED if n_div else "k")
         ax.set_xlabel("start x (mm)")
         ax.set_ylabel("start y (mm)")
         ax.grid(False)
     handles = [Patch(color=(0.93, 0.93, 0.93), label="not reachable (with singularity margins)"),
-               matplotlib.lines.Line2D([], [], marker="x", color=DIVERGED, ls="none", mew=2,
-                                       label="diverged")]
+               Line2D([], [], marker="x", color=DIVERGED, ls="none", mew=2, label="diverged")]
     fig.legend(handles=handles, loc="lower center", ncol=2, frameon=False)
     s = hm["settings"]
     fig.suptitle(
@@ -384,4 +430,4 @@ def overshoot_heatmap(hm: dict, path: Path) -> Path:
         f"φ = {hm['phi']:g} rad;  {s['duration']:g} s, RK4 dt {1e3 * s['dt']:g} ms, "
         f"control {1e3 * s['control_period']:g} ms", fontsize=10.5)
     fig.get_layout_engine().set(rect=(0, 0.04, 1, 0.96))
-    return _save(fig, path)
+    return fig

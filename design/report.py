@@ -11,6 +11,7 @@ CSV. Overshoot and steady-state error are fractions of the static deflection w/k
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from dataclasses import asdict
@@ -22,6 +23,7 @@ import ragnar_jax as rj
 from ragnar_jax import metrics
 from ragnar_jax.controller import REPORT_KP, REPORT_ZETA, Gains, damping_gains
 from ragnar_jax.dynamics import dynamics_terms
+from ragnar_jax.io import write_atomic
 from ragnar_jax.simulate import Status, simulate_batch, stack_scenarios, step_scenario
 from ragnar_jax.types import AXES
 
@@ -328,15 +330,23 @@ def csv_rows(data: dict) -> list[dict]:
     return rows
 
 
+def _write_json(path: Path, data, indent: int) -> Path:
+    write_atomic(path, (json.dumps(_clean(data), indent=indent, default=_json_default)
+                        + "\n").encode())
+    return path
+
+
 def write_metrics(data: dict, folder: Path) -> tuple[Path, Path]:
+    """metrics.json and metrics.csv of one journal in `folder`, each written atomically."""
     folder.mkdir(parents=True, exist_ok=True)
     jpath, cpath = folder / "metrics.json", folder / "metrics.csv"
-    jpath.write_text(json.dumps(public(data), indent=2, default=_json_default) + "\n")
-    with cpath.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
-        writer.writeheader()
-        for row in csv_rows(data):
-            writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
+    _write_json(jpath, public(data), indent=2)
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
+    writer.writeheader()
+    for row in csv_rows(data):
+        writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
+    write_atomic(cpath, buf.getvalue().encode())
     return jpath, cpath
 
 
@@ -374,8 +384,7 @@ def run_journals(params, which="all", duration: float = 10.0, out_dir="out/repor
         hm = overshoot_map(params, map_runs, [results[r.key()] for r in map_runs], xs, ys, mask,
                            settings)
         report["heatmap"] = hm
-        (out / "workspace_overshoot.json").write_text(json.dumps(_clean(
-            {k: v for k, v in hm.items()}), indent=1, default=_json_default) + "\n")
+        _write_json(out / "workspace_overshoot.json", hm, indent=1)
         report["files"] += [out / "workspace_overshoot.json",
                             plots.overshoot_heatmap(hm, out / "workspace_overshoot.png")]
     if animation and numbers:
@@ -387,9 +396,7 @@ def run_journals(params, which="all", duration: float = 10.0, out_dir="out/repor
         report["files"].append(draw_robot_file(params, data["specs"][k].start_pose,
                                                out / "robot.png"))
     summary = {n: public(report[n]) for n in numbers}
-    (out / "report.json").write_text(json.dumps(_clean(summary), indent=2,
-                                                default=_json_default) + "\n")
-    report["files"].append(out / "report.json")
+    report["files"].append(_write_json(out / "report.json", summary, indent=2))
     return report
 
 

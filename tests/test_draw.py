@@ -1,12 +1,14 @@
 """The 3D drawing: what is drawn is the kinematics (rod lengths, attachment points), and the
 `ragnar draw` command."""
 
+import matplotlib
 import numpy as np
 import pytest
+from matplotlib.figure import Figure
 
 import ragnar_jax as rj
 from design.cli import main
-from design.draw import draw_robot, robot_geometry, update_robot
+from design.draw import draw_robot, draw_robot_file, robot_figure, robot_geometry, update_robot
 
 POSES = [(0.1, -0.1, -0.4, 0.1), (0.0, 0.0, -0.45, 0.0), (-0.08, 0.06, -0.5, -0.2)]
 
@@ -80,6 +82,22 @@ def test_zoomed_lines_keep_their_true_ends(params):
 def test_unreachable_pose_is_a_value_error(params):
     with pytest.raises(ValueError, match="unreachable"):
         robot_geometry(params, (0.0, 0.0, -0.1, 0.0))
+
+
+def test_robot_figure_is_a_figure_and_keeps_the_backend(params):
+    backend = matplotlib.get_backend()
+    fig = robot_figure(params, POSES[0])
+    assert isinstance(fig, Figure)
+    assert [ax.name for ax in fig.axes] == ["3d", "3d"]  # the whole robot and the zoom
+    assert matplotlib.get_backend() == backend
+
+
+def test_unreachable_pose_leaves_the_previous_file(params, tmp_path):
+    out = tmp_path / "robot.png"
+    out.write_bytes(b"previous")
+    with pytest.raises(ValueError, match="unreachable"):
+        draw_robot_file(params, (0.0, 0.0, -0.1, 0.0), out)
+    assert out.read_bytes() == b"previous"
 
 
 def test_draw_command_writes_a_png(tmp_path, capsys):
