@@ -42,7 +42,9 @@ UNSEEN_DELAY_S = 0.5e-3
 #: streams with +-0.3 ms jitter and late frames: after settling about 0.15 ms off a constant
 #: delay or a step, 0.3 ms behind a ramp at 80 % of the slew rate).
 ESTIMATE_ERROR_S = 0.5e-3
-#: The uniform jitter (+- s) the verification's wandering delays carry every cycle.
+#: The uniform jitter (+- s) of the measured delay in the verification's wandering runs: the
+#: estimator sees it every cycle, the plant a smooth delay (the drives latch the encoders on
+#: the SYNC's regular schedule; the torque's jitter in time is a second-order effect).
 WANDER_JITTER_S = 0.25e-3
 
 
@@ -63,7 +65,8 @@ class EstimatorConfig:
         finite = lambda v: isinstance(v, (int, float)) and math.isfinite(v)  # noqa: E731
         if not (finite(self.period_s) and self.period_s > 0):
             raise ValueError(f"delay estimator: period_s must be > 0 s, got {self.period_s!r}")
-        if not (finite(self.lower_s) and finite(self.upper_s) and 0 <= self.lower_s <= self.upper_s):
+        if not (finite(self.lower_s) and finite(self.upper_s)
+                and 0 <= self.lower_s <= self.upper_s):
             raise ValueError(f"delay estimator: need 0 <= lower_s <= upper_s (the verified delays, "
                              f"s), got {self.lower_s!r}, {self.upper_s!r}")
         window = self.window_cycles
@@ -150,7 +153,8 @@ class DelayEstimator:
                              f"shape {m.shape}")
         rows = np.atleast_2d(m)
         b, n = rows.shape[0], self._n
-        start = rows[:, 0] if prior is None else np.broadcast_to(np.asarray(prior, np.float64), (b,))
+        start = (rows[:, 0] if prior is None
+                 else np.broadcast_to(np.asarray(prior, np.float64), (b,)))
         if not np.all(np.isfinite(start)):
             raise ValueError("delay estimator: the prior delay (default: the first measurement) "
                              "must be finite")
@@ -221,7 +225,7 @@ class DelayEstimate:
 
 def wandering_delay(lower_s: float, upper_s: float, start_s: float, upward: bool, rate: float,
                     period_s: float, cycles: int, first_cycle: int = 0, jitter_s: float = 0.0,
-                    seed: int = 0) -> np.ndarray:
+                    seed=0) -> np.ndarray:
     """A loop delay that wanders over [lower_s, upper_s] as a triangle wave at `rate` s per s,
     at start_s (moving upward or not) at cycle 0, plus uniform +- jitter_s each cycle (seeded),
     kept within the range: (cycles,) s for cycles first_cycle, first_cycle + 1, ... (a negative

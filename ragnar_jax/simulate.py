@@ -52,7 +52,11 @@ class Scenario:
       compensated_delay (s, None: 0) the delay a predicting controller structure makes up for;
       quantised (bool, None: every scenario as `quantise` says) with quantise on, the
       scenarios where it is False run ideal sensors and commands, so one compiled program
-      runs the deployed and the ideal chain side by side.
+      runs the deployed and the ideal chain side by side;
+      delay_stream, compensated_stream ((periods,) s; None: absent) the measurement delay and
+      the compensated delay of each control period, in place of measurement_delay and
+      compensated_delay: a delay that changes during the run, and the runner's estimate of
+      it (`ragnar_jax.delay`). Absent, the loop is the constant-delay one, unchanged.
     Static fields set the computation: dt and control_period (s, a whole multiple of dt),
     duration (s, a whole number of control periods), quantise (encoder counts and per-mille
     torque steps), straight_through (with quantise: the same values, but the rounding passes
@@ -73,6 +77,8 @@ class Scenario:
     payload: Array
     compensated_delay: Array | None = None
     quantised: Array | None = None
+    delay_stream: Array | None = None
+    compensated_stream: Array | None = None
     dt: float = field(default=1e-3, metadata=_static)
     control_period: float = field(default=2e-3, metadata=_static)
     duration: float = field(default=2.0, metadata=_static)
@@ -149,7 +155,49 @@ class Scenario:
                 raise ValueError("scenario.quantised marks scenarios to round, but quantise is "
                                  "off; set quantise=True (quantised then picks the rows that "
                                  "round)")
+        for name in ("delay_stream", "compensated_stream"):
+            self._check_stream(name)
         return self
+
+    def _check_stream(self, name: str) -> None:
+        value = getattr(self, name)
+        if value is None:
+            return
+        want = tuple(np.shape(self.start_pose)[:-1]) + (self.periods,)
+        if tuple(np.shape(value)) != want:
+            raise ValueError(f"scenario.{name}: expected shape {want} (one delay per control "
+                             f"period of each scenario), got {tuple(np.shape(value))}")
+        if is_traced(value):
+            return
+        given = np.asarray(value)
+        arr = given.astype(np.float64)
+        if not (np.all(np.isfinite(arr)) and np.all(arr >= 0)):
+            raise ValueError(f"scenario.{name}: expected finite delays >= 0 s")
+        rounding = np.finfo(given.dtype).eps if np.issubdtype(given.dtype, np.floating) else 0.0
+        if name == "delay_stream" and np.any(arr > self.max_delay * (1 + 2 * rounding) + 1e-12):
+            raise ValueError(f"scenario.delay_stream reaches {arr.max()} s, beyond max_delay = "
+                             f"{self.max_delay} s; raise max_delay (it sizes the delay line)")
+
+    def streams(self, dtype=None):
+        """The per-period inputs of the loop, (records, record_every, B) each (None where
+        absent), or None without streams."""
+        if self.delay_stream is None and self.compensated_stream is None:
+            return None
+        blocks = lambda x: None if x is None else jnp.moveaxis(  # noqa: E731
+            jnp.asarray(x, dtype), -1, 0).reshape((self.records, self.record_every, -1))
+        return blocks(self.delay_stream), blocks(self.compensated_stream)
+
+    def with_streams(self) -> "Scenario":
+        """The same runs with their delays as per-period streams (constant where they were):
+        the form that shares one compiled loop with scenarios whose delays change."""
+        batch = tuple(np.shape(self.start_pose)[:-1])
+        full = lambda x: np.broadcast_to(  # noqa: E731
+            np.asarray(0.0 if x is None else x, np.float64)[..., None], batch + (self.periods,))
+        return self.replace(
+            delay_stream=full(self.measurement_delay) if self.delay_stream is None
+            else self.delay_stream,
+            compensated_stream=full(self.compensated_delay) if self.compensated_stream is None
+            else self.compensated_stream)
 
     def rounding(self):
         """Where the chain rounds, for `sampled.where_rounded`: the static `quantise`, or
@@ -161,19 +209,22 @@ class Scenario:
 
 def step_scenario(start_pose, wrench=(0.0, 0.0, 0.0, 0.0), *, reference=None,
                   wrench_time=0.0, measurement_delay=0.0, actuation_delay=0.0, payload=0.0,
-                  compensated_delay=None, max_delay=None, **static) -> Scenario:
+                  compensated_delay=None, max_delay=None, delay_stream=None,
+                  compensated_stream=None, **static) -> Scenario:
     """A wrench step at a held pose (the report's test journals); validated.
 
-    max_delay defaults to the largest delay given; other keywords are Scenario's static fields.
+    max_delay defaults to the largest delay given (streams included); other keywords are
+    Scenario's static fields.
     """
-    f = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
+    f = lambda x: None if x is None else np.asarray(x, dtype=np.float64)  # noqa: E731
     start_pose = f(start_pose)
     reference = start_pose if reference is None else f(reference)
     if max_delay is None:
-        max_delay = float(max(np.max(measurement_delay), np.max(actuation_delay)))
+        max_delay = float(max(np.max(measurement_delay), np.max(actuation_delay),
+                              0.0 if delay_stream is None else np.max(delay_stream)))
     return Scenario(start_pose, reference, f(wrench) * np.ones_like(start_pose), f(wrench_time),
-                    f(measurement_delay), f(actuation_delay), f(payload),
-                    None if compensated_delay is None else f(compensated_delay),
+                    f(measurement_delay), f(actuation_delay), f(payload), f(compensated_delay),
+                    delay_stream=f(delay_stream), compensated_stream=f(compensated_stream),
                     max_delay=max_delay, **static).check()
 
 
@@ -292,13 +343,14 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
         dz_max=zero4, dz_min=zero4, peak_tau=zero4, k=jnp.zeros((), jnp.int32))
     carry = seed_tangents(carry, (kp, zeta))
 
-    def period_step(c: _Carry, _):
+    def period_step(c: _Carry, xs):
+        d_k, tc_k = (None, None) if xs is None else xs  # this period's delays, if streamed
         if delayed:
-            theta_m = sampled.delay_read(c.meas, d_meas)
+            theta_m = sampled.delay_read(c.meas, d_meas if d_k is None else d_k / dt)
         else:
             theta_m = _measure(params, ar_p, c.z, rounds, scn.straight_through)
         ctrl, out = control_update(cparams, ar_c, law, kp, zeta, m_home, config, c.ctrl, theta_m, ref,
-                                   period, tau_c)
+                                   period, tau_c if tc_k is None else tc_k)
         ok = c.status == 0
         status = jnp.where(ok & ~out.fk_ok, int(Status.ESTIMATE_LOST), c.status)
         t_now = c.k.astype(dtype) * period
@@ -343,11 +395,11 @@ def closed_loop(params: RobotParams, cparams: RobotParams, gains: Gains, scn: Sc
         new = _Carry(z, zd, ctrl, meas, act, cmd, status, t_div, dz_max, dz_min, peak, c.k + 1)
         return new, (c.z, ctrl.pose, cmd)  # all at the start of the period, t_k
 
-    def record_block(c: _Carry, _):
-        c, ys = jax.lax.scan(period_step, c, None, length=scn.record_every)
+    def record_block(c: _Carry, xs):
+        c, ys = jax.lax.scan(period_step, c, xs, length=scn.record_every)
         return c, jax.tree_util.tree_map(lambda y: y[0], ys)
 
-    carry, (zs, est, taus) = jax.lax.scan(record_block, carry, None,
+    carry, (zs, est, taus) = jax.lax.scan(record_block, carry, scn.streams(dtype),
                                           length=scn.periods // scn.record_every)
     rows = lambda a: a.transpose(2, 0, 1)  # noqa: E731  (R, 4, B) -> (B, R, 4)
     return Trajectory(

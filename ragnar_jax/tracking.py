@@ -56,7 +56,8 @@ class Outcome(NamedTuple):
 
 
 class Setup(NamedTuple):
-    """The batch: one row per scenario, (B,) each."""
+    """The batch: one row per scenario, (B,) each; the delays may instead be (B, R), one per
+    control period (a delay that changes during the run, and the runner's estimate of it)."""
 
     measurement_delay: Array  # s
     payload: Array  # kg, the part's true mass
@@ -134,6 +135,8 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
     delayed = max_delay > 0
     n_line = int(np.ceil(max_delay / dt - 1e-9)) + 2
     d_meas = jnp.asarray(setup.measurement_delay, dtype) / dt
+    # a delay per period (B, R) goes into the scan beside the stream; a constant one (B,) stays
+    d_rows = d_meas.T if d_meas.ndim == 2 else None
     drive = params.drive
 
     def measure(z):
@@ -153,8 +156,9 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
 
     def period_step(c, xs):
         z, zd, ctrl, meas, status, peak_f, peak_tau, err_max, k, applied = c
-        cin, rp, held = xs
-        theta_m = sampled.delay_read(meas, d_meas) if delayed else measure(z)
+        (cin, rp, held), d_k = xs
+        theta_m = (sampled.delay_read(meas, d_meas if d_k is None else d_k) if delayed
+                   else measure(z))
         ctrl_new, out = control_update(
             cparams, ar_c, plan.damping_law, cin.kp, cin.zeta, m_home, config, ctrl, theta_m,
             cin.reference, period, 0.0, reference_velocity=cin.reference_velocity,
@@ -195,7 +199,7 @@ def loop_core(params: RobotParams, cparams: RobotParams, plan: Plan, stream: Str
         return new, (z, out.tau, fz0)
 
     step = jax.checkpoint(period_step)
-    carry, (zs, taus, forces) = jax.lax.scan(step, carry0, stream, length=periods)
+    carry, (zs, taus, forces) = jax.lax.scan(step, carry0, (stream, d_rows), length=periods)
     refs, phases = stream.pose, stream.inputs.phase
     _, _, _, _, status, peak_f, peak_tau, err_max, _, _ = carry
     rows = lambda a: a.transpose(2, 0, 1)  # noqa: E731  (R, 4, B) -> (B, R, 4)
@@ -263,6 +267,39 @@ def horizon(plan: Plan, settle: float = 0.1) -> int:
     return int(np.ceil((dur + settle) / plan.control_period))
 
 
+def _delay_cases(values, name: str):
+    """Delays (s): a list or tuple whose entries are each a number or a stream (one per control
+    period from 0), an array of numbers, or a (D, R) array of D streams; checked: (a list of
+    floats and 1-D float64 arrays, whether any is a stream)."""
+    if isinstance(values, (list, tuple)):
+        items = list(values)
+    else:
+        arr = np.asarray(values, dtype=np.float64)
+        items = list(arr) if arr.ndim == 2 else list(np.atleast_1d(arr))
+    out = []
+    for item in items:
+        arr = np.asarray(item, dtype=np.float64)
+        if arr.ndim > 1 or arr.size == 0:
+            raise ValueError(f"{name}: expected delays (s), each a number or a 1-D stream, got "
+                             f"shape {arr.shape}")
+        if not (np.all(np.isfinite(arr)) and np.all(arr >= 0)):
+            raise ValueError(f"{name}: expected finite values >= 0, got {arr.tolist()}")
+        out.append(arr if arr.ndim == 1 else float(arr))
+    if not out:
+        raise ValueError(f"{name}: expected at least one delay")
+    return out, any(isinstance(x, np.ndarray) for x in out)
+
+
+def _as_rows(cases, run: int) -> np.ndarray:
+    """(D, run) per-period delays: a number repeated, a stream cut to run periods or held at its
+    last value past its end."""
+    def row(x):
+        if not isinstance(x, np.ndarray):
+            return np.full(run, x)
+        return np.concatenate([x[:run], np.full(max(0, run - len(x)), x[-1])])
+    return np.stack([row(x) for x in cases])
+
+
 def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, known_payload=None,
           compensated_delay=None,
           controller_params: RobotParams | None = None,
@@ -270,14 +307,19 @@ def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, know
           dt: float = 1e-3, settle: float = 0.1, trip_error: float = 0.02,
           feedforward: bool = True, contact_feedforward: bool = True, dynamic: bool = True,
           periods: int | None = None, torque_slope: float | None = None,
-          shape: LoopShape | None = None) -> Outcome:
+          shape: LoopShape | None = None, per_period: bool = False) -> Outcome:
     """Every task of a plan (one Plan, or a batched one from `stack_plans`) x every delay x
     every payload (default: the plan's), in one run. payloads: true part masses (kg);
     known_payload: the mass the controller's feedforward carries (default: the true one, the
-    part's stated mass); compensated_delay: the delay the reference timing assumes (default:
-    the true one of each scenario, a runner that measures its delay); torque_slope: the drives'
-    0x6087 (per mille/s; `sampled.TORQUE_SLOPE_PERMILLE_PER_S` is what the runner writes),
-    None: torque applied at once. shape: run in calls of shape.lanes scenarios (the last padded,
+    part's stated mass); delays: the actual measurement delays (s), each a number or a stream
+    (one per control period from t = 0, held at its last value past its end: a delay that
+    changes during the run); compensated_delay: the delay the reference timing assumes: None
+    (default) the actual one of each scenario (a runner that knows its delay), a number (a
+    fixed tau_c), or one entry per delay, each a number or a stream (the runner's estimate,
+    `ragnar_jax.delay`); per_period: run every delay as a stream even if none is (the same
+    figures, and the compiled loop a streamed run uses); torque_slope: the drives' 0x6087
+    (per mille/s; `sampled.TORQUE_SLOPE_PERMILLE_PER_S` is what the runner writes), None:
+    torque applied at once. shape: run in calls of shape.lanes scenarios (the last padded,
     `chunk_rows`) over max(horizon, shape.periods) periods (the extra ones frozen, `loop_core`'s
     active), so runs of other sizes reuse one compiled loop with the same figures; None: one
     call of every scenario over the horizon. Returns an Outcome with leading axis
@@ -285,23 +327,37 @@ def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, know
     if np.ndim(plan.motion.waypoints) == 2:
         plan = stack_plans([plan])
     n_task = np.shape(plan.motion.waypoints)[0]
-    delays = np.atleast_1d(np.asarray(delays, dtype=np.float64))
+    cases, streamed = _delay_cases(delays, "delays")
+    if compensated_delay is None:
+        comp_cases = cases
+    elif not isinstance(compensated_delay, (list, tuple)) and np.ndim(compensated_delay) == 0:
+        comp_cases, _ = _delay_cases([compensated_delay] * len(cases), "compensated_delay")
+    else:
+        comp_cases, comp_streamed = _delay_cases(compensated_delay, "compensated_delay")
+        if len(comp_cases) != len(cases):
+            raise ValueError(f"compensated_delay: expected one entry per delay ({len(cases)}), "
+                             f"got {len(comp_cases)}")
+        streamed = streamed or comp_streamed
+    streamed = streamed or per_period
     payloads = np.atleast_1d(np.asarray(np.asarray(plan.payload).reshape(-1)[0] if payloads is None
                                         else payloads, dtype=np.float64))
-    for name, arr in (("delays", delays), ("payloads", payloads)):
-        if arr.ndim != 1 or not np.all(np.isfinite(arr)) or np.any(arr < 0):
-            raise ValueError(f"{name}: expected finite values >= 0, got {arr.tolist()}")
+    if payloads.ndim != 1 or not np.all(np.isfinite(payloads)) or np.any(payloads < 0):
+        raise ValueError(f"payloads: expected finite values >= 0, got {payloads.tolist()}")
     for name in ("contact", "release"):
         if name not in plan.phase_names:
             raise ValueError(f"plan phases {list(plan.phase_names)} lack {name!r}")
-    task, d, m = np.meshgrid(np.arange(n_task), delays, payloads, indexing="ij")
-    task, d, m = task.ravel(), d.ravel(), m.ravel()
+    task, di, m = np.meshgrid(np.arange(n_task), np.arange(len(cases)), payloads, indexing="ij")
+    task, di, m = task.ravel(), di.ravel(), m.ravel()
     known = m if known_payload is None else np.full_like(m, float(known_payload))
-    comp = d if compensated_delay is None else np.full_like(d, float(compensated_delay))
     n = periods if periods is not None else horizon(plan, settle)
     lanes, run = (len(task), n) if shape is None else (int(shape.lanes), max(n, int(shape.periods)))
+    if streamed:
+        d_all, comp_all = _as_rows(cases, run)[di], _as_rows(comp_cases, run)[di]
+    else:
+        d_all, comp_all = np.asarray(cases)[di], np.asarray(comp_cases)[di]
     cparams = params if controller_params is None else controller_params
-    static = dict(dt=dt, quantise=quantise, max_delay=float(max(delays.max(), dt)),
+    top = max(float(np.max(np.asarray(x))) for x in cases)
+    static = dict(dt=dt, quantise=quantise, max_delay=float(max(top, dt)),
                   trip_error=trip_error, friction=has_friction(params), feedforward=feedforward,
                   torque_slope=None if torque_slope is None else float(torque_slope))
     pick = lambda tree, rows: jax.tree_util.tree_map(lambda x: np.asarray(x)[rows], tree)  # noqa: E731
@@ -313,7 +369,7 @@ def track(params: RobotParams, plan: Plan, *, delays=(0.0,), payloads=None, know
         batched = plan.replace(motion=pick(plan.motion, rows), contact=pick(plan.contact, rows),
                                kp=sched(plan.kp, rows), zeta=sched(plan.zeta, rows),
                                payload=known[r])
-        setup = Setup(d[r], m[r], known[r], comp[r])
+        setup = Setup(d_all[r], m[r], known[r], comp_all[r])
         stream = _stream(cparams, batched, setup, periods=run,
                          contact_feedforward=contact_feedforward, dynamic=dynamic,
                          velocity_cutoff_hz=config.cutoff_hz)
