@@ -8,8 +8,9 @@ over training pick/place pairs x delays x payloads:
 
 each constraint a squared hinge per scenario at a margin under its limit. The best iterate
 that meets every constraint on the training set is kept; it is then verified, with the
-deployed sensor chain (quantised encoders and torque steps), on pairs never used in training
-and on the delays' midpoints (the held-out discipline of `ragnar tune`).
+deployed sensor chain (quantised encoders and torque steps) compensating the delay as the runner
+will (its estimate of the delay it measures, or the file's fixed delay), on pairs never used in
+training and on the delays' midpoints (the held-out discipline of `ragnar tune`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ragnar_jax import contact as ct, plan as pl, regions, sampled, soa_model, tracking as tk, trajectory as tr
+from ragnar_jax import (contact as ct, delay as rd, plan as pl, regions, sampled, soa_model,
+                        tracking as tk, trajectory as tr)
 from ragnar_jax.controller import ControllerConfig
 from ragnar_jax.params import arm_torque_limit
 from ragnar_jax.types import RobotParams
@@ -69,6 +71,14 @@ class PlanSpec:
     # torque steps the drives' slope cannot follow
     velocity_cutoff_hz: float = 25.0
     friction_compensation: bool = True  # as TuneSpec.friction_compensation
+    # how the runner gets the delay the reference timing compensates (as TuneSpec's):
+    # "measured" (its estimate of the delay it measures, `ragnar_jax.delay`; verified at the
+    # actual delay +- delay_estimate_error_s and with a delay that wanders) or "fixed"
+    # (compensated_delay_s whatever the bus does)
+    compensated_delay: str = "measured"
+    compensated_delay_s: float = 0.0
+    delay_estimate_error_s: float = rd.ESTIMATE_ERROR_S
+    unseen_delay_s: float = rd.UNSEEN_DELAY_S
     serial_margin: float = regions.Margins().serial
     parallel_margin: float = regions.Margins().parallel
     seed: int = 0
@@ -121,6 +131,14 @@ class PlanSpec:
         for key in ("torque_slope_permille_per_s", "velocity_cutoff_hz"):
             if not getattr(self, key) >= 0:
                 raise ValueError(f"{source}: {key} must be >= 0 (0: off), got {getattr(self, key)}")
+        for key in ("compensated_delay_s", "delay_estimate_error_s", "unseen_delay_s"):
+            if not (np.isfinite(getattr(self, key)) and getattr(self, key) >= 0):
+                raise ValueError(f"{source}: {key} must be a delay >= 0 s, got "
+                                 f"{getattr(self, key)}")
+        if self.compensated_delay not in ("measured", "fixed"):
+            raise ValueError(f"{source}: compensated_delay must be 'measured' (the runner's "
+                             f"estimate of the delay it measures) or 'fixed' "
+                             f"(compensated_delay_s), got {self.compensated_delay!r}")
 
     def controller_config(self) -> ControllerConfig:
         """The controller the plan is verified with and its file records."""
@@ -135,6 +153,14 @@ class PlanSpec:
     @property
     def margins(self) -> regions.Margins:
         return regions.Margins(self.serial_margin, self.parallel_margin)
+
+    def delay_estimate(self) -> rd.DelayEstimate | None:
+        """What the plan file states of the runner's delay estimate; None: the fixed
+        compensated_delay_s."""
+        if self.compensated_delay != "measured":
+            return None
+        return rd.DelayEstimate(unseen_delay_s=self.unseen_delay_s,
+                                error_s=self.delay_estimate_error_s).check()
 
 
 class Task(NamedTuple):
@@ -316,9 +342,11 @@ def choose_schedule(params: RobotParams, spec: PlanSpec, tasks, scale, log=print
                                           zeta=np.stack([p.zeta for p in plans]))
     per = len(tasks) * len(spec.delays_s) * len(spec.payloads_kg)
     shape = tk.LoopShape(len(cands) * per, tk.horizon(batch, settle=0.15))
+    # per period: the delays as streams, so that the verification's runs (a delay that wanders
+    # and the runner's estimate of it) reuse this compiled loop
     out = tk.track(params, batch, delays=spec.delays_s, payloads=spec.payloads_kg, dt=spec.dt_s,
                    settle=0.15, quantise=True, torque_slope=spec.torque_slope,
-                   config=spec.controller_config(), shape=shape)
+                   config=spec.controller_config(), shape=shape, per_period=True)
     rows = []
     for k, (label, kp, zeta) in enumerate(cands):
         sl = slice(k * per, (k + 1) * per)
@@ -386,7 +414,99 @@ class Verification(NamedTuple):
     worst_tracking_error: float
     divergences: int
     scenarios: int
-    outcome: tk.Outcome
+    outcome: tk.Outcome  # tasks x delays x payloads; in the deployed check each its worst case
+    exact: "Verification | None" = None  # the same with tau_c = d: the exact-delay controller
+
+
+class DelayCase(NamedTuple):
+    """One delay run of the verification: the actual delay and the compensated one (s, each a
+    number or a stream per control period), the held-out delay it counts for (index), and
+    whether the runner would run it (else it gives only the exact-delay figures)."""
+
+    actual: object
+    compensated: object
+    row: int
+    deployed: bool
+
+
+def delay_cases(spec: PlanSpec, delays, periods: int) -> list:
+    """The runs of the held-out delays [lo .. hi], as the runner runs the plan file. "measured":
+    tau_c = d (the exact-delay figures too) and clamp(d +- delay_estimate_error_s, lo, hi)
+    where it differs; "fixed": tau_c = compensated_delay_s at every delay (tau_c = d beside
+    it for the exact-delay figures). Both: a delay that wanders from lo upward and from hi
+    downward at the estimator's slew rate over `periods` control periods, compensated with the
+    runner's estimate of it as it measures it, +- `delay.WANDER_JITTER_S` every cycle (or the
+    fixed delay)."""
+    lo, hi = min(delays), max(delays)
+    measured = spec.compensated_delay == "measured"
+    out = [DelayCase(float(d), float(d), i, measured) for i, d in enumerate(delays)]
+    if measured:
+        for sign in (1.0, -1.0):
+            for i, d in enumerate(delays):
+                tau_c = float(np.clip(d + sign * spec.delay_estimate_error_s, lo, hi))
+                if tau_c != d:
+                    out.append(DelayCase(float(d), tau_c, i, True))
+    else:
+        out += [DelayCase(float(d), spec.compensated_delay_s, i, True)
+                for i, d in enumerate(delays)]
+    if hi > lo:
+        estimate = spec.delay_estimate()
+        used = rd.DelayEstimate() if estimate is None else estimate
+        history = 2 * used.window_cycles
+        for i, upward in ((0, True), (len(delays) - 1, False)):
+            wander = lambda **kw: rd.wandering_delay(  # noqa: E731
+                lo, hi, delays[i], upward, used.slew_rate, spec.control_period_s,
+                history + periods, first_cycle=-history, **kw)
+            if estimate is None:
+                comp = np.full(periods, spec.compensated_delay_s)
+            else:  # what the runner measures jitters about the loop's delay
+                seen = wander(jitter_s=rd.WANDER_JITTER_S, seed=[spec.seed, i])
+                comp = estimate.estimator(spec.control_period_s, delays).in_force(seen, history)
+            out.append(DelayCase(wander()[history:], comp, i, True))
+    return out
+
+
+def fold_cases(out: tk.Outcome, n_task: int, n_payload: int, cases, keep, n_rows: int,
+               spec: PlanSpec) -> tk.Outcome:
+    """An Outcome of tasks x cases x payloads folded to tasks x held-out delays x payloads over
+    the cases where `keep` is True: each row's figures the largest of its cases (diverged and
+    tripped if any is), its records and status those of its worst case (a divergence, else the
+    largest ratio of place error, force and torque to their limits)."""
+    def per_case(x):
+        x = np.asarray(x)
+        return x.reshape((n_task, len(cases), n_payload) + x.shape[1:])
+
+    ratio = np.maximum.reduce([per_case(out.place_error) / spec.place_error_m,
+                               per_case(out.peak_force) / spec.force_limit_n,
+                               per_case(out.peak_torque_ratio) / spec.torque_fraction])
+    badness = np.where(per_case(out.diverged), np.inf, ratio)
+    fields = {}
+    for k in tk.Outcome._fields:
+        if k == "t":
+            continue
+        rows = []
+        for r in range(n_rows):
+            sel = [c for c, case in enumerate(cases) if case.row == r and keep[c]]
+            x, bad = per_case(getattr(out, k))[:, sel], badness[:, sel]
+            if k in ("place_error", "peak_force", "peak_torque_ratio", "tracking_error"):
+                rows.append(x.max(axis=1))
+            elif k in ("diverged", "tripped"):
+                rows.append(x.any(axis=1))
+            else:  # the worst case's status and records
+                worst = np.argmax(bad, axis=1)
+                rows.append(np.take_along_axis(
+                    x, worst.reshape(worst.shape[:1] + (1,) + worst.shape[1:]
+                                     + (1,) * (x.ndim - 3)), axis=1)[:, 0])
+        fields[k] = np.stack(rows, axis=1).reshape((n_task * n_rows * n_payload,)
+                                                    + rows[0].shape[2:])
+    return tk.Outcome(t=np.asarray(out.t), **fields)
+
+
+def _figures(out: tk.Outcome, exact=None) -> Verification:
+    f = lambda x: float(np.max(np.asarray(x)))  # noqa: E731
+    return Verification(f(out.place_error), f(out.peak_force), f(out.peak_torque_ratio),
+                        f(out.tracking_error), int(np.sum(np.asarray(out.diverged))),
+                        int(np.size(out.diverged)), out, exact)
 
 
 def held_out_delays(spec: PlanSpec) -> list:
@@ -433,20 +553,36 @@ def verify(params: RobotParams, spec: PlanSpec, design: Design, tasks, *, delays
            plans=None) -> Verification:
     """The design on tasks (held out) x delays x payloads, with the deployed sensor chain;
     each pair's plan fitted to the torque limit (`fit_to_torque`; `plans`: already fitted,
-    one per task). Run in the training's closed-loop shape (`Design.loop_shape`): the loop
-    compiled for training serves here too, with the same figures."""
+    one per task). By default (delays and compensated_delay None) as the runner runs the plan
+    file: the held-out delays, each with the cases of `delay_cases` (the runner's delay
+    estimate, or its fixed delay), every (task, delay, payload) its worst case, and the
+    figures with tau_c = d beside them (`Verification.exact`). Given delays or a
+    compensated_delay (`tracking.track`'s), those runs alone. Run in the training's
+    closed-loop shape (`Design.loop_shape`): the loop compiled for training serves here too,
+    with the same figures."""
     if plans is None:
         plans = fit_to_torque(params, spec, tasks, design.scale, design.kp, design.zeta)
     elif len(plans) != len(tasks):
         raise ValueError(f"verify: {len(plans)} plans for {len(tasks)} tasks")
     plans = tk.stack_plans(plans)
-    out = tk.track(params, plans, delays=held_out_delays(spec) if delays is None else delays,
-                   payloads=spec.held_out_payloads_kg if payloads is None else payloads,
-                   quantise=quantise, dt=spec.dt_s, settle=0.15,
-                   compensated_delay=compensated_delay,
-                   torque_slope=spec.torque_slope if quantise else None,
-                   config=spec.controller_config(), shape=design.loop_shape)
-    f = lambda x: float(np.max(np.asarray(x)))  # noqa: E731
-    return Verification(f(out.place_error), f(out.peak_force), f(out.peak_torque_ratio),
-                        f(out.tracking_error), int(np.sum(np.asarray(out.diverged))),
-                        int(np.size(out.diverged)), out)
+    payloads = spec.held_out_payloads_kg if payloads is None else payloads
+    run = dict(payloads=payloads, quantise=quantise, dt=spec.dt_s, settle=0.15,
+               torque_slope=spec.torque_slope if quantise else None,
+               config=spec.controller_config(), shape=design.loop_shape, per_period=True)
+    if delays is not None or compensated_delay is not None:
+        out = tk.track(params, plans, delays=held_out_delays(spec) if delays is None else delays,
+                       compensated_delay=compensated_delay, **run)
+        return _figures(out)
+    layout = held_out_delays(spec)
+    periods = tk.horizon(plans, settle=0.15)
+    if design.loop_shape is not None:
+        periods = max(periods, int(design.loop_shape.periods))
+    cases = delay_cases(spec, layout, periods)
+    out = tk.track(params, plans, delays=[c.actual for c in cases],
+                   compensated_delay=[c.compensated for c in cases], **run)
+    n_task, n_pay = len(tasks), len(np.atleast_1d(payloads))
+    deployed = fold_cases(out, n_task, n_pay, cases, [c.deployed for c in cases], len(layout),
+                          spec)
+    exact = [not isinstance(c.actual, np.ndarray) and c.compensated == c.actual for c in cases]
+    exact = fold_cases(out, n_task, n_pay, cases, exact, len(layout), spec)
+    return _figures(deployed, _figures(exact))

@@ -23,8 +23,11 @@ The deployed chain: training runs the loop as the drives will (encoder counts, p
 torque, the spec's velocity filter and controller structure), with every scenario compensating
 its nominal delay and mismatch scenarios at the nominal delay +- delay_mismatch_s. Rounding has
 a zero derivative, so training rounds with a straight-through tangent (`sampled.quantiser`: the
-same values, tangent 1); the held-out check rounds exactly, and runs ideal sensors and the
-delay mismatch beside it, in the same sweep (`Scenario.quantised` says which runs round).
+same values, tangent 1); the held-out check rounds exactly and compensates what the runner
+will: its estimate of the delay it measures (the actual delay +- the stated estimate error, and
+a delay that wanders during the run, `ragnar_jax.delay`) or the file's fixed delay; the exact
+delay, ideal sensors and the actual delay outside the verified range run beside it, in the same
+sweep (`Scenario.quantised` says which runs round).
 Training integrates the plant at `train_dt` (by default one control period, half the
 sequential steps of the held-out check's dt), a surrogate as the rounding's tangent is: the
 held-out figures are always those of the plant at dt.
@@ -44,6 +47,7 @@ import optax
 from scipy.stats import qmc
 
 import ragnar_jax as rj
+from ragnar_jax import delay as rd
 from ragnar_jax.controller import ControllerConfig, Gains
 from ragnar_jax.integrate import has_friction
 from ragnar_jax.simulate import Scenario, closed_loop
@@ -67,13 +71,15 @@ class TuneResult(NamedTuple):
     gains: Gains
     history: list  # per step: {"loss", "worst", "mean", "kp", "zeta"}
     train_metrics: dict
-    heldout_metrics: dict  # the deployed chain (quantised as the spec says), nominal delays
+    heldout_metrics: dict  # as the runner runs the file: the deployed chain (quantised as the
+    # spec says) compensating the runner's delay estimate; per held-out row its worst case
     spec: TuneSpec
-    heldout: ScenarioSet
-    ideal_metrics: dict  # the same held-out set with ideal sensors
-    mismatch_metrics: dict  # the deployed chain with the actual delay off by +- the mismatch
+    heldout: ScenarioSet  # the held-out rows (poses x delays x axes), tau_c = d
+    ideal_metrics: dict  # the held-out set with ideal sensors, tau_c = d
+    mismatch_metrics: dict  # the actual delay delay_mismatch_s outside the verified range
     smallest_load: np.ndarray  # (4,) N, N, N, N m; inf where no tried load holds
     baseline_metrics: dict | None = None  # the `baseline` gains on the held-out set
+    exact_metrics: dict | None = None  # the deployed chain with tau_c = d: the exact delay
 
 
 def step_reach(spec: TuneSpec) -> np.ndarray:
@@ -131,20 +137,22 @@ def _divisor_near(n: int, x: float) -> int:
 def scenario_set(spec: TuneSpec, poses, delays, record: bool = False, *,
                  quantise: bool | None = None, straight_through: bool = False, mismatch: float = 0.0,
                  load_scale: float = 1.0, horizon_s: float | None = None,
-                 dt: float | None = None) -> ScenarioSet:
+                 dt: float | None = None, compensated=None,
+                 max_delay: float | None = None) -> ScenarioSet:
     """Every pose x delay x stepped axis, one step at t = 0, reference held at the pose.
     record=True keeps about 100 samples of every run (for plots); otherwise one.
 
-    Each scenario compensates its nominal delay d (tau_c = d) and runs the actual delay
-    max(d + mismatch, 0); quantise (default: the spec's) with straight-through rounding for
-    training; the step is the spec's load times load_scale; horizon_s and the plant step dt
-    default to the spec's.
-    The delay lines are sized for the
-    largest delay plus the spec's mismatch, so every set of a spec has the same static fields.
+    Each scenario runs the actual delay max(d + mismatch, 0) and compensates its nominal delay
+    d (tau_c = d), or compensated[i] for the i-th delay; quantise (default: the spec's) with
+    straight-through rounding for training; the step is the spec's load times load_scale;
+    horizon_s and the plant step dt default to the spec's. The delay lines are sized for
+    max_delay (default: the largest delay plus the spec's mismatch), so every set of a spec
+    has the same static fields.
     """
-    rows = [(p, d, a) for p in range(len(poses)) for d in delays for a in spec.axes]
+    rows = [(p, i, a) for p in range(len(poses)) for i in range(len(delays)) for a in spec.axes]
     pidx = np.array([r[0] for r in rows])
-    delay = np.array([r[1] for r in rows], dtype=float)
+    didx = np.array([r[1] for r in rows], dtype=int)
+    delay = np.asarray(delays, dtype=float)[didx]
     axis = np.array([r[2] for r in rows])
     step = (np.asarray(REPORT_SIGNS)[axis] * np.asarray(spec.wrench, float)[axis]
             * load_scale)  # +x -y -z +phi
@@ -153,15 +161,17 @@ def scenario_set(spec: TuneSpec, poses, delays, record: bool = False, *,
     start = np.asarray(poses, float)[pidx]
     z = np.zeros(len(rows))
     actual = np.maximum(delay + mismatch, 0.0)
+    tau_c = delay if compensated is None else np.asarray(compensated, dtype=float)[didx]
     periods = int(round((spec.horizon_s if horizon_s is None else horizon_s)
                         / spec.control_period_s))
-    scn = Scenario(start, start, wrench, z, actual, z, z, delay,
+    scn = Scenario(start, start, wrench, z, actual, z, z, tau_c,
                    dt=spec.dt if dt is None else dt,
                    control_period=spec.control_period_s,
                    duration=periods * spec.control_period_s,
                    quantise=spec.quantise if quantise is None else quantise,
                    straight_through=straight_through,
-                   max_delay=float(max(delays)) + spec.delay_mismatch_s,
+                   max_delay=(float(max(delays)) + spec.delay_mismatch_s if max_delay is None
+                              else float(max_delay)),
                    record_every=periods).check()
     if record:  # about 100 samples per run, for plots (the metrics need none)
         scn = scn.replace(record_every=_divisor_near(periods, periods / 100)).check()
@@ -477,29 +487,118 @@ def training_set(spec: TuneSpec, poses) -> ScenarioSet:
     return concat_sets(sets)
 
 
+def delay_estimate(spec: TuneSpec) -> rd.DelayEstimate | None:
+    """What the gains file states of the runner's delay estimate (its [controller]
+    compensated_delay = "measured"); None where the runner compensates the fixed
+    compensated_delay_s."""
+    if spec.compensated_delay != "measured":
+        return None
+    return rd.DelayEstimate(unseen_delay_s=spec.unseen_delay_s,
+                            error_s=spec.delay_estimate_error_s).check()
+
+
+class HeldOut(NamedTuple):
+    """The sets of the held-out check, all on the same held-out poses."""
+
+    layout: ScenarioSet  # poses x delays x axes with tau_c = d: the exact-delay runs, and the
+    # rows the deployed figures are kept in (one per pose, delay and axis)
+    cases: list  # (ScenarioSet, rows (S,) into layout): the runs as the runner runs the file
+    exact_deployed: bool  # the layout's runs are among the cases (tau_c = d is within the error)
+    mismatch: list  # ScenarioSets: the actual delay delay_mismatch_s outside the verified range
+    ideal: ScenarioSet | None  # ideal sensors, tau_c = d (None: the spec's chain is ideal)
+
+
 class Verification(NamedTuple):
-    heldout: ScenarioSet
-    deployed: dict  # the spec's chain (quantised by default), nominal delays
-    ideal: dict  # ideal sensors, nominal delays
-    mismatch: dict  # the spec's chain, actual delay off by +- delay_mismatch_s (merged)
+    heldout: ScenarioSet  # the layout (`HeldOut.layout`)
+    deployed: dict  # per layout row the worst run of the cases: as the runner runs the file
+    ideal: dict  # ideal sensors, tau_c = d
+    mismatch: dict  # the spec's chain, actual delay delay_mismatch_s outside the range (merged)
     extra: list  # metrics of the extra sets, in order
+    exact: dict  # the spec's chain, tau_c = d: a controller that knows the exact delay
 
 
-def verification_sets(params, spec: TuneSpec, train_poses) -> tuple:
-    """The sets `verify` runs: (the held-out set and its delay mismatches on the spec's chain,
-    the held-out set on ideal sensors; None when the spec's chain is ideal). The held-out
-    poses are drawn once for all of them."""
+def wander_set(spec: TuneSpec, poses, delays, max_delay: float):
+    """Each held-out pose x axis with a delay that wanders over the verified delays as a
+    triangle wave at the estimator's slew rate (`delay.wandering_delay`), from one of the
+    held-out delays (pose by pose in turn, upward and downward), compensated as the runner
+    would: its estimate (`delay.DelayEstimator.in_force`, after a history that fills its
+    window) of that delay as it measures it, with +- `delay.WANDER_JITTER_S` every cycle
+    (seeded per run), or the fixed compensated_delay_s. Returns (ScenarioSet, the layout row
+    of each run's pose, start delay and axis), or None where the verified delays are one
+    value."""
+    lo, hi = min(delays), max(delays)
+    if not hi > lo:
+        return None
+    n_d, n_a = len(delays), len(spec.axes)
+    starts = [(0, True)] + [(i, up) for i in range(1, n_d - 1) for up in (True, False)] \
+        + [(n_d - 1, False)]
+    base = scenario_set(spec, poses, [delays[0]], record=True, max_delay=max_delay)
+    periods = base.scenarios.periods
+    estimate = delay_estimate(spec)
+    # as fast as the estimator follows (its slew rate), after a history that fills its window
+    used = rd.DelayEstimate() if estimate is None else estimate
+    history = 2 * used.window_cycles
+    start = [starts[p % len(starts)] for p in base.pose_index]
+    wander = lambda i, up, **kw: rd.wandering_delay(  # noqa: E731
+        lo, hi, delays[i], up, used.slew_rate, spec.control_period_s, history + periods,
+        first_cycle=-history, **kw)
+    actual = np.stack([wander(i, up)[history:] for i, up in start])
+    if estimate is None:
+        comp = np.full_like(actual, spec.compensated_delay_s)
+    else:  # what the runner measures jitters about the loop's delay
+        seen = np.stack([wander(i, up, jitter_s=rd.WANDER_JITTER_S, seed=[spec.seed, r])
+                         for r, (i, up) in enumerate(start)])
+        comp = estimate.estimator(spec.control_period_s, delays).in_force(seen, history)
+    scn = base.scenarios.replace(measurement_delay=actual[:, 0], compensated_delay=comp[:, 0],
+                                 delay_stream=actual, compensated_stream=comp).check()
+    first = np.array([i for i, _ in start])
+    rows = (base.pose_index * n_d + first) * n_a + np.tile(np.arange(n_a), len(poses))
+    return base._replace(scenarios=scn, delay=np.asarray(delays, float)[first]), rows
+
+
+def verification_sets(params, spec: TuneSpec, train_poses) -> HeldOut:
+    """The sets `verify` runs, on the held-out poses (drawn once for all of them) x the
+    held-out delays (the verified range [lo, hi]) x axes. The runner's cases, with spec
+    compensated_delay = "measured": tau_c = d and clamp(d +- delay_estimate_error_s, lo, hi)
+    (each only where it differs from d), and a delay that wanders (`wander_set`); "fixed":
+    tau_c = compensated_delay_s at every actual delay, and the wandering one. The mismatch: the
+    actual delay delay_mismatch_s above hi (and below lo where lo > 0), where the runner's
+    estimate stays clamped at the range's end (or the fixed delay)."""
     poses, delays = heldout_poses(params, spec, train_poses), heldout_delays(spec)
-    held = lambda ds=delays, **kw: scenario_set(spec, poses, ds, record=True, **kw)  # noqa
-    chain = [held()]
+    lo, hi = min(delays), max(delays)
+    top = hi + spec.delay_mismatch_s
+    held = lambda ds, **kw: scenario_set(spec, poses, ds, record=True, max_delay=top, **kw)  # noqa
+    layout = held(delays)
+    n_d, n_a = len(delays), len(spec.axes)
+
+    def rows_of(idx):  # the layout rows of a set over the delays delays[idx]
+        return np.array([(p * n_d + i) * n_a + k for p in range(len(poses)) for i in idx
+                         for k in range(n_a)])
+
+    measured = spec.compensated_delay == "measured"
+    fixed = spec.compensated_delay_s
+    if measured:
+        cases = [(layout, np.arange(len(layout.axis)))]
+        for sign in (1.0, -1.0):
+            tau_c = np.clip(np.asarray(delays) + sign * spec.delay_estimate_error_s, lo, hi)
+            idx = [i for i in range(n_d) if tau_c[i] != delays[i]]
+            if idx:
+                cases.append((held([delays[i] for i in idx], compensated=tau_c[idx]),
+                              rows_of(idx)))
+    else:
+        cases = [(held(delays, compensated=[fixed] * n_d), np.arange(len(layout.axis)))]
+    wander = wander_set(spec, poses, delays, top)
+    if wander is not None:
+        cases.append(wander)
+    mismatch = []
     if spec.delay_mismatch_s > 0:
-        # the minus side only where the nominal delay is > 0 (at 0 it repeats the nominal run)
-        chain.append(held(mismatch=spec.delay_mismatch_s))
-        positive = [d for d in delays if d > 0]
-        if positive:
-            chain.append(held(positive, mismatch=-spec.delay_mismatch_s))
-    ideal = held(quantise=False) if spec.quantise else None
-    return chain, ideal
+        mismatch.append(held([hi], mismatch=spec.delay_mismatch_s,
+                             compensated=[hi if measured else fixed]))
+        if lo > 0:  # below 0 there is no delay to mismatch
+            mismatch.append(held([lo], mismatch=-spec.delay_mismatch_s,
+                                 compensated=[lo if measured else fixed]))
+    ideal = held(delays, quantise=False) if spec.quantise else None
+    return HeldOut(layout, cases, measured, mismatch, ideal)
 
 
 def rounding_per_row(sset: ScenarioSet, rounded: bool) -> ScenarioSet:
@@ -509,17 +608,41 @@ def rounding_per_row(sset: ScenarioSet, rounded: bool) -> ScenarioSet:
     return sset._replace(scenarios=scn)
 
 
-def _sweep_sets(sets: tuple, extra) -> list:
-    """The sets `verify` runs in its one sweep: the chain's, the extra sets, and the ideal set
-    last (each row rounding or not as its set says)."""
-    chain, ideal = sets
-    group = list(chain) + list(extra)
-    if ideal is None:
-        return group
-    return [rounding_per_row(s, True) for s in group] + [rounding_per_row(ideal, False)]
+def _sweep_sets(sets: HeldOut, extra) -> list:
+    """The sets `verify` runs in its one sweep: the layout, the other cases, the mismatch, the
+    extra sets, and the ideal set last (each row rounding or not as its set says; every set's
+    delays as per-period streams where one set's change during the run)."""
+    others = [c for c, _ in sets.cases[1:]] if sets.exact_deployed else [c for c, _ in sets.cases]
+    group = [sets.layout] + others + list(sets.mismatch) + list(extra)
+    if sets.ideal is not None:
+        group = [rounding_per_row(s, True) for s in group] + [rounding_per_row(sets.ideal, False)]
+    if any(s.scenarios.delay_stream is not None for s in group):
+        group = [s._replace(scenarios=s.scenarios.with_streams()) for s in group]
+    return group
 
 
-def precompile_verification(params, gains: Gains, spec: TuneSpec, sets: tuple, config=None,
+def worst_of_cases(params, gains: Gains, spec: TuneSpec, layout: ScenarioSet, parts) -> dict:
+    """The figures of the layout's rows, each row its worst run over the cases `parts`
+    ((metrics, rows into layout) each): the largest |OS - OS*|, a divergence above all.
+    Divergences count the rows where a run diverged; the torque is the largest of every run."""
+    key = np.concatenate([np.where(m["diverged"], np.inf, np.nan_to_num(m["abs_error"], nan=0.0))
+                          for m, _ in parts])
+    rows = np.concatenate([r for _, r in parts])
+    order = np.lexsort((key, rows))  # by row, then by key: the last of each row is its worst
+    last = np.r_[rows[order][1:] != rows[order][:-1], True]
+    picked, covered = order[last], rows[order][last]
+    if not np.array_equal(covered, np.arange(len(layout.axis))):
+        raise ValueError("the deployed cases must cover every held-out row")
+    trajs = [m["trajectory"] for m, _ in parts]
+    take = lambda f: np.concatenate([np.asarray(getattr(t, f)) for t in trajs])[picked]  # noqa
+    traj = trajs[0]._replace(**{f: take(f) for f in trajs[0]._fields if f != "t"})
+    out = _summary(params, gains, layout, spec, traj)
+    out["peak_torque_over_limit"] = max(m["peak_torque_over_limit"] for m, _ in parts)
+    out["runs"] = len(key)
+    return out
+
+
+def precompile_verification(params, gains: Gains, spec: TuneSpec, sets: HeldOut, config=None,
                             extra=()) -> None:
     """Compile the sweep `verify` runs, for gains of this shape and law (their values do not
     matter), without running it; a thread can do it while the tuner trains."""
@@ -528,18 +651,23 @@ def precompile_verification(params, gains: Gains, spec: TuneSpec, sets: tuple, c
     precompile(params, gains, scn, config=config, chunk=chunk)
 
 
-def verify(params, gains: Gains, spec: TuneSpec, sets: tuple, config=None,
+def verify(params, gains: Gains, spec: TuneSpec, sets: HeldOut, config=None,
            progress: bool = False, extra=()) -> Verification:
-    """The held-out check on `verification_sets`: the deployed chain (exact rounding), ideal
-    sensors, and the delay mismatch, on the same held-out poses and delays. `extra` sets (the
-    spec's chain, recorded, as `scenario_set(..., record=True)` makes them) run in the same
-    sweep."""
-    chain, ideal_set = sets
+    """The held-out check on `verification_sets`, in one sweep: the runner's cases (deployed:
+    each held-out row its worst), the exact delay, ideal sensors and the mismatch, on the same
+    held-out poses and delays. `extra` sets (the spec's chain, recorded, as
+    `scenario_set(..., record=True)` makes them) run in the same sweep."""
     got = metrics_on_sets(params, gains, _sweep_sets(sets, extra), spec, config, progress)
-    ideal = got.pop() if ideal_set is not None else got[0]
-    got, more = got[:len(chain)], got[len(chain):]
-    mismatch = merge_metrics(got[1:]) if len(got) > 1 else merge_metrics(got[:1])
-    return Verification(chain[0], got[0], ideal, mismatch, more)
+    exact, got = got[0], got[1:]
+    n_cases = len(sets.cases) - int(sets.exact_deployed)
+    cases, got = ([exact] if sets.exact_deployed else []) + got[:n_cases], got[n_cases:]
+    mismatch, got = got[:len(sets.mismatch)], got[len(sets.mismatch):]
+    more, got = got[:len(extra)], got[len(extra):]
+    ideal = got[0] if sets.ideal is not None else exact
+    deployed = worst_of_cases(params, gains, spec, sets.layout,
+                              [(m, r) for m, (_, r) in zip(cases, sets.cases)])
+    mismatch = merge_metrics(mismatch) if mismatch else merge_metrics([deployed])
+    return Verification(sets.layout, deployed, ideal, mismatch, more, exact)
 
 
 def load_sets(spec: TuneSpec, poses) -> tuple:
@@ -595,7 +723,7 @@ def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig | None
     train = training_set(spec, train_poses)
     sets = verification_sets(params, spec, train_poses)
     extra = [scenario_set(spec, train_poses, list(spec.delays_s), record=True)]
-    sub = sets[0][0].poses[: spec.load_poses]  # the first held-out poses
+    sub = sets.layout.poses[: spec.load_poses]  # the first held-out poses
     scales, loads = load_sets(spec, sub) if load_search else ([], [])
     extra += loads
     # XLA compiles the training's objective on one core: meanwhile a thread scores the
@@ -604,7 +732,7 @@ def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig | None
     # the devices, so it must be done before the training's steps start.
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="beside-training")
     like = Gains(np.ones(4), np.full(4, 0.7), spec.damping_law)  # any values of this shape
-    base = (pool.submit(metrics_on_set, params, baseline[0], sets[0][0], spec, baseline[1])
+    base = (pool.submit(metrics_on_set, params, baseline[0], sets.layout, spec, baseline[1])
             if baseline is not None else None)
     compiled = pool.submit(precompile_verification, params, like, spec, sets, config, extra)
     try:
@@ -619,10 +747,12 @@ def tune(params, spec: TuneSpec = TuneSpec(), *, config: ControllerConfig | None
     if load_search:
         rows = len(sub) * len(heldout_delays(spec)) * len(spec.axes)
         by_scale = dict(zip(scales, check.extra[1:]))
-        by_scale[1.0] = first_poses(check.deployed, rows)  # the held-out poses come first
+        # the load search's scales run with the exact delay: so does its spec's load (the
+        # held-out poses come first)
+        by_scale[1.0] = first_poses(check.exact, rows)
         load = smallest_load(spec, by_scale)
     return TuneResult(gains, history, train_metrics, check.deployed, spec, check.heldout,
-                      check.ideal, check.mismatch, load, base)
+                      check.ideal, check.mismatch, load, base, check.exact)
 
 
 def _train(params, spec: TuneSpec, train: ScenarioSet, config: ControllerConfig,

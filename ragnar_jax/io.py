@@ -35,6 +35,7 @@ import tomli_w
 from . import trajectory as tr
 from .contact import Contact
 from .controller import ControllerConfig, Gains
+from .delay import DelayEstimate
 from .excitation import ExcitationSpec
 from .plan import Plan, check_plan
 from .regions import Margins
@@ -183,7 +184,10 @@ class GainsFile:
     """A designed set of gains with where it holds, where it came from and how it did.
 
     controller: the ControllerConfig the runner executes ([controller]: structure, velocity
-        source and low-pass, FK iterations); compensated_delay_s: the delay it compensates.
+        source and low-pass, FK iterations); compensated_delay_s: the delay it compensates;
+        delay_estimate: None, or the runner compensates its estimate of the delay it
+        measures, as stated (`ragnar_jax.delay.DelayEstimate`: [controller] compensated_delay =
+        "measured"), clamped to validity.delays_s.
     validity: delays_s (tuple of s), the workspace box (lower, upper (4,)), the singularity
         margins (serial, parallel measures) and the test load per axis (N, N, N, N m; None if
         not stated) it was verified with.
@@ -210,6 +214,7 @@ class GainsFile:
     parallel_margin: float = 0.0
     test_load: tuple | None = None
     edited: tuple | None = ()  # keys edited since verification (`edited_keys`); None: no digests
+    delay_estimate: DelayEstimate | None = None  # None: the fixed compensated_delay_s
 
 
 # [metrics]: figures of the deployed chain (quantised), and of ideal sensors beside them
@@ -223,24 +228,71 @@ _METRIC_KEYS = {
     "ideal_worst_abs_error": (),
     "ideal_divergences": (),
     "mismatch_worst_abs_error": (),
+    "exact_delay_worst_abs_error": (),
     "smallest_load": (4,),
 }
 _COUNT_METRICS = ("divergences", "ideal_divergences")
 _PROVENANCE_KEYS = ("params_sha256", "tool_version", "created", "command", VERIFIED_KEY)
 _CONTROLLER_KEYS = ("structure", "compensated_delay_s", "velocity", "velocity_cutoff_hz",
-                    "fk_iterations", "friction_compensation", "torque_rounding")
+                    "fk_iterations", "friction_compensation", "torque_rounding",
+                    "compensated_delay", "delay_estimate_error_s", "unseen_delay_s",
+                    "delay_window_cycles", "delay_slew_rate")
+# [controller] compensated_delay = "measured" and the keys that state its estimate (all
+# required with it, none without it): DelayEstimate's fields
+_ESTIMATE_KEYS = {"delay_window_cycles": "window_cycles", "delay_slew_rate": "slew_rate",
+                  "unseen_delay_s": "unseen_delay_s", "delay_estimate_error_s": "error_s"}
 _VALIDITY_KEYS = ("delays_s", "workspace_lower", "workspace_upper", "serial_margin",
                   "parallel_margin", "test_load")
 
 
-def _controller_to_dict(c: ControllerConfig, compensated_delay_s: float) -> dict:
+def _controller_to_dict(c: ControllerConfig, compensated_delay_s: float,
+                        estimate: DelayEstimate | None = None) -> dict:
     out = {"structure": c.structure, "compensated_delay_s": float(compensated_delay_s),
            "velocity": c.velocity, "fk_iterations": int(c.fk_iterations),
            "friction_compensation": bool(c.friction_compensation),
            "torque_rounding": c.torque_rounding}
     if c.cutoff_hz is not None:  # absent: no low-pass
         out["velocity_cutoff_hz"] = float(c.cutoff_hz)
+    if estimate is not None:  # absent: the runner compensates compensated_delay_s
+        out["compensated_delay"] = "measured"
+        for key, name in _ESTIMATE_KEYS.items():
+            value = getattr(estimate, name)
+            out[key] = int(value) if name == "window_cycles" else float(value)
     return out
+
+
+def _estimate_from_dict(table: dict, source: str) -> DelayEstimate | None:
+    """[controller]'s delay estimate: compensated_delay = "measured" with its keys, or
+    "fixed" (or absent, an older file: the fixed compensated_delay_s) without them."""
+    mode = _string(table.get("compensated_delay", "fixed"), "controller.compensated_delay",
+                   source)
+    given = sorted(k for k in _ESTIMATE_KEYS if k in table)
+    if mode == "fixed":
+        if given:
+            raise ValueError(f"{source}: controller.{given[0]} states a delay estimate, but "
+                             f"compensated_delay is not \"measured\" (the runner compensates the "
+                             f"fixed compensated_delay_s); add compensated_delay = \"measured\" "
+                             f"or remove {given}")
+        return None
+    if mode != "measured":
+        raise ValueError(f"{source}: controller.compensated_delay must be \"measured\" (the "
+                         f"runner's estimate of the delay it measures) or \"fixed\", got "
+                         f"{mode!r}")
+    kw = {}
+    for key, name in _ESTIMATE_KEYS.items():
+        value = _require(table, key, "[controller] (with compensated_delay = \"measured\")",
+                         source)
+        if name == "window_cycles":
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{source}: controller.{key} must be an odd number of cycles, "
+                                 f"got {value!r}")
+            kw[name] = value
+        else:
+            kw[name] = float(check_leaf(f"controller.{key}", value, (), non_negative=True))
+    try:
+        return DelayEstimate(**kw).check()
+    except ValueError as err:
+        raise ValueError(f"{source}: controller: {err}") from None
 
 
 def _controller_from_dict(table, source: str) -> tuple[ControllerConfig, float]:
@@ -306,7 +358,8 @@ def gains_file_to_dict(gf: GainsFile) -> dict:
         "kp": np.asarray(g.kp, dtype=np.float64).tolist(),
         "zeta": np.asarray(g.zeta, dtype=np.float64).tolist(),
         "control_period_s": float(gf.control_period_s),
-        "controller": _controller_to_dict(gf.controller, gf.compensated_delay_s),
+        "controller": _controller_to_dict(gf.controller, gf.compensated_delay_s,
+                                          gf.delay_estimate),
         "validity": validity,
         "provenance": {"params_sha256": gf.params_sha256, "tool_version": gf.tool_version,
                        "created": gf.created, "command": gf.command},
@@ -342,6 +395,7 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
     controller, compensated = ((ControllerConfig(), 0.0) if v1 else
                                _controller_from_dict(_require(data, "controller", "the top level", source),
                                                      source))
+    estimate = None if v1 else _estimate_from_dict(data["controller"], source)
     law = _string(_require(data, "damping_law", "the top level", source), "damping_law", source)
     kp = check_leaf("kp", _require(data, "kp", "the top level", source), (4,), positive=True)
     zeta = check_leaf("zeta", _require(data, "zeta", "the top level", source), (4,),
@@ -400,7 +454,7 @@ def _parse_gains(data: dict, source: str) -> GainsFile:
         created=_string(_require(prov, "created", "[provenance]", source), "created", source),
         command=_string(_require(prov, "command", "[provenance]", source), "command", source),
         metrics=metrics, controller=controller, compensated_delay_s=compensated,
-        serial_margin=margins[0],
+        delay_estimate=estimate, serial_margin=margins[0],
         parallel_margin=margins[1], test_load=load, edited=edited)
 
 
@@ -649,7 +703,8 @@ class PlanFile:
 
     plan: the `ragnar_jax.plan.Plan` (waypoints, timing, phases and their impedance schedule,
         contact, payload, margins, control period).
-    controller: the ControllerConfig the runner executes; compensated_delay_s its tau_c.
+    controller: the ControllerConfig the runner executes; compensated_delay_s its tau_c, or
+        delay_estimate (not None) its estimate of the delay it measures, as `GainsFile`.
     validity: delays_s and payloads_kg (tuples) it was verified with (the margins are the
         plan's own; the workspace box is the robot's, stated in the file).
     provenance: params_sha256, tool_version, created (ISO 8601), command.
@@ -667,13 +722,15 @@ class PlanFile:
     controller: ControllerConfig = ControllerConfig()
     compensated_delay_s: float = 0.0
     edited: tuple | None = ()  # keys edited since verification (`edited_keys`); None: no digests
+    delay_estimate: DelayEstimate | None = None  # None: the fixed compensated_delay_s
 
 
 #: [metrics] of a plan file: scalars >= 0 (s, m, N, fractions, counts)
 PLAN_METRIC_KEYS = ("cycle_time_s", "bound_time_s", "bound_ratio", "bound_time_heaviest_s",
                     "bound_ratio_heaviest", "worst_place_error_m",
                     "worst_peak_force_n", "peak_torque_over_limit", "worst_tracking_error_m",
-                    "divergences", "held_out_pairs", "force_limit_n", "place_error_limit_m")
+                    "divergences", "held_out_pairs", "force_limit_n", "place_error_limit_m",
+                    "exact_delay_worst_place_error_m", "exact_delay_worst_peak_force_n")
 _PLAN_TOP = ("schema", "control_period_s", "damping_law", "payload_kg", "controller",
              "waypoints", "timing", "schedule", "contact", "validity", "provenance", "metrics")
 
@@ -689,7 +746,8 @@ def plan_file_to_dict(pf: PlanFile) -> dict:
         "control_period_s": float(p.control_period),
         "damping_law": p.damping_law,
         "payload_kg": float(p.payload),
-        "controller": _controller_to_dict(pf.controller, pf.compensated_delay_s),
+        "controller": _controller_to_dict(pf.controller, pf.compensated_delay_s,
+                                          pf.delay_estimate),
         "waypoints": {"pose": lst(m.waypoints)},
         "timing": {"t_jerk_s": lst(m.t_jerk), "t_acc_s": lst(m.t_acc), "t_cruise_s": lst(m.t_cruise),
                    "phase_start_s": lst(p.phase_starts)},
@@ -746,6 +804,7 @@ def _parse_plan(data: dict, params: RobotParams, source: str) -> PlanFile:
                          non_negative=True)
     controller, compensated = _controller_from_dict(
         _require(data, "controller", "the top level", source), source)
+    estimate = _estimate_from_dict(data["controller"], source)
     pose = _require(_table(data, "waypoints", "the top level", source, ("pose",)), "pose",
                     "[waypoints]", source)
     n = len(pose) if isinstance(pose, list) else 0
@@ -829,7 +888,7 @@ def _parse_plan(data: dict, params: RobotParams, source: str) -> PlanFile:
                     command=_string(_require(prov, "command", "[provenance]", source), "command",
                                     source),
                     metrics=metrics, controller=controller, compensated_delay_s=compensated,
-                    edited=edited)
+                    edited=edited, delay_estimate=estimate)
 
 
 def load_plan(path, params: RobotParams | None = None) -> PlanFile:
