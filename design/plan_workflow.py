@@ -76,6 +76,10 @@ def _design_and_write(params: RobotParams, spec: dp.PlanSpec, out: Path, command
                "divergences": int(np.sum(np.asarray(o.diverged)[rest])),
                "held_out_pairs": len(held), "force_limit_n": spec.force_limit_n,
                "place_error_limit_m": spec.place_error_m}
+    if ver.exact is not None:  # beside them: a controller told the exact delay
+        e = ver.exact.outcome
+        metrics["exact_delay_worst_place_error_m"] = float(np.max(np.asarray(e.place_error)[rest]))
+        metrics["exact_delay_worst_peak_force_n"] = float(np.max(np.asarray(e.peak_force)[rest]))
     try:
         from design.plan import torque_limited_bound
 
@@ -92,7 +96,9 @@ def _design_and_write(params: RobotParams, spec: dp.PlanSpec, out: Path, command
                      tuple(float(m) for m in spec.held_out_payloads_kg), io.params_digest(params),
                      rj.__version__, datetime.datetime.now(datetime.timezone.utc).isoformat(
                          timespec="seconds"), command, metrics,
-                     controller=spec.controller_config())
+                     controller=spec.controller_config(),
+                     compensated_delay_s=spec.compensated_delay_s,
+                     delay_estimate=spec.delay_estimate())
     io.save_plan(out / "plan.toml", pf, params)
     files = [out / "plan.toml"]
     if plots:
@@ -106,11 +112,19 @@ def _design_and_write(params: RobotParams, spec: dp.PlanSpec, out: Path, command
            f"at the heaviest design payload {max(spec.payloads_kg):g} kg "
            f"{metrics['bound_time_heaviest_s']:.3f} s (ratio {metrics['bound_ratio_heaviest']:.2f})"
            if bound is not None else ""))
+    est = spec.delay_estimate()
+    comp = (f"the runner's estimate of the measured delay (actual +- {1e3 * est.error_s:g} ms, "
+            f"and a wandering delay)" if est is not None else
+            f"the fixed {1e3 * spec.compensated_delay_s:g} ms")
     log(f"held out ({len(held)} pairs x {len(dp.held_out_delays(spec))} delays x "
-        f"{len(spec.held_out_payloads_kg)} payloads, quantised): worst place error "
+        f"{len(spec.held_out_payloads_kg)} payloads, quantised, compensating {comp}): worst place error "
         f"{metrics['worst_place_error_m'] * 1e3:.3f} mm (limit {spec.place_error_m * 1e3:g}), "
         f"worst peak force {metrics['worst_peak_force_n']:.2f} N (limit {spec.force_limit_n:g}), "
         f"peak torque {metrics['peak_torque_over_limit']:.2f} of the limit, "
         f"{metrics['divergences']} diverged")
+    if ver.exact is not None:
+        log(f"  told the exact delay instead: worst place error "
+            f"{metrics['exact_delay_worst_place_error_m'] * 1e3:.3f} mm, worst peak force "
+            f"{metrics['exact_delay_worst_peak_force_n']:.2f} N")
     return dict(metrics=metrics, plan=plan, design=design, verification=ver, bound=bound, files=files,
                 train=train, held=held)

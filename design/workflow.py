@@ -18,15 +18,19 @@ from ragnar_jax.types import AXES
 
 from . import tune_plots
 from .spec import TuneSpec
-from .tune import (ScenarioSet, format_table, heldout_delays, heldout_set, metrics_on_set,
-                   per_axis, sample_poses, summary_row, training_set, tune)
+from .tune import (ScenarioSet, delay_estimate, format_table, heldout_delays, metrics_on_set,
+                   per_axis, sample_poses, summary_row, training_set, tune, verification_sets,
+                   verify)
 
 
 def gains_file(params, spec: TuneSpec, gains: Gains, heldout: dict, delays, command: str,
-               ideal: dict | None = None, mismatch: dict | None = None, smallest_load=None):
-    """The gains file of a design: the spec's controller, its compensated delay, and where it
-    was verified (box, delays, singularity margins, test load); [metrics] holds the held-out
-    figures of the deployed chain, with ideal sensors and the delay mismatch beside them."""
+               ideal: dict | None = None, mismatch: dict | None = None, smallest_load=None,
+               exact: dict | None = None):
+    """The gains file of a design: the spec's controller, the delay it compensates (the
+    runner's estimate of the delay it measures, or the spec's fixed delay), and where it was
+    verified (box, delays, singularity margins, test load); [metrics] holds the held-out
+    figures of the deployed chain, with ideal sensors, the delay outside the range and a
+    controller told the exact delay beside them."""
     lo = spec.box_lower if spec.box_lower is not None else params.workspace.lower
     hi = spec.box_upper if spec.box_upper is not None else params.workspace.upper
     metrics = {"target_overshoot": np.asarray(spec.target_overshoot, float),
@@ -39,6 +43,8 @@ def gains_file(params, spec: TuneSpec, gains: Gains, heldout: dict, delays, comm
         metrics["ideal_divergences"] = ideal["divergences"]
     if mismatch is not None:
         metrics["mismatch_worst_abs_error"] = mismatch["worst_abs_error"]
+    if exact is not None:
+        metrics["exact_delay_worst_abs_error"] = exact["worst_abs_error"]
     if smallest_load is not None and np.all(np.isfinite(smallest_load)):
         metrics["smallest_load"] = np.asarray(smallest_load, float)
     return GainsFile(
@@ -49,7 +55,7 @@ def gains_file(params, spec: TuneSpec, gains: Gains, heldout: dict, delays, comm
         created=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), command=command,
         metrics={k: v for k, v in metrics.items() if np.all(np.isfinite(v))},
         controller=spec.controller_config(), compensated_delay_s=spec.compensated_delay_s,
-        serial_margin=spec.serial_margin, parallel_margin=spec.parallel_margin,
+        delay_estimate=delay_estimate(spec), serial_margin=spec.serial_margin, parallel_margin=spec.parallel_margin,
         test_load=tuple(float(abs(w)) for w in spec.wrench))
 
 
@@ -76,7 +82,11 @@ def region_text(spec: TuneSpec, params, delays, config: ControllerConfig) -> str
     lo = spec.box_lower if spec.box_lower is not None else params.workspace.lower
     hi = spec.box_upper if spec.box_upper is not None else params.workspace.upper
     r = lambda v: np.round(np.asarray(v, float), 4).tolist()  # noqa: E731
-    comp = "each run's nominal delay" if config.structure != "estimate" else "nothing"
+    est = delay_estimate(spec)
+    comp = ("nothing" if config.structure == "estimate" else
+            f"the fixed {1e3 * spec.compensated_delay_s:g} ms" if est is None else
+            f"the runner's estimate of the delay it measures: the actual delay +- "
+            f"{1e3 * est.error_s:g} ms, and a delay that wanders over the range")
     cutoff = "off" if config.cutoff_hz is None else f"{config.cutoff_hz:g} Hz"
     rounding = ("torque rounded with error feedback" if config.torque_rounding == "error_feedback"
                 else "torque rounded to the nearest step")
@@ -87,7 +97,7 @@ def region_text(spec: TuneSpec, params, delays, config: ControllerConfig) -> str
                 else "friction compensation on (the model has none)")
     return (f"region: box {r(lo)} .. {r(hi)}; serial measure >= {spec.serial_margin}, parallel "
             f">= {spec.parallel_margin}; delays {[round(1e3 * d, 1) for d in delays]} ms, actual "
-            f"+- {1e3 * spec.delay_mismatch_s:g} ms checked too; load {r(np.abs(spec.wrench))} "
+            f"{1e3 * spec.delay_mismatch_s:g} ms outside the range checked too; load {r(np.abs(spec.wrench))} "
             f"(N, N, N, N m)\ncontroller: {config.structure} (compensating {comp}), velocity "
             f"{config.velocity}, low-pass {cutoff}; {friction}; {chain}")
 
@@ -133,9 +143,12 @@ def write_outputs(params, spec: TuneSpec, res, report: Gains, command: str, fold
             summary_row("tuned, ideal", res.gains, res.ideal_metrics),
             summary_row(f"tuned, +-{1e3 * spec.delay_mismatch_s:g} ms", res.gains,
                         res.mismatch_metrics)]
+    if res.exact_metrics is not None:
+        rows.append(summary_row("tuned, exact delay", res.gains, res.exact_metrics))
     delays = sorted(set(res.heldout.delay.tolist()))
     gf = gains_file(params, spec, res.gains, res.heldout_metrics, delays, command,
-                    res.ideal_metrics, res.mismatch_metrics, res.smallest_load)
+                    res.ideal_metrics, res.mismatch_metrics, res.smallest_load,
+                    res.exact_metrics)
     save_gains(gf, folder / "gains.toml")
     names = ("report gains", f"tuned ({spec.damping_law}, {spec.controller})")
     target = np.asarray(spec.target_overshoot)
@@ -178,21 +191,35 @@ def write_outputs(params, spec: TuneSpec, res, report: Gains, command: str, fold
     return summary, "\n".join(lines)
 
 
+def file_spec(spec: TuneSpec, gf: GainsFile) -> TuneSpec:
+    """`spec` with the delay the file compensates: as `ragnar hil` runs it."""
+    est = gf.delay_estimate
+    if est is None:
+        return spec.replace(compensated_delay="fixed", compensated_delay_s=gf.compensated_delay_s)
+    return spec.replace(compensated_delay="measured", compensated_delay_s=gf.compensated_delay_s,
+                        delay_estimate_error_s=est.error_s, unseen_delay_s=est.unseen_delay_s)
+
+
 def score_gains_file(params, gf: GainsFile, spec: TuneSpec, progress: bool = True) -> list:
-    """Evaluate a gains file (its controller; a predicting structure compensates each
-    scenario's nominal delay) and the report's gains on the spec's held-out set, on the spec's
-    chain, and print the region and the table."""
+    """Evaluate a gains file as the runner runs it (its controller and the delay it
+    compensates, the runner's estimate or its fixed delay) and the report's gains on the spec's
+    held-out set and chain, with the file told the exact delay beside it; print the region and
+    the table."""
+    spec = file_spec(spec, gf)
     train_poses = sample_poses(params, spec, spec.poses, seed=spec.seed)
-    held = heldout_set(params, spec, train_poses)
     config = gf.controller
-    rows = [summary_row("report", Gains.report(),
-                        metrics_on_set(params, Gains.report(), held, spec, ControllerConfig())),
-            summary_row("file", gf.gains, metrics_on_set(params, gf.gains, held, spec, config,
-                                                          progress=progress))]
+    ver = verify(params, gf.gains, spec, verification_sets(params, spec, train_poses), config,
+                 progress=progress)
+    report = metrics_on_set(params, Gains.report(), ver.heldout, spec, ControllerConfig())
+    rows = [summary_row("report", Gains.report(), report),
+            summary_row("file", gf.gains, ver.deployed),
+            summary_row("file, exact delay", gf.gains, ver.exact)]
     print(region_text(spec, params, heldout_delays(spec), config))
     load = "not stated" if gf.test_load is None else np.round(gf.test_load, 4).tolist()
+    comp = ("its estimate of the measured delay" if gf.delay_estimate is not None else
+            f"{1e3 * gf.compensated_delay_s:g} ms")
     print(f"the file states: delays {[round(1e3 * d, 1) for d in gf.delays_s]} ms, serial >= "
           f"{gf.serial_margin}, parallel >= {gf.parallel_margin}, load {load}, compensated delay "
-          f"{1e3 * gf.compensated_delay_s:g} ms")
+          f"{comp}")
     print(format_table(rows))
     return rows

@@ -68,7 +68,11 @@ def test_ragnar_tune_and_sweep_end_to_end(tmp_path, capsys, params):
     swept = capsys.readouterr().out
     assert "controller: predicted" in swept
     file_line = next(ln for ln in swept.splitlines() if ln.startswith("file "))
-    assert f"{tuned['worst_pp']:7.2f}pp" in file_line  # the same held-out check as the tune
+    # the same held-out check as the tune, run in another batch (the tune's one sweep holds more
+    # rows), so XLA may vectorise it differently: a last-bit difference can flip an encoder or
+    # per-mille rounding, hence a tolerance rather than equal digits
+    swept_worst = float(file_line.split("pp")[0].split()[-1])
+    assert abs(swept_worst - tuned["worst_pp"]) <= 0.02 * tuned["worst_pp"] + 0.05, (file_line, tuned)
     bad = tmp_path / "bad.toml"
     bad.write_text('schema = "ragnar-gains/1"\nkp = [1, 2, 3]\n')
     assert main(["sweep", "--gains", str(bad)]) == 2
@@ -101,10 +105,15 @@ def test_a_version_1_file_sweeps_as_the_estimate_structure(tmp_path, capsys, par
     spec = load_spec(spec_path)
     held = heldout_set(params, spec, sample_poses(params, spec, spec.poses, seed=spec.seed))
     m = metrics_on_set(params, gains, held, spec, ControllerConfig())
-    line = next(ln for ln in text.splitlines() if ln.startswith("file "))
-    assert f"{100 * m['worst_abs_error']:7.2f}pp" in line
     rows = score_gains_file(params, load_gains(v1), spec, progress=False)
-    assert rows[1] == summary_row("file", gains, m)
+    # the exact-delay row is the plain held-out set's; the file's row runs it as deployed (the
+    # fixed delay it states, a wandering delay too), which is no better
+    # (one sweep batches it with the other sets: equal up to a flipped rounding, not to the bit)
+    assert abs(rows[2]["worst_pp"] - 100 * m["worst_abs_error"]) <= 0.05 + 0.02 * rows[2]["worst_pp"]
+    assert rows[2]["divergences"] == m["divergences"]
+    assert rows[1]["worst_pp"] >= rows[2]["worst_pp"] - 0.05
+    line = next(ln for ln in text.splitlines() if ln.startswith("file ") and "exact" not in ln)
+    assert f"{rows[1]['worst_pp']:7.2f}pp" in line
 
 
 def _previous_tune(tmp_path):
