@@ -1,4 +1,4 @@
-"""The report's test journals 9-12 (MODEL.md section 7) as data: each journal is a list of
+"""The report's test journals 9-12 (docs/model.md#test-journals) as data: each journal is a list of
 `RunSpec`s (plain numbers), with its title, its claim and the settings shared by its runs,
 and the run list of the workspace overshoot map. Nothing here simulates or writes; that is
 `design.report`.
@@ -19,7 +19,7 @@ REPORT_START = (0.1, -0.1, -0.4, 0.1)
 REPORT_SIGNS = (1.0, -1.0, -1.0, 1.0)  # the report's step directions: +x, -y, -z, +phi
 TEST_LOAD = 0.2  # N and N m, the report's step size
 
-# Journal 11: MODEL.md leaves the phi gain and start angle free (the report's model had no phi).
+# Journal 11: the model specification (docs/model.md#test-journals) leaves the phi gain and start angle free (the report's model had no phi).
 DELAY_KP = (30.0, 20.0, 10.0, 4.0)  # kp_phi = 4, as in the other journals
 DELAY_START = (0.1, -0.1, -0.4, 0.0)
 DELAY_LOAD = 1.0  # N on x, y, z with the signs of journal 9 (+x, -y, -z); no torque

@@ -1,11 +1,11 @@
-"""Bus-time model of one control cycle (MODEL.md section 9), on plain numbers.
+"""Bus-time model of one control cycle (docs/hardware.md#the-cycle-and-its-bus-time), on plain numbers.
 
 Classic CAN, 11-bit identifiers. A data frame with n payload bytes is 47 + 8n bits, counting the
 3-bit interframe space. Bit stuffing covers the 34 + 8n bits from start of frame to the end of
 the CRC and adds at most floor((34 + 8n - 1) / 4) bits.
 
 Per-cycle frame sets, at 1 Mbit/s:
-- ``pdo_cycle()`` with the defaults is the runner's default mapping and the set in MODEL.md:
+- ``pdo_cycle()`` with the defaults is the runner's default mapping and the set of docs/hardware.md#the-cycle-and-its-bus-time:
   SYNC, 4 TPDO1 (position + velocity, 8 B) and 4 RPDO1 (target torque, 2 B). That is 0.743 ms
   nominal and 0.895 ms worst case. The controlword goes in RPDO2, only when it changes (enable,
   quick stop, disable), so it is not in the per-cycle budget.

@@ -14,7 +14,7 @@ Bring-up, per node, every SDO write confirmed by the SDO response and the values
    TPDO1 on every SYNC: 0x6064 position actual INT32 + 0x606C velocity actual INT32 (8 B);
    TPDO2: 0x6041 statusword, event-driven (on change, plus an event timer) by default;
    RPDO1: 0x6071 target torque INT16 (2 B) and RPDO2: 0x6040 controlword UINT16, sent when
-   it changes (MODEL.md's frame set); or with ``controlword_in_rpdo1=True`` both in RPDO1 (4 B);
+   it changes (the frame set of docs/hardware.md#the-cycle-and-its-bus-time); or with ``controlword_in_rpdo1=True`` both in RPDO1 (4 B);
    every other PDO disabled.
    TPDO2's inhibit time (sub 3) and event timer (sub 5) are written and read back, so the
    statusword's latency is set here and not by the drive's defaults.
@@ -112,7 +112,7 @@ class DriveSettings:
     consumer_heartbeat_ms: int = 100
     abort_connection_option: int = 3
     # False: RPDO1 = torque (2 B), RPDO2 = controlword, sent only when it changes; this is the
-    # 0.74-0.90 ms frame set of MODEL.md section 9. True: RPDO1 = torque + controlword (4 B).
+    # 0.74-0.90 ms frame set of docs/hardware.md#the-cycle-and-its-bus-time. True: RPDO1 = torque + controlword (4 B).
     controlword_in_rpdo1: bool = False
     sdo_timeout_s: float = 0.1
     state_timeout_s: float = 0.5

@@ -1,7 +1,7 @@
 """A compliant object at the pick point (issue 15, item 4): a unilateral spring-damper between
 the tool tip and the top of the object, giving the wrench [Fx, Fy, Fz, Mphi] on the platform.
 
-The tool tip is p + Rx(phi) e (MODEL.md sections 2 and 4). With penetration d = surface_height -
+The tool tip is p + Rx(phi) e (docs/model.md#geometry and #dynamics). With penetration d = surface_height -
 tip_z and its rate d_dot = -tip_z_dot, the normal force (along +z, on the tool) is
 
     F = lateral * (k ramp(d, w) + c step(d, w) ramp(d_dot, w_v)),

@@ -1,4 +1,4 @@
-"""Impedance controller with gravity and Coriolis compensation (MODEL.md section 5).
+"""Impedance controller with gravity and Coriolis compensation (docs/model.md#controller).
 
     tau = J^T (h_hat + g_hat + K_v (z_dot_ref - z_dot_hat) + K_p e)  [+ f_hat(theta_dot_hat)]
 
@@ -35,7 +35,7 @@ VELOCITY_SOURCES = ("difference", "jacobian")
 # cycle on its own; "error_feedback" adds what the last rounding left over to the next request,
 # so the commands average to the requests (one step is about 0.05 N at the platform).
 TORQUE_ROUNDINGS = ("nearest", "error_feedback")
-# Where the law is evaluated (MODEL.md section 5.1), with z_p = z_hat + tau_c z_dot_hat:
+# Where the law is evaluated (docs/model.md#controller-structures), with z_p = z_hat + tau_c z_dot_hat:
 # "estimate" is the report's law at z_hat; "predicted_gravity" takes g_hat at z_p; "predicted"
 # the whole law (Jacobian, M, h, g and the pose error) at z_p; "predicted_rate" the whole law at
 # z_p with the damping that keeps the law's damping ratio although the rate it acts on is late by
@@ -296,7 +296,7 @@ def control_update(params: RobotParams, ar: soa_model.Arms, law: str, kp, zeta, 
     DAMPING_LAWS; kp and zeta (4, B) or (4, 1) (a schedule passes each cycle's values);
     mass_home (4, 1) (see `home_masses`); reference (4, B) pose; period in s;
     compensated_delay tau_c (s), (B,) or a scalar, used by the predicting structures.
-    Tracking (MODEL.md section 5.1): reference_velocity (4, B) z_dot_ref, so the damping acts
+    Tracking (docs/model.md#tracking): reference_velocity (4, B) z_dot_ref, so the damping acts
     on z_dot_ref - z_dot_hat (None: 0, a held reference; with config.cutoff_hz, give z_dot_ref
     the same low-pass, `velocity_lowpass`, or the damping fights the filter's lag); feedforward (4, B) a task-space
     force (e.g. `plan.feedforward_forces`) that replaces the compensation h_hat + g_hat (None:

@@ -1,4 +1,4 @@
-"""Reduced Lagrangian dynamics in task coordinates (MODEL.md section 4).
+"""Reduced Lagrangian dynamics in task coordinates (docs/model.md#dynamics).
 
     M(z) z_ddot + h(z, z_dot) + g(z) = J^-T tau + w_ext
 

@@ -4,7 +4,7 @@
 so it starts and ends at rest. Every axis has its own frequencies (no two axes share one),
 so the motion is rich enough to separate the masses, inertias and per-arm friction of
 `identification`. `check_reference` refuses a reference that leaves the workspace box or
-comes near a singularity (MODEL.md 5.1: the parallel measure reaches 0 on a band near
+comes near a singularity (docs/model.md#validity: the parallel measure reaches 0 on a band near
 x = 0.03-0.07 m at z = -0.45 m; the default centre sits at x = -0.06 m, clear of it).
 `commanded_reference` is what the controller is sent each cycle, the same for the virtual
 run of `design.excitation` and `ragnar hil --excite`.

@@ -1,4 +1,4 @@
-"""Model feedforward along a reference (issue 15, item 3; MODEL.md section 5.1, "Tracking"):
+"""Model feedforward along a reference (docs/model.md#tracking):
 
     tau_ff = J^T (M_z(z_d) z_ddot_d + h(z_d, z_dot_d) + g(z_d)),
 

@@ -1,4 +1,4 @@
-"""3T1R kinematics (MODEL.md section 3): closed-form IK, Jacobians, robust forward kinematics.
+"""3T1R kinematics (docs/model.md#kinematics): closed-form IK, Jacobians, robust forward kinematics.
 
 Pose `[x, y, z, phi]` (m, rad), joint angles `theta` (4,) rad. The functions named for the
 job (`inverse_kinematics`, `task_jacobian`, ...) take any leading batch shape `(...)`; the
@@ -133,7 +133,7 @@ def constraint_core(geom: Geometry, theta, pose):
 
 
 def fk_core(params: RobotParams, theta, guess, iterations: int):
-    """Damped Newton z <- z - s (2 J_a)^-1 g with a static iteration count (MODEL.md section 3),
+    """Damped Newton z <- z - s (2 J_a)^-1 g with a static iteration count (docs/model.md#kinematics),
     for one configuration: theta (4,), guess (4,) -> (pose (4,), residual m). The iteration is
     `soa_model.fk_newton`, the one the controller runs."""
     z, residual = soa_model.fk_newton(params, soa_model.arms(params), jnp.cos(theta),

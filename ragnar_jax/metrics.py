@@ -1,4 +1,4 @@
-"""Step-response metrics on arrays (model specification, section 8).
+"""Step-response metrics on arrays (docs/model.md#metrics).
 
 Plain arrays in, plain numbers out, so the same code reads simulated and HIL
 logs. Every function is pure ``jax.numpy`` (jit / vmap / grad safe), is

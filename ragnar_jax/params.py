@@ -1,4 +1,4 @@
-"""The default robot of MODEL.md and small helpers to vary it."""
+"""The built-in robot (docs/model.md) and small helpers to vary it."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ HOME_POSE = np.array([0.0, 0.0, -0.45, 0.0])
 
 
 def default_params() -> RobotParams:
-    """The published Ragnar parameter set (MODEL.md sections 2, 4, 6), as float64 numpy leaves."""
+    """The published Ragnar parameter set (docs/model.md#geometry, #dynamics, #sampling-delays-and-quantisation), as float64 numpy leaves."""
     f = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
     geometry = Geometry(
         base=f([[0.280, 0.114, 0.0], [-0.280, 0.114, 0.0], [-0.280, -0.114, 0.0],
@@ -43,7 +43,7 @@ def default_params() -> RobotParams:
 
 
 def with_report_friction(params: RobotParams) -> RobotParams:
-    """The report's per-joint Coulomb and viscous friction (MODEL.md section 4)."""
+    """The report's per-joint Coulomb and viscous friction (docs/model.md#dynamics)."""
     friction = params.friction._replace(
         coulomb=np.array([0.6841, 0.8224, 0.6646, 0.6911]),
         viscous=np.array([0.0098, 0.018, 0.0188, 0.0259]))

@@ -5,7 +5,7 @@ per cycle (`Sampled`: the reference, its velocity and acceleration, kp and zeta,
 
 A phase is a segment of the Motion (one name per segment, `trajectory.CYCLE_SEGMENTS` for a
 cycle): its schedule holds over the segment, [start_k, start_{k+1}). The model feedforward of
-MODEL.md section 5.1 (Tracking), M_z(z_d) z_ddot_d + h(z_d, z_dot_d) + g(z_d), is a task-space
+docs/model.md#tracking, M_z(z_d) z_ddot_d + h(z_d, z_dot_d) + g(z_d), is a task-space
 force that `controller.control_update` takes in place of h_hat + g_hat.
 """
 
@@ -196,7 +196,7 @@ def cycle_inputs_core(params: RobotParams, ar: soa_model.Arms, plan: Plan, t,
                       dynamic: bool = True, velocity_cutoff_hz: float | None = None):
     """`CycleInputs` of one plan (no batch axes) at control times t (N,), traceable.
 
-    Timing (MODEL.md section 6): the measurement is compensated_delay tau_c old and the
+    Timing (docs/model.md#sampling-delays-and-quantisation): the measurement is compensated_delay tau_c old and the
     velocity estimate half a period older still, so the feedback compares them with the
     reference at those instants; the torque is held for one period T, so the feedforward is
     taken at its middle, as arm torques, and expressed as the task force that the controller's

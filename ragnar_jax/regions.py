@@ -1,7 +1,7 @@
 """Singularity-free regions and singularity-aware paths (issue 15, item 2).
 
 With this plate geometry det(J_a) changes sign on one surface that cuts the workspace box in two
-(MODEL.md section 5.1; x ~ 0.01 m at z = -0.32, ~0.04 at z = -0.45, ~0.08 at z = -0.52): a
+(docs/model.md#validity; x ~ 0.01 m at z = -0.32, ~0.04 at z = -0.45, ~0.08 at z = -0.52): a
 parallel (type II) singularity that no path from one side to the other avoids. A pose's *side* is
 the sign of det(J_a); its *signed parallel measure* is that sign times the parallel measure of
 `kinematics.singularity_measures`. A path is *clear* when every pose on it is reachable, on one

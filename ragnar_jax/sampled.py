@@ -1,4 +1,4 @@
-"""Sampled-data pieces (MODEL.md section 6): encoders, torque commands, delay lines.
+"""Sampled-data pieces (docs/model.md#sampling-delays-and-quantisation): encoders, torque commands, delay lines.
 
 Arrays are in the structure-of-arrays layout: one row per joint, (4, B).
 """

@@ -1,4 +1,4 @@
-"""Closed-loop simulation: the plant under sampled impedance control (MODEL.md sections 5-6).
+"""Closed-loop simulation: the plant under sampled impedance control (docs/model.md#controller, #sampling-delays-and-quantisation).
 
 One `lax.scan` over control periods; each period runs the controller on the (delayed,
 quantised) encoder angles, holds its torque command (zero-order hold, delayed, saturated and

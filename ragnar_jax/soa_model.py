@@ -100,7 +100,7 @@ def _per_component(per_arm):
 
 
 def kinematics(params: RobotParams, ar: Arms, z) -> Kinematics:
-    """IK (MODEL.md section 3) and the Jacobian blocks for a batch z = (x, y, z, phi)."""
+    """IK (docs/model.md#kinematics) and the Jacobian blocks for a batch z = (x, y, z, phi)."""
     g = params.geometry
     lp, ld = g.proximal_length, g.distal_length
     x, y, zz, phi = z[0], z[1], z[2], z[3]
@@ -127,7 +127,7 @@ def kinematics(params: RobotParams, ar: Arms, z) -> Kinematics:
 
 
 def arm_ik(d, u1, u2, lp, ld, branch, tiny):
-    """Closed-form IK of one arm (MODEL.md section 3), elementwise over any array shape.
+    """Closed-form IK of one arm (docs/model.md#kinematics), elementwise over any array shape.
 
     d = C - a, and the arm's axes u1, u2 (u2's z is 0), as (x, y, z) components; lp, ld the
     link lengths, branch s_i, tiny the smallest normal number of the dtype. Returns
@@ -160,7 +160,7 @@ class Terms(NamedTuple):
 
 
 def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
-    """M, h, g (MODEL.md section 4) of a batch, lean closed form (see `dynamics`)."""
+    """M, h, g (docs/model.md#dynamics) of a batch, lean closed form (see `dynamics`)."""
     geo, inr = params.geometry, params.inertia
     lp = geo.proximal_length
     md, mp = inr.distal_mass, inr.proximal_mass
@@ -235,7 +235,7 @@ def terms(params: RobotParams, ar: Arms, z, zd) -> Terms:
 
 
 def gravity(params: RobotParams, kin: Kinematics, inv_jac_rows=None) -> tuple:
-    """g_z (4 x (B,)) at the pose of `kin`: R^T dV/dq_x (MODEL.md section 4).
+    """g_z (4 x (B,)) at the pose of `kin`: R^T dV/dq_x (docs/model.md#dynamics).
 
     inv_jac_rows: per arm the row dtheta_i/dz (as `terms` has them); computed from `kin` if None.
     """

@@ -288,7 +288,7 @@ def through(waypoints, limits: Limits | None = None, *, dwell=None,
     return Motion(w, tj, ta, tv)
 
 
-#: The segments of a pick-and-place cycle, in order (MODEL.md / issue 15): `pick_and_place`.
+#: The segments of a pick-and-place cycle, in order (docs/planning.md#the-pieces): `pick_and_place`.
 CYCLE_SEGMENTS = ("approach", "descend_pick", "contact", "lift", "transfer", "descend_place",
                   "release", "retreat", "return")
 

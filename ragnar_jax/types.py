@@ -1,4 +1,4 @@
-"""Data only: the robot's parameters as frozen pytrees (MODEL.md sections 2, 4, 6).
+"""Data only: the robot's parameters as frozen pytrees (docs/model.md#geometry, #dynamics, #sampling-delays-and-quantisation).
 
 Every leaf is a float array, so parameters can be vmapped over (load studies) and
 differentiated. Shapes are given per field; units are SI unless the name says otherwise.
@@ -12,11 +12,11 @@ import numpy as np
 
 Array = np.ndarray  # a jax.Array or numpy array; used only in annotations
 
-AXES = ("x", "y", "z", "phi")  # the task coordinates, in the order of a pose (MODEL.md section 1)
+AXES = ("x", "y", "z", "phi")  # the task coordinates, in the order of a pose (docs/model.md#frames-and-coordinates)
 
 
 class Geometry(NamedTuple):
-    """Kinematic parameters, MODEL.md section 2."""
+    """Kinematic parameters, docs/model.md#geometry."""
 
     base: Array  # (4, 3) m, base points a_i
     alpha: Array  # (4,) rad, motor-axis rotation about z
@@ -30,7 +30,7 @@ class Geometry(NamedTuple):
 
 
 class Inertia(NamedTuple):
-    """Mass model, MODEL.md section 4."""
+    """Mass model, docs/model.md#dynamics."""
 
     proximal_mass: Array  # () kg, m_p, centre at (a_i + B_i)/2
     proximal_inertia: Array  # () kg m^2, I_p about its centre, axis parallel to the motor
@@ -42,7 +42,7 @@ class Inertia(NamedTuple):
 
 
 class Friction(NamedTuple):
-    """Joint friction c sign(w)(1 - exp(-rate |w|)) + b w, MODEL.md section 4 (zero by default)."""
+    """Joint friction c sign(w)(1 - exp(-rate |w|)) + b w, docs/model.md#dynamics (zero by default)."""
 
     coulomb: Array  # (4,) N m
     viscous: Array  # (4,) N m s/rad
@@ -50,7 +50,7 @@ class Friction(NamedTuple):
 
 
 class Drive(NamedTuple):
-    """Encoders and torque path, MODEL.md section 6."""
+    """Encoders and torque path, docs/model.md#sampling-delays-and-quantisation."""
 
     counts_per_rev: Array  # () encoder counts per motor revolution
     belt_ratio: Array  # () K: motor angle = arm angle * K, arm torque = motor torque * K

@@ -76,7 +76,7 @@ def test_the_default_design_filters_the_velocity_and_checks_its_options():
     from design.spec import TuneSpec
 
     spec = TuneSpec().check()
-    # the raw difference of quantised encoders is coarse (MODEL.md section 5): the default
+    # the raw difference of quantised encoders is coarse (docs/model.md#controller): the default
     # design, and so the file and the runner, low-pass the velocity estimate
     assert spec.velocity_cutoff_hz is not None and spec.controller_config().cutoff_hz > 0
     assert spec.training_horizon() == spec.horizon_s
