@@ -17,10 +17,11 @@ $(STAMP): $(BIN)/python pyproject.toml
 
 # The rehearsal steps the design's x load on the virtual Ragnar, at the file's period, from the
 # nearest pose to home whose step stays inside the file's singularity margins (home's parallel
-# measure, 0.057, is below the 0.1 the gains hold to; ragnar hil's start line names the pose).
+# measure, 0.057, is below the 0.1 the gains hold to; ragnar hil's start line names the pose), on a
+# virtual bus that applies each torque 10 ms after its SYNC (the runner measures and compensates it).
 demo: $(STAMP)
 	$(BIN)/ragnar tune --out out/tune
-	$(BIN)/ragnar hil --gains out/tune/gains.toml --virtual --duration 2 --wrench 0.5 0 0 0
+	$(BIN)/ragnar hil --gains out/tune/gains.toml --virtual --duration 2 --wrench 0.5 0 0 0 --virtual-delay-ms 10
 
 # The model tests mostly wait for XLA, which compiles on one thread: two worker processes, each
 # taking whole files (a module's fixtures are built once). The HIL tests run after them, on two

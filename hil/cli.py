@@ -4,7 +4,7 @@
                [--interface socketcan --channel can0 --bitrate 1000000 | --virtual [--virtual-params P]]
                [--duration 10] [--period-ms MS] [--dry-run] [--log run.blf] [--signals run.npz]
                [--params robot.toml] [--force] [--wrench FX FY FZ MPHI] [--wrench-at S]
-               [--node-ids 1 2 3 4] [--realtime]
+               [--node-ids 1 2 3 4] [--realtime] [--virtual-delay-ms D [--virtual-jitter-ms J]]
                [--velocity-cutoff-hz HZ] [--compensated-delay-ms MS]
 
 The controller is the gains file's (``[controller]``: structure, velocity source and low-pass,
@@ -53,7 +53,13 @@ Without ``--virtual`` or ``--interface`` the bus comes from python-can's own con
 around ``hil.model.RagnarPlant``) on a private python-can virtual bus, in lockstep unless
 ``--realtime`` (then the drives run in a second process, ``hil.pipebus``), applies the wrench
 step and prints the overshoot read from the signal log next to the offline ``simulate`` of the
-same scenario.
+same scenario. In lockstep the runner's clock is the emulator's plant time (``hil.virtual.LockstepClock``),
+so what it measures is deterministic; ``--virtual-delay-ms D [--virtual-jitter-ms J]`` makes the
+virtual bus apply each cycle's torque D (+- J) ms after its SYNC, as a loaded bus and a slow host
+would (the runner measures D less the file's unseen delay, which the bus adds after the host sent
+the frame), and the offline ``simulate`` applies the same delay to the torque and compensates the
+tau_c the runner logged each cycle (``compensated_delay_s`` in the signal log, with a file that says
+compensated_delay = "measured").
 """
 
 from __future__ import annotations
@@ -167,6 +173,12 @@ def build_parser() -> argparse.ArgumentParser:
     virtual.add_argument("--virtual-params", metavar="FILE",
                          help="the virtual robot's own parameter TOML, which the controller does not know "
                               "(default: --params)")
+    virtual.add_argument("--virtual-delay-ms", type=float, metavar="D",
+                         help="a loaded bus and a slow host: the drives apply each cycle's torque D ms after its "
+                              "SYNC (lockstep, on plant time; the runner measures it on the emulator's clock, less "
+                              "the unseen delay); default 0")
+    virtual.add_argument("--virtual-jitter-ms", type=float, metavar="J",
+                         help="with --virtual-delay-ms: each cycle's delay D +- J ms, uniform, seeded (default 0)")
     return p
 
 
@@ -190,9 +202,12 @@ def _check_args(args: argparse.Namespace) -> None:
         args.duration = 10.0
     if not args.virtual:
         for flag, value in (("--realtime", args.realtime), ("--wrench", args.wrench is not None),
-                            ("--virtual-params", args.virtual_params is not None)):
+                            ("--virtual-params", args.virtual_params is not None),
+                            ("--virtual-delay-ms", args.virtual_delay_ms is not None),
+                            ("--virtual-jitter-ms", args.virtual_jitter_ms is not None)):
             if value:
-                raise Refused(f"{flag} applies to the virtual Ragnar only (add --virtual)")
+                raise Refused(f"{flag} applies to the virtual Ragnar only (add --virtual; a real bus has "
+                              "its own delay, which the runner measures)")
     elif args.channel is not None or args.bitrate is not None:
         raise Refused("--channel and --bitrate select a real bus; --virtual uses its own")
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
@@ -211,8 +226,25 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.compensated_delay_ms is not None and not (math.isfinite(args.compensated_delay_ms)
                                                       and args.compensated_delay_ms >= 0):
         raise Refused(f"--compensated-delay-ms must be a delay >= 0 ms, got {args.compensated_delay_ms}")
+    _check_virtual_delay(args)
     if len(set(args.node_ids)) != 4 or not all(1 <= n <= 127 for n in args.node_ids):
         raise Refused(f"--node-ids must be four distinct ids in 1..127, got {args.node_ids}")
+
+
+def _check_virtual_delay(args: argparse.Namespace) -> None:
+    """--virtual-delay-ms and --virtual-jitter-ms: finite delays >= 0, a jitter only with a
+    delay and no larger than it, lockstep only."""
+    for flag, value in (("--virtual-delay-ms", args.virtual_delay_ms), ("--virtual-jitter-ms", args.virtual_jitter_ms)):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise Refused(f"{flag} must be a delay >= 0 ms, got {value}")
+    if args.virtual_jitter_ms is not None and not args.virtual_delay_ms:
+        raise Refused("--virtual-jitter-ms needs a delay to jitter about: add --virtual-delay-ms D (> 0)")
+    if args.virtual_jitter_ms is not None and args.virtual_jitter_ms > args.virtual_delay_ms:
+        raise Refused(f"--virtual-jitter-ms {args.virtual_jitter_ms:g} exceeds --virtual-delay-ms "
+                      f"{args.virtual_delay_ms:g}: a delay cannot go below 0")
+    if args.virtual_delay_ms is not None and args.realtime:
+        raise Refused("--virtual-delay-ms runs in lockstep only (drop --realtime): the real-time virtual robot's "
+                      "delay is the host's own")
 
 
 def load_inputs(args: argparse.Namespace):
@@ -400,23 +432,36 @@ def _announcing(control_step, dry_run: bool):
 
 
 def _compare(params, gf, controller, compensated_s: float, start_pose, wrench, k_wrench: int, period_s: float,
-             dt_s: float, signals_path: Path, cycles: int) -> list[str]:
-    """Overshoot per loaded axis from the HIL signal log and from the offline simulate."""
+             dt_s: float, signals_path: Path, cycles: int, actuation_delay_s: float = 0.0) -> list[str]:
+    """Overshoot per loaded axis from the HIL signal log and from the offline simulate of the
+    same run: the virtual bus's delay as an actuation delay (the torque of t_k applied from
+    t_k + delay), and the tau_c the runner compensated each cycle (the log's
+    ``compensated_delay_s``, where it has one; else ``compensated_s``)."""
     from ragnar_jax.metrics import overshoot
     from ragnar_jax.simulate import simulate, step_scenario
     from ragnar_jax.types import AXES
 
     signals = np.load(signals_path)
     pose = signals["pose"][:cycles]
+    stream = None
+    if "compensated_delay_s" in signals.files:
+        logged = np.asarray(signals["compensated_delay_s"][:cycles], dtype=np.float64)
+        stream = logged if logged.shape == (cycles,) and np.all(np.isfinite(logged)) else None
     scenario = step_scenario(start_pose, wrench, wrench_time=k_wrench * period_s, control_period=period_s,
                              dt=dt_s, duration=cycles * period_s, quantise=True, record_every=1,
-                             compensated_delay=compensated_s)
+                             actuation_delay=actuation_delay_s,
+                             compensated_delay=None if stream is not None else compensated_s,
+                             compensated_stream=stream,
+                             delay_stream=None if stream is None else np.full(cycles, 0.0))
     traj = simulate(params, gf.gains, scenario, config=controller)
     plant, estimate = np.asarray(traj.pose), np.asarray(traj.pose_estimate)
     kp = np.asarray(gf.gains.kp, dtype=np.float64)
+    delay = "no delay" if not actuation_delay_s else f"torque applied {1e3 * actuation_delay_s:g} ms after SYNC"
+    tau_c = (f"compensating {1e3 * compensated_s:g} ms" if stream is None else
+             f"compensating the runner's estimate ({1e3 * stream.min():.3f} .. {1e3 * stream.max():.3f} ms)")
     lines = [f"overshoot of the {np.round(wrench, 4).tolist()} step at {k_wrench * period_s:.3f} s "
              f"(lockstep equivalent: simulate, control period {1e3 * period_s:g} ms, dt {1e3 * dt_s:g} ms, "
-             f"no delay, quantised, {controller.structure} compensating {1e3 * compensated_s:g} ms):"]
+             f"{delay}, quantised, {controller.structure} {tau_c}):"]
     for a in np.flatnonzero(wrench):
         target = wrench[a] / kp[a]
         hil = float(overshoot(pose[:, a] - pose[0, a], target))
@@ -696,7 +741,7 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
 
     from hil.loop import Runner
     from hil.model import RagnarPlant
-    from hil.virtual import VirtualConfig, VirtualRagnar
+    from hil.virtual import ClockedBus, LockstepClock, VirtualConfig, VirtualRagnar
 
     period_s = config.period_s
     dt_s = period_s / math.ceil(period_s / 1e-3 - 1e-9)  # substeps of at most 1 ms that divide the period
@@ -723,10 +768,16 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
     if args.dry_run:  # no torque: the virtual robot is held where it is, as a real one would be supported
         plant_params = plant_params._replace(inertia=plant_params.inertia._replace(gravity=np.asarray(0.0)))
         wrench = np.zeros(4)
-    virtual = VirtualConfig(node_ids=config.node_ids, mode=mode, period_s=period_s, units=config.units)
+    bus_delay = None if mode == "realtime" else virtual_bus_delay(args, gf)
+    virtual = VirtualConfig(node_ids=config.node_ids, mode=mode, period_s=period_s, units=config.units,
+                            bus_delay=bus_delay)
     own = "" if args.virtual_params is None else f" with the parameters of {args.virtual_params}"
-    announce = (f"ragnar hil: virtual Ragnar ({mode}){own} at pose {(np.round(start_pose, 6) + 0.0).tolist()}"
-                f"{start_why}; "
+    bus = "" if not args.virtual_delay_ms else (
+        f", torque applied {args.virtual_delay_ms:g}"
+        + (f" +- {args.virtual_jitter_ms:g}" if bus_delay.jitter_s else "")
+        + f" ms after SYNC ({1e3 * bus_delay.unseen_s:g} ms of it after the host sent it)")
+    announce = (f"ragnar hil: virtual Ragnar ({mode}{bus}){own} at pose "
+                f"{(np.round(start_pose, 6) + 0.0).tolist()}{start_why}; "
                 + ("dry run: no gravity, no wrench" if args.dry_run else
                    f"wrench {wrench.tolist()} from {k_wrench * period_s:.3f} s"))
     if contact is not None:
@@ -756,16 +807,19 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
         robot_bus = can.Bus(interface="virtual", channel=channel)
         host_bus = can.Bus(interface="virtual", channel=channel)
         robot = VirtualRagnar(robot_bus, plant, virtual)
+        clock = LockstepClock(period_s, bus_delay)  # the delay is measured on plant time
+        clocked = ClockedBus(host_bus, clock)
         try:
             robot.start()
             robot.set_wrench(wrench, at_cycle=k_wrench)
             print(announce, flush=True)
-            report = Runner(host_bus, config, _announcing(control_step, args.dry_run), init_state,
-                            reference_of=reference_of).run(args.duration)
+            report = Runner(clocked, config, _announcing(control_step, args.dry_run), init_state,
+                            reference_of=reference_of, clock=clock).run(args.duration)
         finally:
             robot.stop()
             targets = robot.target_torque_permille()
             states = [(n, robot.state(n), int(targets[i])) for i, n in enumerate(config.node_ids)]
+            clocked.shutdown()
             robot_bus.shutdown()
             host_bus.shutdown()
         plant_error, contact_log = robot.plant_error, plant.contact_log
@@ -777,15 +831,33 @@ def _run_virtual(args, params, gf, controller, compensated, config, start_pose, 
         print("timing: lockstep, the loop ran as fast as the emulator answered (not real time)")
     if code == 0 and np.any(wrench) and report.cycles > k_wrench and report.signal_log is not None:
         for line in _compare(params, gf, controller, compensated, start_pose, wrench, k_wrench, period_s, dt_s,
-                             report.signal_log, report.cycles):
+                             report.signal_log, report.cycles,
+                             0.0 if bus_delay is None else bus_delay.delay_s):
             print(line)
     if args.plan is not None and report.cycles and report.signal_log is not None:
         offline = dict(params=plant_params, controller_params=params, controller=controller,
                        compensated_s=compensated, dt_s=dt_s, realtime=mode == "realtime",
+                       delay_s=0.0 if bus_delay is None else bus_delay.delay_s,
                        torque_slope=config.drive.torque_slope_permille_per_s)
         for line in _plan_figures(params, args.plan_file, sampled, report.signal_log, contact_log, offline):
             print(line)
     return code
+
+
+def virtual_bus_delay(args: argparse.Namespace, gf):
+    """The lockstep virtual bus's ``BusDelay`` from --virtual-delay-ms / --virtual-jitter-ms (a
+    bus without delay where not given: the emulator runs on plant time all the same); its
+    unseen part is what the file's estimate states (else ``ragnar_jax.delay``'s), so the
+    runner's estimate of a constant delay is the delay itself."""
+    from ragnar_jax.delay import UNSEEN_DELAY_S
+    from hil.virtual import BusDelay
+
+    if not args.virtual_delay_ms:
+        return BusDelay(0.0)
+
+    estimate = getattr(gf, "delay_estimate", None)
+    unseen = UNSEEN_DELAY_S if estimate is None else float(estimate.unseen_delay_s)
+    return BusDelay(args.virtual_delay_ms / 1e3, (args.virtual_jitter_ms or 0.0) / 1e3, min(unseen, args.virtual_delay_ms / 1e3))
 
 
 def _plan_figures(params, plan_file, sampled, signals_path: Path, contact_log, offline) -> list[str]:
@@ -845,10 +917,12 @@ def _offline_plan(plan, offline: dict, n_cycles: int) -> list[str]:
         return ["  offline simulation: compared in lockstep only (a real-time run's delay is not the offline one's)"]
     from ragnar_jax.tracking import track
 
-    out = track(offline["params"], plan, delays=(0.0,), compensated_delay=offline["compensated_s"],
+    delay = offline.get("delay_s", 0.0)
+    out = track(offline["params"], plan, delays=(delay,), compensated_delay=offline["compensated_s"],
                 controller_params=offline["controller_params"], config=offline["controller"], quantise=True,
                 dt=offline["dt_s"], periods=n_cycles, torque_slope=offline["torque_slope"])
-    return [f"  offline simulation (ragnar_jax.tracking, no delay, quantised, the drives' torque slope "
+    delayed = "no delay" if not delay else f"the bus's {1e3 * delay:g} ms as a measurement delay"
+    return [f"  offline simulation (ragnar_jax.tracking, {delayed}, quantised, the drives' torque slope "
             f"{offline['torque_slope']} per mille/s, {n_cycles} cycles): place error "
             f"{1e3 * float(out.place_error[0]):.3f} mm (plant pose), peak contact force "
             f"{float(out.peak_force[0]):.3f} N" + ("; it diverged" if bool(out.diverged[0]) else "")]

@@ -26,6 +26,16 @@ moment, in whole ticks (the remainder carries over); an RPDO takes effect at the
 the encoders are read at every tick, so SYNC reports the plant as of its last tick (and is
 answered without touching the plant).
 
+A loaded bus and a slow host (``VirtualConfig.bus_delay``, a ``BusDelay``; lockstep only): the
+torque of the RPDO that follows SYNC k is applied at t_k + D_k (D_k the cycle's delay, jitter
+included, deterministic per cycle; never before the previous one's), so the period's substeps
+before that hold the previous torque and a delay over one period spills into later periods;
+controlwords act at once. The first torque after SYNC 0 is in force from t_0 until the next one
+is due (the offline loop's delay line starts full of its first command). The host's clock is then ``LockstepClock`` (on plant time: t_k at
+SYNC k, t_k + D_k - unseen_s when the torque RPDO leaves the host, through ``ClockedBus``), so
+the runner measures the delay the bus applies less the part it cannot see; the emulator's
+heartbeats run on plant time too, sent at the SYNCs at which they fall due.
+
 Heartbeats are sent, and the host's heartbeat is consumed, on ``clock`` (the wall clock unless one
 is injected) in both modes. A quick stop completes at once (option code 2 with an instantaneous
 ramp): QUICK STOP ACTIVE passes straight to SWITCH ON DISABLED.
@@ -39,6 +49,7 @@ acted. TPDOs that are event-driven respect their inhibit time (sub-index 3, 100 
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -73,12 +84,103 @@ class ArmPlant(Protocol):
 
 
 @dataclass(frozen=True)
+class BusDelay:
+    """The delay from SYNC k to the drives applying the torque sent after it (s): delay_s plus
+    a uniform +- jitter_s drawn per cycle from (seed, k), never below 0. unseen_s: the part of
+    it after the host sent the frame (the frame's bus time, the drive's wait for its cycle),
+    which the host's clock does not see: the host sends at t_k + max(D_k - unseen_s, 0).
+    steps: ((from_cycle, delay_s), ...), increasing cycles: the delay changes to delay_s from
+    SYNC from_cycle on (a bus that gets loaded mid-run)."""
+
+    delay_s: float
+    jitter_s: float = 0.0
+    unseen_s: float = 0.0
+    seed: int = 0
+    steps: tuple = ()
+
+    def __post_init__(self) -> None:
+        for name in ("delay_s", "jitter_s", "unseen_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"bus delay: {name} must be a delay >= 0 s, got {value!r}")
+        if self.jitter_s > 0 and self.delay_s == 0:
+            raise ValueError("bus delay: a jitter needs a delay (jitter_s > 0 with delay_s = 0)")
+        cycles = [k for k, _ in self.steps]
+        if cycles != sorted(set(cycles)) or not all(
+                isinstance(k, int) and k >= 0 and math.isfinite(d) and d >= 0 for k, d in self.steps):
+            raise ValueError(f"bus delay: steps must be (cycle >= 0, delay >= 0 s) pairs in increasing cycles, got "
+                             f"{self.steps!r}")
+
+    def of_cycle(self, k: int) -> float:
+        """D_k (s), the same for every caller."""
+        base = float(self.delay_s)
+        for start, delay in self.steps:
+            if k >= start:
+                base = float(delay)
+        if not self.jitter_s:
+            return base
+        u = np.random.default_rng([int(self.seed), int(k)]).uniform(-self.jitter_s, self.jitter_s)
+        return max(base + float(u), 0.0)
+
+    def sent_after_sync(self, k: int) -> float:
+        """When the host sends cycle k's torque, s after its SYNC: what it can measure."""
+        return max(self.of_cycle(k) - self.unseen_s, 0.0)
+
+
+class LockstepClock:
+    """The host's clock in a lockstep run (``hil.loop.Runner``'s ``clock``), on plant time:
+    SYNC k sent at t_k = k * period_s; with a ``BusDelay``, cycle k's torque RPDO1 sent at
+    t_k + ``sent_after_sync(k)``. The host's frames reach it through ``ClockedBus``; the host's
+    compute takes no time on it. A delay over one period sets it back at the next SYNC (the
+    torque frames are still in flight when the next cycle starts), so each cycle measures its
+    own delay."""
+
+    def __init__(self, period_s: float, bus_delay: BusDelay | None = None):
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"period_s must be positive, got {period_s}")
+        self.period_s, self.bus_delay = float(period_s), bus_delay
+        self._t, self._k = 0.0, -1
+
+    def now(self) -> float:
+        return self._t
+
+    def sleep_until(self, t_s: float, spin_s: float) -> None:
+        self._t = max(self._t, float(t_s))
+
+    def host_sent(self, can_id: int) -> None:
+        kind, _ = frame_kind(can_id)
+        if kind == "sync":
+            self._k += 1
+            self._t = self._k * self.period_s
+        elif kind == "rpdo1" and self._k >= 0 and self.bus_delay is not None:
+            self._t = max(self._t, self._k * self.period_s + self.bus_delay.sent_after_sync(self._k))
+
+
+class ClockedBus(can.BusABC):
+    """The host's side of a lockstep bus: ``bus`` with every frame sent told to ``clock`` first
+    (``LockstepClock.host_sent``). Receives from ``bus``; shutting it down leaves ``bus`` open."""
+
+    def __init__(self, bus: can.BusABC, clock: LockstepClock, **kwargs):
+        self._inner, self._lockstep = bus, clock
+        super().__init__(channel=getattr(bus, "channel_info", "clocked"), **kwargs)
+        self.channel_info = f"{getattr(bus, 'channel_info', 'bus')} (lockstep clock)"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._lockstep.host_sent(msg.arbitration_id)
+        self._inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None):
+        return self._inner.recv(timeout), False
+
+
+@dataclass(frozen=True)
 class VirtualConfig:
     node_ids: tuple[int, ...] = (1, 2, 3, 4)
     mode: str = "lockstep"  # "lockstep" or "realtime"
     period_s: float = 1e-3  # lockstep: plant time per SYNC
     realtime_tick_s: float = 1e-3  # realtime: plant thread tick
     units: DriveUnits = DriveUnits()
+    bus_delay: BusDelay | None = None  # lockstep: torque applied D_k after SYNC k (None: at once)
 
     def __post_init__(self) -> None:
         if self.mode not in ("lockstep", "realtime"):
@@ -87,6 +189,8 @@ class VirtualConfig:
             raise ValueError(f"the Ragnar has four distinct drives, got node ids {self.node_ids}")
         if self.period_s <= 0 or self.realtime_tick_s <= 0:
             raise ValueError("period_s and realtime_tick_s must be positive")
+        if self.bus_delay is not None and self.mode != "lockstep":
+            raise ValueError("a bus delay (VirtualConfig.bus_delay) runs in lockstep only")
 
 
 
@@ -196,7 +300,12 @@ class VirtualRagnar:
     def __init__(self, bus: can.BusABC, plant: ArmPlant, config: VirtualConfig = VirtualConfig(),
                  clock: Callable[[], float] = time.monotonic):
         self.bus, self.plant, self.config = bus, plant, config
-        self._clock = clock
+        # with a bus delay the emulator's heartbeats and host-loss times run on plant time from
+        # SYNC 0 on (bring-up, before it, on ``clock``: plant time stands still there)
+        self._wall = clock
+        self._clock = clock if config.bus_delay is None else self._plant_clock
+        self._torque_due: list[tuple[float, int, int]] = []  # (plant time, drive index, per mille)
+        self._last_due = -math.inf
         self._lock = threading.RLock()
         self._wake = threading.Condition(self._lock)
         self._tasks: list[_PeriodicTask] = []
@@ -236,6 +345,9 @@ class VirtualRagnar:
     def stop(self) -> None:
         with self._lock:
             self._running = False
+            for _, index, value in self._torque_due:  # the last torques sent are the drives' targets
+                self.drives[index].target_permille = value
+            self._torque_due.clear()
             self._wake.notify_all()
         if self._clock_thread is not None:
             self._clock_thread.join(1.0)
@@ -348,6 +460,9 @@ class VirtualRagnar:
 
     # ---- clock --------------------------------------------------------------------------
 
+    def _plant_clock(self) -> float:
+        return self._virtual_time if self._cycle >= 0 else self._wall()
+
     def _now(self) -> float:
         return self._virtual_time if self.config.mode == "lockstep" else self._clock()
 
@@ -365,10 +480,7 @@ class VirtualRagnar:
                 now = self._clock()
                 try:
                     self._check_consumers(now)
-                    for task in list(self._tasks):
-                        if now >= task.next_due:
-                            task.next_due = max(task.next_due + task.period_s, now)
-                            self._outgoing(task.can_id, task.data)
+                    self._run_tasks(now)
                     if self.config.mode == "realtime" and self._last_tick is not None:
                         # whole ticks only (the rest carries over): one plant substep per tick
                         # when the tick is the plant's dt, instead of two short ones
@@ -389,6 +501,12 @@ class VirtualRagnar:
                            if drv.producer_seen_s is not None)
                 wait = min(due) - self._clock() if due else 0.05
                 self._wake.wait(min(max(wait, 0.0), 0.05))
+
+    def _run_tasks(self, now: float) -> None:
+        for task in list(self._tasks):
+            if now >= task.next_due:
+                task.next_due = max(task.next_due + task.period_s, now)
+                self._outgoing(task.can_id, task.data)
 
     # ---- frames in and out --------------------------------------------------------------
 
@@ -434,7 +552,28 @@ class VirtualRagnar:
         for drv in self.drives:
             number = drv.rpdo_cob_ids.get(can_id)
             if number is not None:
-                drv.on_rpdo(number, data)
+                if self.config.bus_delay is not None and self._cycle >= 0:
+                    self._delayed_rpdo(drv, number, data)
+                else:
+                    drv.on_rpdo(number, data)
+
+    def _delayed_rpdo(self, drv: VirtualDrive, number: int, data: bytes) -> None:
+        """An RPDO after SYNC k on a delaying bus: its controlword acts now, its torque from
+        t_k + D_k (not before the torque sent before it)."""
+        queued = [value for _, index, value in self._torque_due if index == drv.index]
+        before = drv.target_permille
+        drv.target_permille = queued[-1] if queued else before  # what the frame overwrites
+        latest = drv.target_permille
+        drv.on_rpdo(number, data)
+        value, drv.target_permille = drv.target_permille, before
+        k = self._cycle
+        if k == 0 and not queued:  # the delay line starts full of the first torque, as offline
+            drv.target_permille = value
+        if value == latest:
+            return  # no torque in it, or the same again
+        due = max(k * self.config.period_s + self.config.bus_delay.of_cycle(k), self._last_due)
+        self._last_due = due
+        self._torque_due.append((due, drv.index, int(value)))
 
     def _release_delayed(self, now: float) -> None:
         due = sorted((item for item in self._delayed if item[0] <= now), key=lambda item: item[0])
@@ -466,9 +605,17 @@ class VirtualRagnar:
             k = self._cycle
             if self.config.mode == "lockstep":
                 if k > 0:
-                    self._advance(self.config.period_s)
+                    self._advance_delayed((k - 1) * self.config.period_s, k * self.config.period_s)
                 self._virtual_time = k * self.config.period_s
                 self._release_delayed(self._virtual_time)
+                if self.config.bus_delay is not None:
+                    if k == 0:  # the heartbeats move to plant time: one now, then on its schedule
+                        for task in self._tasks:
+                            task.next_due = 0.0
+                        for drv in self.drives:
+                            if drv.producer_seen_s is not None:
+                                drv.producer_seen_s = 0.0
+                    self._run_tasks(self._virtual_time)
             elif self._last_tick is None:
                 self._last_tick = self._clock()  # the real-time plant clock starts at SYNC 0
                 self._wake.notify_all()
@@ -494,6 +641,17 @@ class VirtualRagnar:
                     drv.on_nmt_start()
 
     # ---- plant --------------------------------------------------------------------------
+
+    def _advance_delayed(self, t0: float, t1: float) -> None:
+        """The plant from t0 to t1, each delayed torque applied at its time (1 ns early counts)."""
+        t = t0
+        while self._torque_due and self._torque_due[0][0] < t1 - 1e-9:
+            due, index, value = self._torque_due.pop(0)
+            if due > t + 1e-9:
+                self._advance(due - t)
+                t = due
+            self.drives[index].target_permille = value
+        self._advance(t1 - t)
 
     def _advance(self, duration_s: float) -> None:
         if duration_s <= 0:
