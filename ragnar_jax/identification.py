@@ -119,6 +119,69 @@ def arm_torques(params: RobotParams, pose, pose_dot, pose_ddot, friction: bool =
     return jnp.stack(tau, axis=-1)
 
 
+#: Per-arm proximal and distal masses (`per_arm_mass_torques`): candidates of an
+#: identification that the parameter file cannot hold (it has one mass of each), so they are
+#: reported, and their mean is what `with_values` writes into the scalar field.
+PER_ARM_MASSES: tuple[Parameter, ...] = tuple(
+    Parameter(f"inertia.{key}.arm[{i}]", "inertia", key, None, "positive", scale)
+    for key, scale in (("proximal_mass", 0.16), ("distal_mass", 0.126)) for i in range(4))
+
+
+def _arm_points(params: RobotParams, ar, z):
+    """Per arm (theta_i, distal centre (B_i + C_i) / 2 as a 3-tuple) of a batch z (4 x (B,))."""
+    kin = soa_model.kinematics(params, ar, z)
+    lp = params.geometry.proximal_length
+    theta = [2.0 * jnp.arctan(t) for t in kin.tan_half]
+    centre = [tuple(ar.base[i][k] + lp * kin.radial[k][i] + 0.5 * kin.rod[k][i]
+                    for k in range(3)) for i in soa_model.ARMS]
+    return theta, centre, kin
+
+
+def per_arm_mass_torques(params: RobotParams, pose, pose_dot, pose_ddot):
+    """Arm torques (N, 4, 8) N m per kg of each arm's proximal link (columns 0-3: its mass at
+    (a_i + B_i) / 2 and its share m_p l_p^2 / 4 of the arm's inertia about the motor axis) and
+    distal rod (columns 4-7: a point mass at (B_i + C_i) / 2), at the samples (N, 4) of pose
+    and its derivatives: the bodies of MODEL.md section 4 one at a time, by automatic
+    differentiation of their positions. A proximal link loads its own arm only
+    (tau_i = m (l_p^2 / 4 theta_i'' + g / 2 dB_z/dtheta_i)); a rod gives J^T of
+    J_c^T (c'' + g e_z). Their sums over the arms are the columns of `proximal_mass` and
+    `distal_mass` (checked by the tests)."""
+    ar = soa_model.arms(params)
+    z = tuple(pose[:, k] for k in range(4))
+    zd = tuple(pose_dot[:, k] for k in range(4))
+    zdd = tuple(pose_ddot[:, k] for k in range(4))
+    grav = params.inertia.gravity
+    lp = params.geometry.proximal_length
+
+    def points(zz):
+        theta, centre, _ = _arm_points(params, ar, zz)
+        return theta, centre
+
+    def rate(zz):  # d/dt of the points along z_dot
+        return jax.jvp(points, (zz,), (zd,))[1]
+
+    _, acc_zdd = jax.jvp(points, (z,), (zdd,))
+    acc = jax.tree_util.tree_map(lambda a, b: a + b, acc_zdd, jax.jvp(rate, (z,), (zd,))[1])
+    theta_dd, centre_dd = acc
+    _, centre_fn_vjp = jax.vjp(lambda zz: points(zz)[1], z)
+    _, _, kin = _arm_points(params, ar, z)
+    zero = jnp.zeros_like(pose[:, 0])
+    cols = []
+    for i in soa_model.ARMS:
+        tau = [zero] * 4
+        tau[i] = 0.25 * lp * lp * theta_dd[i] + 0.5 * grav * kin.d_elbow[2][i]
+        cols.append(tau)
+    for i in soa_model.ARMS:
+        cot = [(zero, zero, zero)] * 4
+        cot[i] = (centre_dd[i][0], centre_dd[i][1], centre_dd[i][2] + grav)
+        (force,) = centre_fn_vjp(cot)  # J_c^T (c'' + g e_z), 4 x (B,)
+        cols.append(list(soa_model.joint_torques(kin, list(force))))
+    return jnp.stack([jnp.stack(c, axis=-1) for c in cols], axis=-1)
+
+
+per_arm_mass_torques_jit = jax.jit(per_arm_mass_torques)
+
+
 class MotionData(NamedTuple):
     """Samples for the inverse-dynamics residual, all (N, 4): pose, its first and second
     derivatives, and the arm torques (N m) that were applied."""

@@ -595,6 +595,8 @@ class Signals(NamedTuple):
     pose: np.ndarray  # (N, 4) the controller's pose estimate (NaN where none)
     meta: dict  # meta_* entries, without the prefix
     late: np.ndarray  # (N,) bool, the loop held the last torque (all False if not logged)
+    delay_s: np.ndarray  # (N,) s from the encoder sample (SYNC) to its torque going out
+    # (NaN where not logged)
 
 
 def save_signals(path, arrays: dict, meta: dict) -> None:
@@ -612,7 +614,10 @@ def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
     file and the problem: an unreadable or truncated file, missing keys, wrong shapes or
     number of drives, too few cycles, non-finite or non-monotonic time, non-finite angles or
     torques, angles that disagree with the counts, a dry run (no torque was sent), and, when
-    `drive` (a ragnar_jax Drive) is given, drive units other than its own."""
+    `drive` (a ragnar_jax Drive) is given, drive units other than its own. Fields that can
+    contradict each other are checked against each other (`_check_consistent`): the steps of
+    t_s against meta period_s, the per-mille torques against tau_cmd_nm and the torque limit,
+    delay_s against the cycle."""
     source = str(path)
     try:
         with np.load(path, allow_pickle=False) as npz:
@@ -685,11 +690,59 @@ def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
             raise ValueError(f"{source}: theta disagrees with counts at cycle {k}, drive "
                              f"{i + 1} ({theta[k, i]:.6f} rad against {expect[k, i]:.6f} rad "
                              f"from the counts): mismatched drive units or a corrupt log")
+    delay = np.asarray(data.get("delay_s", np.full(n, np.nan)), dtype=np.float64)
+    tau_cmd = np.asarray(data["tau_cmd_nm"], dtype=np.float64)
+    _check_consistent(source, t, permille, tau_cmd, delay, late, meta, drive)
     return Signals(source, file_sha256(path), t.astype(np.float64),
-                   np.asarray(data["counts"]), theta,
-                   np.asarray(data["tau_cmd_nm"], dtype=np.float64), permille,
+                   np.asarray(data["counts"]), theta, tau_cmd, permille,
                    np.asarray(data["tpdo_fresh"], dtype=bool),
-                   np.asarray(data["pose"], dtype=np.float64), meta, late)
+                   np.asarray(data["pose"], dtype=np.float64), meta, late, delay)
+
+
+def _check_consistent(source, t, permille, tau_cmd, delay, late, meta, drive) -> None:
+    """ValueError naming both fields where a signal log contradicts itself: t_s steps other
+    than meta period_s (the loop logs t_s = k * period_s); a per-mille torque other than
+    tau_cmd_nm rounded to the drive's step (rated torque x belt ratio / 1000, from the log's
+    meta or `drive`) where tau_cmd_nm is finite, within the limit and the cycle sent it (not
+    late, not the cycle that tripped); a per-mille torque beyond meta torque_limit_permille;
+    a delay_s that is negative or not one per cycle."""
+    n = t.shape[0]
+    if "period_s" in meta:
+        period = float(np.asarray(meta["period_s"]))
+        steps = np.diff(t)
+        off = np.abs(steps - period)
+        if not period > 0 or off.max() > 1e-6 * period:
+            k = int(np.argmax(off))
+            raise ValueError(f"{source}: t_s steps by {steps[k]:.9g} s at cycle {k + 1} but "
+                             f"meta_period_s is {period:.9g} s; the loop logs t_s = k * "
+                             f"period_s, so the two contradict each other")
+    limit = float(np.asarray(meta.get("torque_limit_permille", np.inf)))
+    if np.any(np.abs(permille) > limit):
+        k, i = np.argwhere(np.abs(permille) > limit)[0]
+        raise ValueError(f"{source}: torque_permille {permille[k, i]:g} (cycle {k}, drive "
+                         f"{i + 1}) is beyond meta_torque_limit_permille {limit:g}")
+    rated = meta.get("rated_torque_nm", None if drive is None else drive.rated_torque)
+    belt = meta.get("belt_ratio", None if drive is None else drive.belt_ratio)
+    if rated is not None and belt is not None:
+        step = float(np.asarray(rated)) * float(np.asarray(belt)) / 1000.0
+        with np.errstate(invalid="ignore"):
+            asked = tau_cmd / step
+            sent = np.isfinite(asked) & (np.abs(asked) <= limit) & ~late[:, None]
+        if str(np.asarray(meta.get("trip", ""))):
+            sent[-1] = False  # the cycle that tripped sent no torque
+        off = np.where(sent, np.abs(permille - asked), 0.0)
+        if off.max() > 0.5 + 1e-6:
+            k, i = np.unravel_index(np.argmax(off), off.shape)
+            raise ValueError(f"{source}: torque_permille {permille[k, i]:g} (cycle {k}, drive "
+                             f"{i + 1}) is not tau_cmd_nm {tau_cmd[k, i]:.6g} N m in steps of "
+                             f"{step:.6g} N m (rated torque x belt ratio / 1000: "
+                             f"{asked[k, i]:.6g} per mille); the two fields contradict each other")
+    if delay.shape != (n,):
+        raise ValueError(f"{source}: delay_s has shape {delay.shape}, expected ({n},) like t_s")
+    if np.any(delay < 0) or np.any(np.isinf(delay)):
+        k = int(np.argmax((delay < 0) | np.isinf(delay)))
+        raise ValueError(f"{source}: delay_s is {delay[k]!r} s at cycle {k}; a torque goes "
+                         f"out after its sample, so delay_s must be finite and >= 0")
 
 
 # ---------------------------------------------------------------- plan files

@@ -180,9 +180,11 @@ def test_friction_of_an_arm_that_never_moved_keeps_its_prior(params, tmp_path):
         assert not rep.identifiable[j], rep.table()
         assert rep.value[j] == value
         assert rep.rel_std_error[j] > 10  # no information at all, not a near miss
-    assert rep.identifiable[rep.names.index("friction.coulomb[0]")]
-    assert rep.identifiable[rep.names.index("inertia.effector_mass")]
-    assert "unidentifiable: kept prior" in rep.table()
+    # the others still come from the moving arms (arm 4's constant rounding, an unknown
+    # offset of up to half a count, costs arm 1's friction its precision here)
+    for name in ("friction.coulomb[1]", "friction.viscous[1]", "inertia.effector_mass"):
+        assert rep.identifiable[rep.names.index(name)], rep.table()
+    assert not rep.ok and "too little motion: arm(s) 4 (" in "\n".join(rep.problems())
 
 
 def test_command_writes_a_loadable_file_with_provenance(params, nominal_log, tmp_path, capsys):
