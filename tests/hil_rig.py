@@ -31,6 +31,13 @@ def drive_settings(**kw) -> DriveSettings:
     return DriveSettings(**{**ROBUST, **kw})
 
 
+# An unpaced (lockstep) run's cycle waits for its TPDOs; a loaded machine can stall it past the
+# runner's real-time defaults (0.2 s for the TPDOs, 0.35 s without a heartbeat), which would
+# change the run (a stale sample) or trip it. Lockstep tests wait this long instead.
+LOCKSTEP_TPDO_TIMEOUT_S = 10.0
+LOCKSTEP_HEARTBEAT_TIMEOUT_S = 60.0
+
+
 THETA0 = np.array([1.5298, 1.6513, -1.6513, -1.5298])  # about the home pose angles, rad
 HOME_POSE = np.array([0.0, 0.0, -0.45, 0.0])
 

@@ -49,8 +49,12 @@ def test_kinetic_energy_is_quadratic_form(params, poses):
     rng = np.random.default_rng(4)
     zd = rng.normal(size=poses[:50].shape)
     kinetic, _ = energy(params, poses[:50], zd)
-    m, _, _ = dynamics_terms(params, poses[:50], zd)
-    np.testing.assert_allclose(kinetic, 0.5 * np.einsum("ni,nij,nj->n", zd, m, zd), rtol=1e-12)
+    m, _, _ = (np.asarray(x) for x in dynamics_terms(params, poses[:50], zd))
+    form = 0.5 * np.einsum("ni,nij,nj->n", zd, m, zd)
+    # the bodies' velocities and M round apart by up to about cond(M) ulps (cond(M) 400-1700
+    # here; measured at most 0.9 cond(M) ulps, the last digits of the inputs moved by 1 ulp)
+    tol = 8 * np.finfo(float).eps * np.linalg.cond(m) * np.abs(form)
+    assert np.all(np.abs(np.asarray(kinetic) - form) <= tol)
 
 
 def test_free_fall_conserves_energy_then_hits_the_stretch_singularity(params):
@@ -93,10 +97,15 @@ def test_forward_dynamics_batched_equals_loop(params, poses):
     batch = np.asarray(forward_dynamics(params, poses, zd, tau, w))
     one = jax.jit(lambda *a: forward_dynamics(params, *a))
     loop = np.stack([one(poses[i], zd[i], tau[i], w[i]) for i in range(len(poses))])
-    np.testing.assert_allclose(batch, loop, rtol=1e-12, atol=1e-12)
+    m, h, g = (np.asarray(x) for x in dynamics_terms(params, poses, zd))
+    jac = np.asarray(rj.task_jacobian(params, poses)[0])
+    # vectorised and scalar code round apart; z_ddot = M^-1 (J^-T tau + ...) is good to
+    # cond(M) cond(J) ulps of its largest entry (up to 2e6 near the singular band; measured at
+    # most 0.02 of that)
+    kappa = np.linalg.cond(m) * np.linalg.cond(jac)
+    tol = np.finfo(float).eps * kappa * np.abs(loop).max(axis=1)
+    assert np.all(np.abs(batch - loop).max(axis=1) <= tol)
     # J^-T tau + w balances M z_ddot + h + g
-    m, h, g = dynamics_terms(params, poses, zd)
-    jac, _, _ = rj.task_jacobian(params, poses)
     lhs = np.einsum("nij,nj->ni", m, batch) + h + g
     rhs = np.linalg.solve(np.swapaxes(jac, 1, 2), tau[..., None])[..., 0] + w
     np.testing.assert_allclose(lhs, rhs, atol=1e-9)

@@ -11,19 +11,22 @@ from design.excitation import simulate_log
 from hil.excite import excitation_controller
 from hil.loop import Runner, RunnerConfig
 from hil.model import EstimateLost, RagnarPlant
+from hil.safety import SafetyConfig
 from hil.virtual import VirtualConfig, VirtualRagnar
-from hil_rig import drive_settings
+from hil_rig import LOCKSTEP_HEARTBEAT_TIMEOUT_S, LOCKSTEP_TPDO_TIMEOUT_S, drive_settings
 from ragnar_jax.excitation import ExcitationSpec
 
 SPEC = ExcitationSpec(duration_s=1.5, fade_s=0.5)
 
 
-def _run(params, tmp_path, start, n_cycles):
+def _run(params, tmp_path, start, n_cycles, **drive):
     channel = f"hil-excite-{uuid.uuid4().hex}"
     buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
     robot = VirtualRagnar(buses[0], RagnarPlant(params, start, dt_s=SPEC.period_s),
                           VirtualConfig(mode="lockstep", period_s=SPEC.period_s))
-    config = RunnerConfig(period_s=SPEC.period_s, paced=False, drive=drive_settings(),
+    config = RunnerConfig(period_s=SPEC.period_s, paced=False, drive=drive_settings(**drive),
+                          tpdo_timeout_s=LOCKSTEP_TPDO_TIMEOUT_S,
+                          safety=SafetyConfig(heartbeat_timeout_s=LOCKSTEP_HEARTBEAT_TIMEOUT_S),
                           signal_log=tmp_path / "run.npz")
     init_state, control_step, _ = excitation_controller(params, SPEC)
     try:
@@ -36,20 +39,20 @@ def _run(params, tmp_path, start, n_cycles):
 
 
 def test_the_excitation_on_the_virtual_drives_is_the_offline_virtual_run(params, tmp_path):
+    """Count for count and per mille for per mille. The offline run has no torque slope, so the
+    drives' 0x6087 is set where it never binds: at the runner's 100 per mille per ms the offline
+    torque steps past it at cycle 37 and the runs part (as motions, a count or two) at cycle 45.
+    The jitted HIL cycle and the scanned offline one are two programs, but no rounding of this
+    run comes near a half count or step (the plant's gravity moved by 1e-9 flips none, by 1e-8
+    the first), so their last bits, whatever the CPU, cannot part them."""
     n = int(round(SPEC.duration_s / SPEC.period_s))
-    report = _run(params, tmp_path, np.asarray(SPEC.centre), n)
+    report = _run(params, tmp_path, np.asarray(SPEC.centre), n, torque_slope_permille_per_s=10**8)
     assert report.clean and report.cycles == n, report.summary()
     hil = np.load(tmp_path / "run.npz")
     offline, _ = simulate_log(params, params, SPEC)
-    # The jitted HIL cycle and the scanned offline one differ in the last bits; at kp 400 one
-    # count of difference moves the command by tens of per mille, so the runs agree exactly at
-    # first and then only as motions: the same path to a few counts, torques of the same size.
-    np.testing.assert_array_equal(hil["counts"][:40], offline["counts"][:40])
-    dc = np.abs(hil["counts"][:n] - offline["counts"])
-    rms = lambda x: np.sqrt(np.mean(np.square(x.astype(float)), axis=0))  # noqa: E731
-    ratio = rms(hil["torque_permille"][:n]) / rms(offline["torque_permille"])
-    print("max count difference", dc.max(), "torque rms ratio", ratio)
-    assert dc.max() <= 6 and np.all(np.abs(ratio - 1) < 0.1)
+    np.testing.assert_array_equal(hil["counts"][:n], offline["counts"])
+    np.testing.assert_array_equal(hil["torque_permille"][:n], offline["torque_permille"])
+    np.testing.assert_allclose(hil["pose"][:n], offline["pose"], rtol=0, atol=1e-12)  # 6e-15 here
     assert np.ptp(hil["pose"][:n], axis=0).min() > 1e-3  # every axis moved
 
 

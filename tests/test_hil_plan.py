@@ -23,9 +23,10 @@ from ragnar_jax import contact as ct, io, plan as pl, soa_model, trajectory as t
 from ragnar_jax.contact import contact_wrench, object_at
 from ragnar_jax.controller import ControllerConfig, Gains, control_update, home_masses
 from ragnar_jax.controller import init_state as controller_init_state
+from ragnar_jax.sampled import counts_per_arm_rad
 
 sys.path.insert(0, os.path.dirname(__file__))
-from hil_rig import drive_settings  # noqa: E402
+from hil_rig import LOCKSTEP_HEARTBEAT_TIMEOUT_S, LOCKSTEP_TPDO_TIMEOUT_S, drive_settings  # noqa: E402
 
 from hil.cli import main  # noqa: E402
 from hil.loop import Runner, RunnerConfig, reference_from_state  # noqa: E402
@@ -136,8 +137,9 @@ def _lockstep(params, tmp_path, init_state, control_step, start, n_cycles, bound
     buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
     plant = RagnarPlant(params, start, dt_s=PERIOD, contact=contact)
     robot = VirtualRagnar(buses[0], plant, VirtualConfig(mode="lockstep", period_s=PERIOD))
-    config = RunnerConfig(period_s=PERIOD, paced=False, drive=drive_settings(),
-                          safety=SafetyConfig(tracking_bound=bound), signal_log=tmp_path / f"{name}.npz")
+    config = RunnerConfig(period_s=PERIOD, paced=False, drive=drive_settings(), tpdo_timeout_s=LOCKSTEP_TPDO_TIMEOUT_S,
+                          safety=SafetyConfig(tracking_bound=bound, heartbeat_timeout_s=LOCKSTEP_HEARTBEAT_TIMEOUT_S),
+                          signal_log=tmp_path / f"{name}.npz")
     try:
         robot.start()
         if wrench is not None:
@@ -251,9 +253,9 @@ def test_a_good_plan_on_the_same_bus_starts_bring_up(plan_path, capsys):
 
 
 def test_a_plan_run_at_another_period_or_away_from_its_start_is_refused(plan_path, capsys):
-    code, seen = _sniffed(["--plan", str(plan_path)])
+    code, seen = _sniffed(["--plan", str(plan_path), "--period-ms", "1"])
     err = capsys.readouterr().err
-    assert code == 2 and seen == [] and "runs at a 2 ms control period (control_period_s)" in err, err
+    assert code == 2 and seen == [] and "runs at a 2 ms control period (control_period_s), this run is 1 ms" in err, err
     start = np.asarray(tr.pick_and_place(PICK, PLACE).motion.waypoints[0])
     away = [str(v) for v in start + [0.01, 0.0, 0.0, 0.0]]
     assert main(["--plan", str(plan_path), "--period-ms", "2", "--virtual", "--start-pose", *away]) == 2
@@ -303,8 +305,8 @@ def test_the_plan_controller_runs_the_offline_controller(params, plan_path):
 
 def test_a_full_cycle_on_the_virtual_robot_matches_the_offline_simulation(params, plan_path, tmp_path, capsys):
     """`ragnar hil --plan --virtual` (lockstep) runs the whole cycle; its log holds the streamed
-    reference and the plant's contact force, and the place error read from it is within 0.2 mm
-    of the offline simulation of the same run."""
+    reference and the plant's contact force, and the place error read from it is the offline
+    simulation's of the same run, to the few encoder counts two quantised runs may part by."""
     signals = tmp_path / "run.npz"
     code = main(["--plan", str(plan_path), "--period-ms", "2", "--virtual", "--signals", str(signals)])
     out = capsys.readouterr().out
@@ -328,7 +330,16 @@ def test_a_full_cycle_on_the_virtual_robot_matches_the_offline_simulation(params
     off_place, off_peak = (float(v) for v in offline.groups())
     print(f"place error: HIL log {place:.3f} mm, offline {off_place:.3f} mm; peak force: HIL {peak:.3f} N, "
           f"offline {off_peak:.3f} N")
-    assert abs(place - off_place) <= 0.2
+    # Two quantised runs (two programs) that part somewhere along the cycle, a systematic, not
+    # a last-bit difference (the virtual plant's gravity moved by 1e-9 changes no figure), and
+    # end as two realisations of the same motion: with its gravity moved by 1e-7 to 3e-5 the
+    # plant ends 0.13 to 0.47 mm from the place (0.38 mm offline). Four counts of the arm that
+    # moves the tool most there bound that.
+    drive = params.drive
+    per_rad = float(counts_per_arm_rad(drive.counts_per_rev, drive.belt_ratio))
+    jac = np.asarray(rj.task_jacobian(params, PLACE)[0])
+    count_mm = 1e3 * np.linalg.norm(jac[:3], axis=0).max() / per_rad  # 0.15 mm
+    assert abs(place - off_place) <= 4 * count_mm, (place, off_place, count_mm)
     assert peak == pytest.approx(off_peak, rel=0.1)
     assert "the plan file's figures (its verification, over its held-out tasks, delays and payloads): worst place " \
            "error 0.800 mm; worst peak force 4.000 N; worst tracking error 4.000 mm" in out

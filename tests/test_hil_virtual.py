@@ -38,14 +38,35 @@ def up(rig, settings=FAST, enable=True, clock=time.monotonic):
     return group
 
 
-def sync_and_collect(group, n=1, timeout_s=0.5):
+# Waits that only detect a failure are long, so a loaded machine cannot fail a healthy run: the
+# tests wait for what they expect (a frame, a state), never for a span of wall-clock time.
+GUARD_S = 10.0
+
+
+def sync_and_collect(group, n=1):
+    """n SYNCs, each answered by every drive's TPDO1 (a missing one fails the test)."""
     out = []
     for _ in range(n):
         group.feedback.begin_cycle()
         group.send_sync()
-        group.feedback.wait_all_fresh(timeout_s)
+        assert group.feedback.wait_all_fresh(GUARD_S), "a TPDO1 did not come"
         out.append(group.feedback.snapshot())
     return out
+
+
+def wait_for(condition, what: str, guard_s: float = GUARD_S) -> None:
+    """Poll ``condition`` (another thread makes it true); the guard only turns a hang into a failure."""
+    deadline = time.monotonic() + guard_s
+    while not condition():
+        assert time.monotonic() < deadline, f"{what}: not within {guard_s:g} s"
+        time.sleep(0.001)
+
+
+def settled(rig, group):
+    """Every frame sent before this call has been handled by the virtual drives: they handle frames
+    in order, so once the answer to a later SDO read is in, the earlier frames were handled."""
+    group.sdo_read(0, 0x6041, 0, "statusword")
+    return frames(rig.sniffed())
 
 
 def test_frame_kinds_and_rules():
@@ -98,13 +119,13 @@ def test_tpdos_follow_the_mapping_and_nmt_state():
         group = DriveGroup(rig.host_bus, settings=FAST)
         group.open()
         group.send_sync()  # pre-operational: no PDO
-        time.sleep(0.02)
-        assert not [c for c, _ in frames(rig.sniffed()) if 0x180 <= c < 0x500]
+        assert not [c for c, _ in settled(rig, group) if 0x180 <= c < 0x500]
         group.bring_up()
         n = len(rig.sniffed())
         group.send_sync()
-        time.sleep(0.02)
-        tpdo = [(c, d) for c, d in frames(rig.sniffed()[n:]) if 0x181 <= c <= 0x184]
+        tpdos = lambda: [(c, d) for c, d in frames(rig.sniffed()[n:]) if 0x181 <= c <= 0x184]  # noqa: E731
+        wait_for(lambda: len(tpdos()) >= 4, "the TPDO1 of every drive")
+        tpdo = tpdos()
         counts = arm_rad_to_counts(plant.theta(), DriveUnits())
         assert tpdo == [(0x180 + i, struct.pack("<ii", counts[i - 1], 0)) for i in (1, 2, 3, 4)]
         group.shutdown()
@@ -134,16 +155,16 @@ def test_cia301_pdo_mapping_rules_are_enforced():
 def test_heartbeat_and_emcy():
     with Rig() as rig:
         group = up(rig, drive_settings(heartbeat_ms=20), enable=False)
-        time.sleep(0.1)
+        wait_for(lambda: sum(c == 0x703 for c, _ in frames(rig.sniffed())) >= 4, "node 3's heartbeats")
         rig.robot.set_fault(2, error_code=0x2310)
-        time.sleep(0.01)
+        emcy, fault = (0x82, bytes([0x10, 0x23, 0x01, 0, 0, 0, 0, 0])), (0x282, struct.pack("<H", 0x0208))
+        wait_for(lambda: {emcy, fault} <= set(frames(rig.sniffed())), "node 2's EMCY and FAULT statusword")
         f = frames(rig.sniffed())
         group.shutdown()
         group.close()
     beats = [d for c, d in f if c == 0x703]
     assert len(beats) >= 4 and beats[-1] == bytes([0x05])
-    assert (0x82, bytes([0x10, 0x23, 0x01, 0, 0, 0, 0, 0])) in f
-    assert (0x282, struct.pack("<H", 0x0208)) in f
+    assert emcy in f and fault in f
 
 
 @pytest.mark.parametrize("busy", [False, True])
@@ -155,13 +176,17 @@ def test_polled_reception_leaves_frames_queued_until_drained(busy):
         group.begin_polling()
         assert group.network.notifier is None
         before = group.feedback.heartbeat_times().copy()
-        time.sleep(0.05)
+        seen = len(rig.sniffed())
+        # the bus hands every frame to each receiver's queue at once: what the sniffer has, the
+        # host's queue holds
+        wait_for(lambda: {c for c, _ in frames(rig.sniffed()[seen:])} >= {0x701, 0x702, 0x703, 0x704},
+                 "a heartbeat of every drive")
         assert np.array_equal(group.feedback.heartbeat_times(), before)  # queued, not handled
         assert group.drain() >= 4
         assert np.all(group.feedback.heartbeat_times() > before)
         group.feedback.begin_cycle()
         group.send_sync()
-        assert group.wait_tpdos(0.5, busy=busy)
+        assert group.wait_tpdos(GUARD_S, busy=busy)
         assert group.feedback.snapshot().fresh.all()
         group.feedback.begin_cycle()
         assert not group.wait_tpdos(0.005, busy=busy)  # no SYNC, no TPDO: the deadline ends the wait
@@ -191,7 +216,14 @@ def test_dropping_a_counted_number_of_frames():
     with Rig() as rig:
         group = up(rig, enable=False)
         rig.robot.drop_frames(kind="tpdo1", node_id=1, count=2)
-        snaps = sync_and_collect(group, 4, timeout_s=0.05)
+        snaps = []
+        for _ in range(4):
+            group.feedback.begin_cycle()
+            group.send_sync()
+            # the drives answer a SYNC in node order: once nodes 2-4 are in, node 1's is too, or
+            # it was dropped
+            wait_for(lambda: group.feedback.snapshot().fresh[1:].all(), "the TPDO1s of nodes 2-4")
+            snaps.append(group.feedback.snapshot())
         group.shutdown()
         group.close()
     assert [bool(s.fresh[0]) for s in snaps] == [False, False, True, True]
@@ -203,7 +235,7 @@ def test_nmt_reset_node_restores_factory_defaults():
         group = up(rig, enable=True)
         n = len(rig.sniffed())
         group.nodes[1].nmt.send_command(0x81)
-        time.sleep(0.02)
+        wait_for(lambda: (0x702, bytes([0])) in frames(rig.sniffed()[n:]), "node 2's boot-up")
         assert rig.robot.state(2) == SOD and rig.robot.nmt_state(2) == "PRE-OPERATIONAL"
         assert group.sdo_read(1, 0x6072, 0, "max torque") == 0
         assert (0x702, bytes([0])) in frames(rig.sniffed()[n:])
@@ -225,10 +257,10 @@ class Raising(DecoupledArms):
 def test_a_failing_plant_faults_every_drive(plant, reason):
     with Rig(plant) as rig:
         group = up(rig, enable=True)
-        sync_and_collect(group, 2, timeout_s=0.05)
-        time.sleep(0.01)
+        group.send_sync()
+        group.send_sync()  # SYNC 1 advances the plant, which fails
+        wait_for(lambda: [rig.robot.state(n) for n in (1, 2, 3, 4)] == [FAULT] * 4, "every drive in FAULT")
         assert reason in rig.robot.plant_error
-        assert [rig.robot.state(n) for n in (1, 2, 3, 4)] == [FAULT] * 4
         assert (0x81, bytes([0x00, 0xFF, 0x01, 0, 0, 0, 0, 0])) in frames(rig.sniffed())
         group.shutdown()
         group.close()
@@ -239,9 +271,8 @@ def test_rpdo_shorter_than_its_mapping_is_refused_with_emcy():
     with Rig() as rig:
         group = up(rig, enable=True)
         group.network.send_message(0x201, bytes([0x10]))  # RPDO1 maps the INT16 target torque
-        time.sleep(0.01)
+        wait_for(lambda: (0x81, bytes([0x10, 0x82, 0x10, 0, 0, 0, 0, 0])) in frames(rig.sniffed()), "node 1's EMCY")
         assert rig.robot.target_torque_permille()[0] == 0
-        assert (0x81, bytes([0x10, 0x82, 0x10, 0, 0, 0, 0, 0])) in frames(rig.sniffed())
         group.shutdown()
         group.close()
 
@@ -254,14 +285,6 @@ class StepClock:
 
     def __call__(self) -> float:
         return self.t_s
-
-
-def wait_for(condition, what: str, guard_s: float = 10.0) -> None:
-    """Poll ``condition`` (another thread makes it true); the guard only turns a hang into a failure."""
-    deadline = time.monotonic() + guard_s
-    while not condition():
-        assert time.monotonic() < deadline, f"{what}: not within {guard_s:g} s"
-        time.sleep(0.001)
 
 
 def test_realtime_mode_advances_with_its_clock():
@@ -371,8 +394,13 @@ def test_tpdo_inhibit_time_holds_back_a_statusword_change():
 
 
 def test_test_double_keeps_a_constant_torque_motion_exact():
-    """The double integrates J w' = tau exactly enough: with no damping, w(t) = tau t / J."""
+    """The double integrates J w' = tau exactly enough: with no damping, w(t) = tau t / J, and its
+    semi-implicit Euler substeps give theta(t) = theta0 + tau t^2 / 2J (1 + 1/n) for n substeps."""
     arms = DecoupledArms(damping=0.0)
-    arms.step(np.array([0.1, -0.2, 0.0, 0.05]), 0.1)
-    np.testing.assert_allclose(arms.theta_dot(), np.array([0.1, -0.2, 0.0, 0.05]) * 0.1 / 0.05, rtol=1e-12)
-    np.testing.assert_allclose(arms.theta() - THETA0, np.array([0.1, -0.2, 0.0, 0.05]) * 0.1**2 / 0.1, rtol=3e-3)
+    tau = np.array([0.1, -0.2, 0.0, 0.05])
+    arms.step(tau, 0.1)
+    n = 400  # 0.1 s in substeps of 0.25 ms
+    np.testing.assert_allclose(arms.theta_dot(), tau * 0.1 / 0.05, rtol=1e-12)
+    # each substep rounds theta (under 2 rad) by at most half an ulp; the 1/n term is 2.5e-6 rad
+    np.testing.assert_allclose(arms.theta() - THETA0, tau * 0.1**2 / 0.1 * (1 + 1 / n), rtol=0,
+                               atol=n * np.spacing(2.0))

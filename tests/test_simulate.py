@@ -108,7 +108,9 @@ def test_straight_through_rounding_has_the_exact_values_and_a_unit_tangent(param
     theta = jnp.array([[0.1], [-0.2], [1.0], [1e-5]])
     np.testing.assert_array_equal(np.asarray(sampled.encoder_theta(drive, theta, True, True)),
                                   np.asarray(sampled.encoder_theta(drive, theta, True)))
-    # a whole quantised closed loop (test_quantisation_and_saturation's): the same trajectory
+    # a whole quantised closed loop (test_quantisation_and_saturation's): the same trajectory,
+    # bit for bit on any CPU, as both compile to the same program (straight_through changes only
+    # the tangent rule, and no tangent is asked for)
     s = step_scenario(POSE, [0.2, -0.2, -0.2, 0.0], duration=0.4, quantise=True)
     exact = simulate(params, GAINS, s)
     surrogate = simulate(params, GAINS, s.replace(straight_through=True))
@@ -131,7 +133,10 @@ def test_rounding_per_scenario_runs_each_chain_as_its_own_sweep_would(params):
     want_q = simulate_batch(params, GAINS, quantised, config=cfg)
     want_i = simulate_batch(params, GAINS, ideal, config=cfg)
     assert not np.allclose(np.asarray(want_q.pose[0]), np.asarray(want_i.pose[0]), atol=1e-7)
-    for name in ("pose", "tau", "dz_max", "final_pose"):  # equal up to float64 rounding
+    # Two programs, so their last bits may differ; that could flip a count and part the rounded
+    # runs, but no rounding here comes near a half step: gravity moved by 1e-8 flips none, 1e-7
+    # the first. So equal up to float64 rounding on any CPU.
+    for name in ("pose", "tau", "dz_max", "final_pose"):
         g = np.asarray(getattr(got, name))
         np.testing.assert_allclose(g[0], np.asarray(getattr(want_q, name))[0], rtol=1e-9,
                                    atol=1e-12)
@@ -351,7 +356,9 @@ def test_frictionless_plants_skip_the_friction_terms_exactly(params):
     g1 = Gains(GAINS.kp[None], GAINS.zeta[None], GAINS.damping_law)
     with_terms = closed_loop_jit(params, params, g1, one, ControllerConfig(), True)
     without = closed_loop_jit(params, params, g1, one, ControllerConfig(), False)
+    # two programs, the same arithmetic but for terms that add 0: equal up to rounding (bit for
+    # bit on this CPU); the friction itself moves the pose by 1e-3
     np.testing.assert_allclose(np.asarray(without.pose), np.asarray(with_terms.pose), rtol=0,
-                               atol=1e-15)
+                               atol=1e-12)
     rough = simulate(rj.params.with_report_friction(params), GAINS, scn)
     assert np.abs(np.asarray(rough.pose) - np.asarray(without.pose[0])).max() > 1e-6

@@ -6,7 +6,6 @@ from design.spec import TuneSpec, closed_form_zeta
 from design.tune import (heldout_set, metrics_on_set, sample_poses, scenario_set, smallest_load,
                          training_set, tune)
 from ragnar_jax.controller import ControllerConfig, Gains
-from ragnar_jax.dynamics import dynamics_terms
 from ragnar_jax.simulate import closed_loop_jit
 
 HOME = np.array([0.0, 0.0, -0.45, 0.0])
@@ -18,11 +17,14 @@ SMALL = dict(poses=1, heldout_poses=1, delays_s=(0.0, 0.004), axes=(0, 3), horiz
 
 def test_tiny_spec_finds_the_closed_form_zeta(params):
     """One pose (home), no delay, the x axis (coupled to z by M_xz / sqrt(M_xx M_zz) = 0.006
-    only), ideal sensors: the tuned zeta must be the second-order answer for the target
-    overshoot, using the apparent mass of the model (the `scheduled` law, kv = 2 zeta
-    sqrt(kp M_xx(z_hat)), makes zeta the true damping ratio there)."""
-    mass, _, _ = dynamics_terms(params, HOME, np.zeros(4))
-    m_x = float(np.asarray(mass)[0, 0])
+    only), ideal sensors: the second-order answer for the target overshoot, using the apparent
+    mass of the model, is the zeta the tune looks for (the `scheduled` law, kv = 2 zeta
+    sqrt(kp M_xx(z_hat)), makes zeta the true damping ratio there), and the tune comes to it.
+
+    The loss is about 2 |overshoot - target|, a V: Adam circles its minimum in steps that cross
+    the root (8e-3 of zeta at the last crossing), and tune returns the best iterate, as near the
+    root as one happened to land. So the model is checked at the closed-form zeta itself (scored
+    beside the training as the baseline), and the optimiser to half such a crossing step."""
     target = 0.08
     spec = TuneSpec(damping_law="scheduled", controller="estimate", quantise=False,
                     velocity_cutoff_hz=None, delay_mismatch_s=0.0, poses=1, heldout_poses=1,
@@ -34,10 +36,14 @@ def test_tiny_spec_finds_the_closed_form_zeta(params):
                     kp_free=(False,) * 4, horizon_s=0.66, dt=2e-4, control_period_s=2e-4,
                     zeta_init=(0.5,) * 4, steps=30, learning_rate=0.3, patience=30,
                     temperature=1e-3, precision="float64")
-    res = tune(params, spec, progress=False, load_search=False)
+    closed = Gains(np.asarray(spec.kp_init), np.full(4, closed_form_zeta(target)), "scheduled")
+    res = tune(params, spec, progress=False, load_search=False,
+               baseline=(closed, spec.controller_config()))
+    # 5e-4 of overshoot is 1e-3 of zeta (d overshoot / d zeta = -0.53); measured 1.2e-4
+    assert abs(res.baseline_metrics["overshoot"][0] - target) < 5e-4
     zeta = float(res.gains.zeta[0])
-    assert abs(zeta - closed_form_zeta(target)) <= 1e-3, (zeta, closed_form_zeta(target), m_x)
-    assert abs(res.train_metrics["overshoot"][0] - target) < 5e-4
+    assert abs(zeta - closed_form_zeta(target)) <= 5e-3, (zeta, closed_form_zeta(target))
+    assert abs(res.train_metrics["overshoot"][0] - target) <= 3e-3  # 0.53 x 5e-3
 
 
 def test_same_seed_same_gains_and_heldout_is_new(params):

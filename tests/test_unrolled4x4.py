@@ -9,10 +9,12 @@ from ragnar_jax.unrolled4x4 import (as_entries, cholesky_entries, cholesky_solve
 finite = st.floats(-10, 10, allow_nan=False)
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=50, deadline=None, derandomize=True)  # the same examples every run
 @given(arrays(np.float64, (4, 4), elements=finite), arrays(np.float64, (4,), elements=finite))
 def test_solve4_matches_numpy(a, b):
-    a = a + 20 * np.eye(4)  # keep it well conditioned
+    # strictly diagonally dominant (|a_ii| >= 40 > 30 >= the rest of its row), so cond_inf(a) <=
+    # 90 / 10 (Varah) on every draw; 20 I was not enough (20 I - 5 ones(4, 4) is singular)
+    a = a + 50 * np.eye(4)
     x, det = solve4(a, b)
     np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(det, np.linalg.det(a), rtol=1e-9)
