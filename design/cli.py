@@ -191,13 +191,17 @@ def cmd_identify(args) -> int:
     from design.identify import IdentifyOptions, run_identify
 
     opts = IdentifyOptions(cutoff_hz=args.cutoff_hz, prefilter_hz=args.prefilter_hz,
-                           max_rel_se=args.max_rel_se)
+                           max_rel_se=args.max_rel_se, per_arm_masses=args.per_arm_masses,
+                           prior_rel_sd=args.prior_rel_sd,
+                           prior_rel_sd_friction=args.prior_rel_sd_friction,
+                           max_residual_ratio=args.max_residual_ratio)
     _creatable(Path(args.out), file=True)  # checked before the fit; nothing is created until it ends
     if args.plots is not None:
         _creatable(Path(args.plots), file=False)
     run_identify(_load_params(args.params), args.signals, Path(args.out),
                  command=" ".join(["ragnar"] + sys.argv[1:]),
-                 plots=None if args.plots is None else Path(args.plots), opts=opts)
+                 plots=None if args.plots is None else Path(args.plots), opts=opts,
+                 write_anyway=args.write_anyway)
     return 0
 
 
@@ -290,7 +294,24 @@ def build_parser() -> argparse.ArgumentParser:
                        help="zero-phase low-pass on the torque residual and its Jacobian "
                             "(parallel filtering; default 5 Hz)")
     ident.add_argument("--max-rel-se", type=float, default=0.1,
-                       help="largest relative standard error of a fitted parameter (default 0.1)")
+                       help="largest total relative standard error (against max(|value|, floor)) "
+                            "of a parameter reported identified (default 0.1)")
+    ident.add_argument("--write-anyway", action="store_true",
+                       help="write the parameter file even when the logs were not good enough "
+                            "(what was not identified keeps its prior; [provenance] lists the "
+                            "problems)")
+    ident.add_argument("--per-arm-masses", action="store_true",
+                       help="fit one proximal and one distal mass per arm (the file holds their "
+                            "means)")
+    ident.add_argument("--prior-rel-sd", type=float, default=0.3,
+                       help="stated uncertainty of the prior's masses and inertias, relative "
+                            "(default 0.3)")
+    ident.add_argument("--prior-rel-sd-friction", type=float, default=1.0,
+                       help="stated uncertainty of the prior's friction, relative to "
+                            "max(|prior|, typical scale) (default 1.0)")
+    ident.add_argument("--max-residual-ratio", type=float, default=3.0,
+                       help="largest per-arm torque residual over the noise floor the encoder "
+                            "and torque quantisation imply (default 3)")
     ident.set_defaults(func=cmd_identify)
     plan = command("plan", "design a pick-and-place plan; write plan.toml and plots", staged=True)
     plan.add_argument("--spec", help="plan spec TOML, schema ragnar-plan-spec/1 (default: the "

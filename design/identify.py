@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -648,8 +649,11 @@ class Report:
 
     @property
     def ok(self) -> bool:
-        """The logs were good enough: the fit passed the gate and every candidate is identified."""
-        return self.fit_ok and bool(self.identifiable.all())
+        """The logs were good enough: the fit passed the gate, every arm moved well above its
+        quantisation noise and something was identified. A candidate the logs leave
+        undetermined then keeps its prior, with a warning (`problems`), as in any fit."""
+        return (self.fit_ok and bool(np.all(self.arm_speed_snr >= MIN_SPEED_SNR))
+                and bool(self.identifiable.any()))
 
     def _why(self, j) -> str:
         if self.no_information[j]:
@@ -1070,7 +1074,10 @@ def run_identify(prior: RobotParams, signal_paths, out: Path, command: str,
         logs = [load_signals(p, drive=prior.drive) for p in signal_paths]
         report, parts = identify(prior, logs, opts)
         print(report.table())
-        if not report.ok and not write_anyway:
+        if report.ok:
+            for line in report.problems():
+                print(f"ragnar identify: warning: {line}", file=sys.stderr)
+        elif not write_anyway:
             raise NotGoodEnough("the logs were not good enough to identify the robot: "
                                 + "; ".join(report.problems())
                                 + ". Nothing was written (write anyway: --write-anyway)")
