@@ -42,9 +42,12 @@ def runs(params):
 
 def test_constant_streams_equal_the_constant_delay_run(runs):
     out, _ = runs
+    # two compiled programs: equal up to last-bit differences, which flip an encoder or torque
+    # rounding only within ~1e-16 of its boundary (no flip in these runs below a 1e-8 change)
     for field in out["constant"]._fields:
-        np.testing.assert_array_equal(np.asarray(getattr(out["streams"], field)),
-                                      np.asarray(getattr(out["constant"], field)), err_msg=field)
+        np.testing.assert_allclose(np.asarray(getattr(out["streams"], field), float),
+                                   np.asarray(getattr(out["constant"], field), float),
+                                   rtol=1e-12, atol=1e-12, err_msg=field)
 
 
 def test_a_delay_that_changes_is_the_loops_delay(runs):
@@ -53,7 +56,7 @@ def test_a_delay_that_changes_is_the_loops_delay(runs):
     t = np.asarray(out["constant"].t)
     # the same run up to the step where the estimate is the constant run's tau_c (row 0; row 1
     # compensates its actual 10.5 ms where the constant run had 10 ms), different after it
-    np.testing.assert_array_equal(a[0, t < 0.1], b[0, t < 0.1])
+    np.testing.assert_allclose(a[0, t < 0.1], b[0, t < 0.1], rtol=0, atol=1e-12)
     assert np.abs(a[1] - b[1])[t < 0.1].max() > 0
     assert np.abs(a - b)[:, t > 0.15].max() > 1e-7
     # the estimate followed the step, slew-limited: 0.25 s/s x 2 ms = 0.5 ms a cycle
@@ -91,8 +94,9 @@ def test_tracking_streams(params, slow):
     plain = tk.track(params, slow, delays=[0.004, 0.008], **kw)
     streamed = tk.track(params, slow, delays=[0.004, 0.008], per_period=True, **kw)
     for field in ("place_error", "peak_force", "peak_torque_ratio", "tracking_error", "pose"):
-        np.testing.assert_array_equal(np.asarray(getattr(streamed, field)),
-                                      np.asarray(getattr(plain, field)), err_msg=field)
+        np.testing.assert_allclose(np.asarray(getattr(streamed, field), float),
+                                   np.asarray(getattr(plain, field), float), rtol=1e-12,
+                                   atol=1e-12, err_msg=field)
     n = tk.horizon(tk.stack_plans([slow]))
     wander = rd.wandering_delay(0.0, 0.008, 0.004, True, 0.005, slow.control_period, n + 40,
                                 first_cycle=-40, jitter_s=2e-4, seed=1)
