@@ -445,7 +445,14 @@ class Runner:
 
     def __init__(self, bus: can.BusABC, config: RunnerConfig, control_step: ControlStep, init_state: InitState,
                  pose_of: PoseOf = pose_from_state, clock: SystemClock | None = None,
-                 singularity_of: PoseOf = singularity_from_state, reference_of: PoseOf | None = None):
+                 singularity_of: PoseOf = singularity_from_state, reference_of: PoseOf | None = None,
+                 innovation_of: PoseOf | None = None, on_sent: Callable[[Any, np.ndarray, float], Any] | None = None):
+        """innovation_of reads the model's check of the encoders from the controller state (default
+        ``hil.safety.innovation_from_state``); on_sent(state, per mille (4,), delay s) -> state
+        tells it what was sent each cycle and when after SYNC, 0 in lockstep (default
+        ``hil.safety.record_sent``)."""
+        from hil.safety import innovation_from_state, record_sent
+
         self.bus_time = config.check()
         if config.safety.tracking_bound is not None and reference_of is None:
             raise ConfigError("a tracking bound is set (SafetyConfig.tracking_bound) but no reference_of reads the "
@@ -453,6 +460,8 @@ class Runner:
         self.bus, self.config = bus, config
         self.control_step, self.init_state, self.pose_of = control_step, init_state, pose_of
         self.singularity_of, self.reference_of = singularity_of, reference_of
+        self.innovation_of = innovation_from_state if innovation_of is None else innovation_of
+        self.on_sent = record_sent if on_sent is None else on_sent
         self.clock = SystemClock() if clock is None else clock
 
     def run(self, duration_s: float) -> RunReport:
@@ -589,10 +598,13 @@ class Runner:
             pose = self.pose_of(ctrl_state)
             singularity = self.singularity_of(ctrl_state)
             reference = None if self.reference_of is None else self.reference_of(ctrl_state)
+            innovation = self.innovation_of(ctrl_state)
+            if k == 0 and innovation is None and safety.model is not None:
+                report.checks_off += ("model check",)  # this controller reports none
             row["tau_cmd_nm"], row["pose"], row["singularity"] = tau if tau.shape == (4,) else None, pose, singularity
             row["reference"] = reference
             permille, reason = clamp_torque(tau, limit, cfg.units)
-            reason = reason or safety.check_pose(pose, singularity, reference)
+            reason = reason or safety.check_pose(pose, singularity, reference) or safety.check_model(innovation)
             if reason is not None:
                 report.trip = reason
                 signals.record(**row)
@@ -603,6 +615,7 @@ class Runner:
                 held = np.zeros(4, np.int64) if cfg.dry_run else permille
             drives.send_torques(held)
             t_sent = clock.now()
+            ctrl_state = self.on_sent(ctrl_state, held, t_sent - t_sync if cfg.paced else 0.0)
             row["torque_permille"], row["delay_s"] = held, t_sent - t_sync
             if cfg.paced and t_sent > t_sync + period:
                 report.missed_deadlines += 1

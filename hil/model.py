@@ -8,7 +8,9 @@
 - ``make_controller`` builds the ``(init_state, control_step)`` pair that ``hil.loop.Runner``
   takes: ragnar_jax's ``control_update`` with B = 1, jitted once, its state carried explicitly,
   holding a reference; ``make_tracking_controller`` the same streaming a ``Schedule`` (reference,
-  its velocity, feedforward and gains per cycle, arguments of one jitted cycle).
+  its velocity, feedforward and gains per cycle, arguments of one jitted cycle). The same jitted
+  cycle runs the model's check of the encoders (``hil.innovation``), on the torques the runner
+  reports it sent (``hil.safety.record_sent``).
 
 With VirtualRagnar in lockstep, a run is the offline ``simulate`` with control_period = period_s,
 dt = the plant's substep, no delays and quantise=True (see ``hil.virtual``).
@@ -38,6 +40,8 @@ from ragnar_jax.io import params_digest
 from ragnar_jax.kinematics import explain_unreachable, singularity_from_blocks
 from ragnar_jax.params import with_payload
 from ragnar_jax.types import RobotParams
+
+from hil.innovation import ObserverConfig, ObserverState, init_observer, observe, observer_constants
 
 
 class PlantLeftReachableSet(RuntimeError):
@@ -266,7 +270,11 @@ class HilControllerState(NamedTuple):
     pose (4,): host copy of the estimate [x, y, z, phi] (``hil.loop.pose_from_state`` reads it);
     fk_residual_m: the estimate's FK residual; reference (4, 1): the pose held, on the device;
     singularity (2,): the (serial, parallel) measures at the estimate, as
-    ``ragnar_jax.singularity_measures`` defines them (``hil.loop.singularity_from_state``).
+    ``ragnar_jax.singularity_measures`` defines them (``hil.loop.singularity_from_state``);
+    observer: the encoder check's ``hil.innovation.ObserverState``, on the device; innovation
+    (2, 4): its report, per arm the implied displacement and its bound in counts
+    (``hil.safety.innovation_from_state``); sent: (per mille (4,), delay s) the runner sent
+    after this cycle (``hil.safety.record_sent``), None until it says.
     """
 
     ctrl: ControllerState
@@ -274,6 +282,9 @@ class HilControllerState(NamedTuple):
     fk_residual_m: float
     reference: jax.Array
     singularity: np.ndarray
+    observer: ObserverState | None = None
+    innovation: np.ndarray | None = None
+    sent: tuple[np.ndarray, float] | None = None
 
 
 InitState = Callable[[np.ndarray], HilControllerState]
@@ -294,55 +305,78 @@ def estimate_singularity(params: RobotParams, ar: soa_model.Arms, pose):
     return jnp.stack(singularity_from_blocks(params.geometry, ja, jb))
 
 
-def _packed(pj, ar, theta, state: ControllerState, out):
-    """The cycle's host transfer (12,): tau (4), pose estimate (4), FK residual, 1.0 if the
-    estimate is good, the serial and parallel singularity measures at the estimate."""
+def _packed(pj, ar, theta, state: ControllerState, out, report):
+    """The cycle's host transfer (20,): tau (4), pose estimate (4), FK residual, 1.0 if the
+    estimate is good, the serial and parallel singularity measures at the estimate, the encoder
+    check's report (8: ``hil.innovation.observe``)."""
     flags = jnp.stack([out.fk_residual[0], out.fk_ok[0].astype(theta.dtype)])
-    return jnp.concatenate([out.tau[:, 0], state.pose[:, 0], flags, estimate_singularity(pj, ar, state.pose)])
+    return jnp.concatenate([out.tau[:, 0], state.pose[:, 0], flags, estimate_singularity(pj, ar, state.pose), report])
 
 
-def _requested(pj, ar, config: ControllerConfig, state: ControllerState, theta, out):
+def _requested(pj, ar, config: ControllerConfig, constants, state: ControllerState, observer: ObserverState, theta,
+               out, sent):
     """The cycle's end: the torque request the drives round (their commands are always whole
-    per-mille steps, so `error_feedback` always acts here) and the packed transfer."""
+    per-mille steps, so `error_feedback` always acts here), the encoder check on it and the
+    packed transfer. sent: (per mille (4,), known 0/1, delay s) of the runner's last cycle."""
     state, request = torque_request(pj.drive, config, state, out.tau, True)
-    return state, _packed(pj, ar, theta, state, out._replace(tau=request))
+    observer, report = observe(pj, ar, constants, observer, theta, state.pose, request[:, 0], *sent)
+    return state, observer, _packed(pj, ar, theta, state, out._replace(tau=request), report)
 
 
 def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, config: ControllerConfig,
-               compensated_delay_s: float = 0.0) -> Callable:
+               compensated_delay_s: float = 0.0, observer: ObserverConfig = ObserverConfig()) -> Callable:
     """One control cycle jitted with the model and the gains folded in, once per robot, gains,
-    period and configuration: (state, theta (4,), reference (4, 1)) -> (state, packed (12,))
-    (``_packed``)."""
+    period and configuration: (state, observer, theta (4,), reference (4, 1), sent per mille
+    (4,), sent known, sent delay s) -> (state, observer, packed (20,)) (``_packed``)."""
     key = (params_digest(params), tuple(np.asarray(kp).ravel()), tuple(np.asarray(zeta).ravel()), law, period, config,
-           float(compensated_delay_s))
+           float(compensated_delay_s), observer)
     fn = _CYCLES.get(key)
     if fn is None:
-        def cycle(state: ControllerState, theta, ref):
+        constants = observer_constants(params, period, observer)
+
+        def cycle(state: ControllerState, obs: ObserverState, theta, ref, *sent):
             state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period,
                                         compensated_delay_s)
-            return _requested(pj, ar, config, state, theta, out)
+            return _requested(pj, ar, config, constants, state, obs, theta, out, sent)
 
         fn = _CYCLES[key] = jax.jit(cycle)
     return fn
 
 
 def _tracking_cycle_for(params, pj, ar, mass_home, law: str, period: float, config: ControllerConfig,
-                        compensated_delay_s: float = 0.0) -> Callable:
+                        compensated_delay_s: float = 0.0, observer: ObserverConfig = ObserverConfig()) -> Callable:
     """One tracking cycle jitted with the model folded in, once per robot, law, period and
     configuration; the cycle's reference, reference velocity, feedforward force and gains are
-    arguments, so a schedule never recompiles it: (state, theta (4,), reference, velocity,
-    feedforward, kp, zeta (4, 1) each) -> (state, packed (12,)) (``_packed``)."""
-    key = ("tracking", params_digest(params), law, period, config, float(compensated_delay_s))
+    arguments, so a schedule never recompiles it: (state, observer, theta (4,), reference,
+    velocity, feedforward, kp, zeta (4, 1) each, sent per mille (4,), sent known, sent delay s)
+    -> (state, observer, packed (20,)) (``_packed``)."""
+    key = ("tracking", params_digest(params), law, period, config, float(compensated_delay_s), observer)
     fn = _CYCLES.get(key)
     if fn is None:
-        def cycle(state: ControllerState, theta, ref, ref_velocity, feedforward, kp, zeta):
+        constants = observer_constants(params, period, observer)
+
+        def cycle(state: ControllerState, obs: ObserverState, theta, ref, ref_velocity, feedforward, kp, zeta,
+                  *sent):
             state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period,
                                         compensated_delay_s, reference_velocity=ref_velocity,
                                         feedforward=feedforward)
-            return _requested(pj, ar, config, state, theta, out)
+            return _requested(pj, ar, config, constants, state, obs, theta, out, sent)
 
         fn = _CYCLES[key] = jax.jit(cycle)
     return fn
+
+
+def _sent(state: HilControllerState) -> tuple:
+    """The runner's last command for the observer: (per mille (4,), known 1.0 / 0.0, delay s)."""
+    if state.sent is None:
+        return np.zeros(4), 0.0, 0.0
+    return state.sent[0], 1.0, state.sent[1]
+
+
+def _next(ctrl, observer, packed: np.ndarray, reference) -> HilControllerState:
+    """The state after a cycle from its packed transfer (``_packed``)."""
+    return HilControllerState(ctrl, packed[4:8], float(packed[8]), reference, packed[10:12], observer,
+                              packed[12:20].reshape(2, 4))
 
 
 def start_pose(params: RobotParams, theta0: np.ndarray, guess=None, fk_iterations: int = 15,
@@ -397,7 +431,8 @@ def start_pose(params: RobotParams, theta0: np.ndarray, guess=None, fk_iteration
 
 def make_controller(params: RobotParams, gains: Gains, period_s: float, reference=None,
                     config: ControllerConfig = ControllerConfig(), start_guess=None,
-                    compensated_delay_s: float = 0.0) -> tuple[InitState, ControlStep]:
+                    compensated_delay_s: float = 0.0,
+                    observer: ObserverConfig = ObserverConfig()) -> tuple[InitState, ControlStep]:
     """ragnar_jax's impedance controller as ``(init_state, control_step)`` for ``hil.loop.Runner``.
 
     init_state(theta0 (4,) rad): the pose estimate by forward kinematics, warm-started from
@@ -407,9 +442,11 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
     law's structure as the gains file says.
     control_step(state, theta (4,) rad, t_s) -> (state, tau (4,) N·m requested arm torque); t_s is
     unused (the reference is held). The cycle is jitted with every model constant and gain folded
-    in, once per robot, gains, period and config (later controllers reuse it); the first call
-    compiles it. Raises EstimateLost if FK does not converge, AmbiguousStartPose if the cold
-    start finds two plausible poses.
+    in, once per robot, gains, period, config and observer (later controllers reuse it); the
+    first call compiles it. It runs the encoder check (``hil.innovation``, bandwidths and drive
+    slope from ``observer``) on what the state's ``sent`` says the runner sent. Raises
+    EstimateLost if FK does not converge, AmbiguousStartPose if the cold start finds two
+    plausible poses.
     """
     if not period_s > 0:
         raise ValueError(f"period_s must be positive, got {period_s}")
@@ -423,7 +460,8 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
 
     if not (math.isfinite(compensated_delay_s) and compensated_delay_s >= 0):
         raise ValueError(f"compensated_delay_s must be a delay >= 0 s, got {compensated_delay_s}")
-    cycle_jit = _cycle_for(params, pj, ar, kp, zeta, mass_home, law, period, config, compensated_delay_s)
+    cycle_jit = _cycle_for(params, pj, ar, kp, zeta, mass_home, law, period, config, compensated_delay_s,
+                           observer.check(period))
 
     def init_state(theta0: np.ndarray) -> HilControllerState:
         theta0 = np.asarray(theta0, dtype=np.float64).reshape(4)
@@ -440,12 +478,13 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
         reference = _col(pose if fixed_reference is None else fixed_reference)
         ctrl = controller_init_state(pj, _col(pose), _col(theta0))
         singularity = np.asarray(jnp.stack(rj.singularity_measures(pj, pose)), dtype=np.float64)
-        return HilControllerState(ctrl, pose, residual, reference, singularity)
+        return HilControllerState(ctrl, pose, residual, reference, singularity,
+                                  init_observer(theta0, len(observer.hypotheses)))
 
     def control_step(state: HilControllerState, theta: np.ndarray, t_s: float):
-        ctrl, packed = cycle_jit(state.ctrl, theta, state.reference)
+        ctrl, obs, packed = cycle_jit(state.ctrl, state.observer, theta, state.reference, *_sent(state))
         packed = _checked(np.asarray(packed), theta, t_s, config)
-        return HilControllerState(ctrl, packed[4:8], float(packed[8]), state.reference, packed[10:12]), packed[:4]
+        return _next(ctrl, obs, packed, state.reference), packed[:4]
 
     return init_state, control_step
 
@@ -493,8 +532,8 @@ def check_schedule(schedule: Schedule) -> Schedule:
 
 
 def make_tracking_controller(params: RobotParams, law: str, period_s: float, schedule: Schedule,
-                             config: ControllerConfig = ControllerConfig(),
-                             compensated_delay_s: float = 0.0) -> tuple[InitState, ControlStep]:
+                             config: ControllerConfig = ControllerConfig(), compensated_delay_s: float = 0.0,
+                             observer: ObserverConfig = ObserverConfig()) -> tuple[InitState, ControlStep]:
     """ragnar_jax's impedance controller tracking a streamed reference, as ``(init_state,
     control_step)`` for ``hil.loop.Runner``.
 
@@ -503,7 +542,8 @@ def make_tracking_controller(params: RobotParams, law: str, period_s: float, sch
     ``reference`` is that pose (``hil.loop.reference_from_state``). init_state(theta0): the pose
     estimate by forward kinematics warm-started from the first reference pose (as
     ``make_controller`` with a reference). The cycle is jitted once per robot, law, period and
-    config (the schedule's rows are its arguments); the first call compiles it.
+    config (the schedule's rows are its arguments); the first call compiles it. The encoder check
+    runs in it as in ``make_controller``.
     """
     schedule = check_schedule(schedule)
     if not period_s > 0:
@@ -512,19 +552,21 @@ def make_tracking_controller(params: RobotParams, law: str, period_s: float, sch
         raise ValueError(f"compensated_delay_s must be a delay >= 0 s, got {compensated_delay_s}")
     start = schedule.pose[0]
     init_state, _ = make_controller(params, Gains(schedule.kp[0], schedule.zeta[0], law), period_s,
-                                    reference=start, config=config, compensated_delay_s=compensated_delay_s)
+                                    reference=start, config=config, compensated_delay_s=compensated_delay_s,
+                                    observer=observer)
     params = rj.validate_params(params)
     pj = jax.tree_util.tree_map(jnp.asarray, params)
     ar = soa_model.arms(pj)
     cycle_jit = _tracking_cycle_for(params, pj, ar, home_masses(pj)[:, None], law, float(period_s), config,
-                                    compensated_delay_s)
+                                    compensated_delay_s, observer)
     rows = [tuple(np.ascontiguousarray(a[k].reshape(4, 1)) for a in schedule) for k in range(len(schedule.pose))]
     period = float(period_s)
 
     def control_step(state: HilControllerState, theta: np.ndarray, t_s: float):
         pose, velocity, feedforward, kp, zeta = rows[min(max(int(round(t_s / period)), 0), len(rows) - 1)]
-        ctrl, packed = cycle_jit(state.ctrl, theta, pose, velocity, feedforward, kp, zeta)
+        ctrl, obs, packed = cycle_jit(state.ctrl, state.observer, theta, pose, velocity, feedforward, kp, zeta,
+                                      *_sent(state))
         packed = _checked(np.asarray(packed), theta, t_s, config)
-        return HilControllerState(ctrl, packed[4:8], float(packed[8]), pose, packed[10:12]), packed[:4]
+        return _next(ctrl, obs, packed, pose), packed[:4]
 
     return init_state, control_step

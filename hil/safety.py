@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -59,6 +59,13 @@ class SafetyConfig:
     # A streamed reference (``ragnar hil --plan``): |z_hat - z_ref| beyond this bound on any axis
     # (m, m, m, rad; phi wrapped) trips. None: not checked (a held pose has no tracking error bound).
     tracking_bound: tuple[float, float, float, float] | None = None
+    # The model's check of the encoders (see ModelCheck): an arm whose count stood still for at
+    # least model_still_cycles while the model, the torques sent and the other arms put it more
+    # than model_factor times the quantisation bound away, and at least model_floor_counts, trips
+    # naming the node (model_factor 0: off).
+    model_factor: float = 2.0
+    model_floor_counts: float = 3.0
+    model_still_cycles: int = 3
 
     def __post_init__(self) -> None:
         if not 0 < self.torque_limit_permille <= 0x7FFF:
@@ -85,6 +92,13 @@ class SafetyConfig:
         if self.tracking_bound is not None and not (
                 len(self.tracking_bound) == 4 and all(math.isfinite(b) and b > 0 for b in self.tracking_bound)):
             raise ValueError(f"tracking_bound must be 4 bounds > 0 (x, y, z m, phi rad), got {self.tracking_bound}")
+        if not (math.isfinite(self.model_factor) and (self.model_factor == 0 or self.model_factor >= 1)):
+            raise ValueError(f"model_factor must be 0 (off) or a factor >= 1 on the quantisation bound, got "
+                             f"{self.model_factor}")
+        floor_ok = math.isfinite(self.model_floor_counts) and self.model_floor_counts >= 0
+        if self.model_still_cycles < 1 or not floor_ok:
+            raise ValueError(f"model_still_cycles must be >= 1 and model_floor_counts a count >= 0, got "
+                             f"{self.model_still_cycles} and {self.model_floor_counts}")
         if self.delay_window_cycles < 1 or not self.delay_warn_s > 0:
             raise ValueError(f"delay_window_cycles must be >= 1 and delay_warn_s > 0, got {self.delay_window_cycles} "
                              f"and {self.delay_warn_s}")
@@ -339,6 +353,69 @@ class StuckEncoderMonitor:
         return None
 
 
+@dataclass
+class ModelCheck:
+    """An encoder the model disagrees with (``hil.innovation``): the controller's observer reports
+    per arm the displacement (counts) the torques sent and the other arms' motion imply if that
+    encoder alone were wrong, and its quantisation bound (counts). An arm whose fresh count stood
+    still for at least ``still_cycles`` and whose implied displacement exceeds ``factor`` times
+    its bound, and ``floor`` counts (for what the model gets wrong), trips, naming the node; of
+    several, the one still the longest. Only a still arm is named: the signature of a frozen
+    encoder is a count that stays while the model says the arm left it."""
+
+    node_ids: tuple[int, ...]
+    factor: float
+    still_cycles: int
+    floor: float = 0.0
+    still: list[int] = field(init=False)  # per arm: cycles on its present count
+    last: list[int] | None = None
+
+    def __post_init__(self) -> None:
+        self.still = [0] * len(self.node_ids)
+
+    def observe(self, counts: np.ndarray, fresh: np.ndarray) -> None:
+        """Each cycle's counts; a missing TPDO (the TPDO monitor's) starts the count afresh."""
+        counts = [int(c) for c in _values(counts)]
+        if self.last is None:
+            self.last = counts
+            return
+        self.still = [n + 1 if f and c == o else 0
+                      for n, f, c, o in zip(self.still, _values(fresh), counts, self.last)]
+        self.last = counts
+
+    def check(self, innovation) -> str | None:
+        """innovation (2, 4): implied displacements and their bounds (counts), or None (not checked)."""
+        if innovation is None:
+            return None
+        displacement, bound = (row.tolist() for row in np.asarray(innovation, dtype=np.float64).reshape(2, 4))
+        limits = [max(self.factor * b, self.floor) for b in bound]
+        beyond = [i for i, (d, limit, n) in enumerate(zip(displacement, limits, self.still))
+                  if n >= self.still_cycles and not abs(d) <= limit]
+        if not beyond:
+            return None
+        i = max(beyond, key=lambda j: self.still[j])
+        return (f"node {self.node_ids[i]}: encoder disagrees with the model: its count stood still for "
+                f"{self.still[i]} cycles while the torques sent and the other arms' motion put the arm "
+                f"{displacement[i]:+.1f} counts away (limit {limits[i]:.1f}: {self.factor:g} x the quantisation bound "
+                f"{bound[i]:.1f}, at least {self.floor:g})")
+
+
+def innovation_from_state(ctrl_state: Any) -> np.ndarray | None:
+    """The model check's report (2, 4): per arm the implied displacement and its quantisation
+    bound (counts), field or key ``innovation`` (hil.model's HilControllerState), else None."""
+    value = ctrl_state.get("innovation") if isinstance(ctrl_state, dict) else getattr(ctrl_state, "innovation", None)
+    return None if value is None else np.asarray(value, dtype=np.float64).reshape(2, 4)
+
+
+def record_sent(ctrl_state: Any, torque_permille: np.ndarray, delay_s: float) -> Any:
+    """The controller state told what the runner sent this cycle (per mille (4,)) and when (s
+    after SYNC; 0 in lockstep), which the model check predicts the arms under: a state with a
+    ``sent`` field (hil.model's) keeps it for its next cycle; any other is returned as it is."""
+    if hasattr(ctrl_state, "_replace") and "sent" in getattr(ctrl_state, "_fields", ()):
+        return ctrl_state._replace(sent=(np.asarray(torque_permille, dtype=np.float64).reshape(4), float(delay_s)))
+    return ctrl_state
+
+
 class DelayMonitor:
     """The delay the loop has (s per cycle, SYNC to the torque's RPDO) against the verified range.
 
@@ -432,10 +509,14 @@ class Safety:
         self.warnings: list[str] = []
         self.delay = DelayMonitor(config.delay_range_s, config.compensated_delay_s, config.delay_window_cycles,
                                   config.delay_warn_s, self.warnings) if timed else None
+        # the model predicts the robot under the torques sent: not in a dry run, which sends none
+        modelled = config.model_factor > 0 and expected_state == OPERATION_ENABLED
+        self.model = (ModelCheck(self.node_ids, config.model_factor, config.model_still_cycles,
+                                 config.model_floor_counts) if modelled else None)
         self.checks_off = tuple(
             name for name, on in (("watchdog", paced), ("heartbeat", heartbeat), ("workspace", config.workspace is not None),
                                   ("statusword age", statusword_max_age_s is not None),
-                                  ("singularity margins", singular), ("delay", timed))
+                                  ("singularity margins", singular), ("delay", timed), ("model check", modelled))
             if not on
         )
 
@@ -446,6 +527,8 @@ class Safety:
         """``snap`` is a ``feedback.Snapshot``."""
         if snap.malformed:
             return f"malformed frame: {snap.malformed[0]}"
+        if self.model is not None:
+            self.model.observe(snap.counts, snap.fresh)
         for reason in (
             check_emcy(snap.emcy),
             check_statusword(self.node_ids, snap.statusword, self.expected_state),
@@ -485,6 +568,11 @@ class Safety:
         if singularity is None:
             return "singularity margins are set but the controller state exposes no singularity measures"
         return check_singularity(singularity, cfg.serial_margin, cfg.parallel_margin, pose)
+
+    def check_model(self, innovation) -> str | None:
+        """The model's check of the encoders on the controller's report (2, 4) (``ModelCheck``);
+        None (no report, or the check off) checks nothing."""
+        return self.model.check(innovation) if self.model is not None else None
 
     def check_delay(self, delay_s: float, cycle: int) -> str | None:
         return self.delay.check(delay_s, cycle) if self.delay is not None else None

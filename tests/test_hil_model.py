@@ -240,8 +240,9 @@ def _lockstep_run(params, tmp_path, pose, setup, n_cycles, init_state, control_s
 
 def test_a_frozen_encoder_trips_within_a_few_cycles_naming_the_node(params, tmp_path):
     """A 3 N x step, node 2's position frozen at cycle 100 while its arm moves at 3-4 counts a
-    cycle: the stuck-encoder check trips within a few cycles (without it the
-    estimate runs off until it leaves the workspace box); the same motion unfrozen runs clean."""
+    cycle: the stuck-encoder check alone (the model's check off) trips within a few cycles
+    (without either the estimate runs off until it leaves the workspace box); the model's check,
+    on by default, names node 2 no later; the same motion unfrozen runs clean."""
     def setup(frozen):
         def apply(robot):
             robot.set_wrench(np.array([3.0, 0.0, 0.0, 0.0]), at_cycle=50)
@@ -251,9 +252,12 @@ def test_a_frozen_encoder_trips_within_a_few_cycles_naming_the_node(params, tmp_
 
     stiff = Gains(np.array([30.0, 20.0, 10.0, 0.1]), np.full(4, 0.69), "scheduled")
     controller = make_controller(params, stiff, PERIOD, reference=HOME)
-    report, states, _ = _lockstep_run(params, tmp_path, HOME, setup(True), 400, *controller)
+    report, states, _ = _lockstep_run(params, tmp_path, HOME, setup(True), 400, *controller, model_factor=0.0)
     assert report.trip.startswith("node 2: encoder stuck: position unchanged for"), report.trip
     assert 100 <= report.cycles <= 106 and set(states) == {"READY TO SWITCH ON"}, (report.cycles, report.trip)
+    modelled, states, _ = _lockstep_run(params, tmp_path, HOME, setup(True), 400, *controller)
+    assert modelled.trip.startswith("node 2: encoder"), modelled.trip
+    assert 100 <= modelled.cycles <= report.cycles and set(states) == {"READY TO SWITCH ON"}, modelled.summary()
     healthy, states, _ = _lockstep_run(params, tmp_path, HOME, setup(False), 400, *controller)
     assert healthy.clean and healthy.cycles == 400, healthy.summary()  # the same motion, no false trip
 

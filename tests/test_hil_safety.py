@@ -9,6 +9,7 @@ from hil.feedback import Snapshot
 from hil.safety import (
     DelayMonitor,
     EncoderJumpMonitor,
+    ModelCheck,
     Safety,
     StuckEncoderMonitor,
     SafetyConfig,
@@ -273,3 +274,67 @@ def test_config_validation():
         SafetyConfig(parallel_margin=-0.1)
     with pytest.raises(ValueError, match="delay_range_s must be"):
         SafetyConfig(delay_range_s=(0.02, 0.0))
+    with pytest.raises(ValueError, match="model_factor must be 0 \\(off\\) or a factor >= 1"):
+        SafetyConfig(model_factor=0.5)
+    with pytest.raises(ValueError, match="model_still_cycles must be >= 1 and model_floor_counts a count >= 0"):
+        SafetyConfig(model_floor_counts=-1.0)
+
+
+def _report(displacement, bound):
+    return np.array([displacement, bound], dtype=np.float64)
+
+
+def test_the_model_check_names_a_still_arm_the_model_puts_beyond_its_limit():
+    check = ModelCheck(NODES, factor=2.0, still_cycles=3, floor=3.0)
+    fresh = np.ones(4, bool)
+    bound = [1.6, 2.6, 2.6, 1.6]  # limits 3.2 (the floor 3 below it), 5.2, 5.2, 3.2
+    moving = np.array([100, 200, 300, 400])
+    for k in range(4):  # every arm moving: whatever the model says, no arm stood still
+        check.observe(moving + k, fresh)
+        assert check.check(_report([9.0, 9.0, 9.0, 9.0], bound)) is None
+    frozen = moving + 3
+    for k in range(1, 3):  # node 2 still for 1, then 2 cycles: not yet still_cycles
+        check.observe(frozen + np.array([k, 0, -k, k]), fresh)
+        assert check.check(_report([0.0, 9.0, 0.0, 0.0], bound)) is None
+    check.observe(frozen + np.array([3, 0, -3, 3]), fresh)
+    assert check.check(_report([0.0, 5.2, 0.0, 0.0], bound)) is None  # at the limit, not beyond
+    assert check.check(_report([0.0, -5.3, 0.0, 0.0], bound)) == (
+        "node 2: encoder disagrees with the model: its count stood still for 3 cycles while the torques sent and the "
+        "other arms' motion put the arm -5.3 counts away (limit 5.2: 2 x the quantisation bound 2.6, at least 3)")
+    assert check.check(_report([9.0, 0.0, 0.0, 0.0], bound)) is None  # arm 1 beyond, but it moved
+    assert check.check(_report([0.0, np.nan, 0.0, 0.0], bound)).startswith("node 2: encoder disagrees")  # unusable
+    assert check.check(None) is None  # a controller without the report: nothing to check
+    tight = ModelCheck(NODES, factor=2.0, still_cycles=1, floor=3.0)
+    tight.observe(moving, fresh)
+    tight.observe(moving, fresh)  # all four still one cycle
+    assert tight.check(_report([0.0, 0.0, 0.0, 2.9], [0.5] * 4)) is None  # 2 x 0.5 is below the floor 3
+    beyond = tight.check(_report([0.0, 0.0, 0.0, 3.1], [0.5] * 4))
+    assert "limit 3.0: 2 x the quantisation bound 0.5, at least 3" in beyond
+
+
+def test_the_model_check_names_the_arm_still_the_longest_and_restarts_on_a_missing_tpdo():
+    check = ModelCheck(NODES, factor=2.0, still_cycles=3)
+    fresh = np.ones(4, bool)
+    counts = np.array([100, 200, 300, 400])
+    check.observe(counts, fresh)
+    for k in range(1, 6):  # node 3 still from the start, node 2 from cycle 2
+        check.observe(counts + np.array([k, min(k, 2), 0, k]), fresh)
+    assert check.still == [0, 3, 5, 0]
+    assert check.check(_report([0.0, 9.0, -9.0, 0.0], [1.0] * 4)).startswith("node 3: encoder disagrees")
+    check.observe(counts + np.array([6, 2, 0, 6]), np.array([True, True, False, True]))  # node 3's TPDO missing
+    assert check.still == [0, 4, 0, 0]
+    assert check.check(_report([0.0, 9.0, -9.0, 0.0], [1.0] * 4)).startswith("node 2: encoder disagrees")
+
+
+def test_the_model_check_is_on_by_default_and_off_in_a_dry_run_or_at_factor_0():
+    assert "model check" not in Safety(SafetyConfig(), NODES, 1e-3, DriveUnits()).checks_off
+    dry = Safety(SafetyConfig(), NODES, 1e-3, DriveUnits(), expected_state="SWITCHED ON")  # no torque is sent
+    off = Safety(SafetyConfig(model_factor=0.0), NODES, 1e-3, DriveUnits())
+    for safety in (dry, off):
+        assert "model check" in safety.checks_off
+        safety.check_feedback(_snapshot())
+        assert safety.check_model(_report([99.0] * 4, [1.0] * 4)) is None
+    on = Safety(SafetyConfig(), NODES, 1e-3, DriveUnits(), paced=False)
+    for _ in range(4):  # the counts go through check_feedback, the report through check_model
+        assert on.check_feedback(_snapshot()) is None
+    assert on.check_model(_report([0.0, 6.0, 0.0, 0.0], [2.6] * 4)).startswith("node 2: encoder disagrees")
