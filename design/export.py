@@ -56,7 +56,7 @@ def _meta_line(key: str, value) -> str:
 def signals_csv(path) -> tuple[str, int, int]:
     """The CSV text of a signal log and its (rows, columns). The log is checked as
     `ragnar_jax.io.load_signals` checks it (ValueError naming the file and the problem)."""
-    sig = load_signals(path)
+    sig = load_signals(path, for_identification=False)  # a log is shown as it is
     with np.load(path, allow_pickle=False) as npz:
         data = {key: npz[key] for key in npz.files}
     n = len(sig.t_s)

@@ -384,7 +384,7 @@ def metrics_on_sets(params, gains: Gains, sets, spec: TuneSpec,
         sl = slice(start, start + len(sset.axis))
         start = sl.stop
         part = traj._replace(**{k: v[sl] for k, v in traj._asdict().items() if k != "t"})
-        out.append(_summary(params, gains, sset, spec, part))
+        out.append(summarise(params, gains, sset, spec, part))
     return out
 
 
@@ -396,7 +396,7 @@ def _sweep_of(sets) -> tuple:
     return scn, math.ceil(n / math.ceil(n / 4096))
 
 
-def _summary(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec, traj) -> dict:
+def summarise(params, gains: Gains, sset: ScenarioSet, spec: TuneSpec, traj) -> dict:
     os, final_err, torque, div = scenario_metrics(params, traj, sset.scenarios.start_pose,
                                                   sset.axis, sset.step, gains.kp, xp=np)
     target = np.asarray(spec.target_overshoot)[sset.axis]
@@ -636,7 +636,7 @@ def worst_of_cases(params, gains: Gains, spec: TuneSpec, layout: ScenarioSet, pa
     trajs = [m["trajectory"] for m, _ in parts]
     take = lambda f: np.concatenate([np.asarray(getattr(t, f)) for t in trajs])[picked]  # noqa
     traj = trajs[0]._replace(**{f: take(f) for f in trajs[0]._fields if f != "t"})
-    out = _summary(params, gains, layout, spec, traj)
+    out = summarise(params, gains, layout, spec, traj)
     out["peak_torque_over_limit"] = max(m["peak_torque_over_limit"] for m, _ in parts)
     out["runs"] = len(key)
     return out

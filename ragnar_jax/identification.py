@@ -1,6 +1,6 @@
 """Model side of parameter identification: pure functions of frozen pytrees, no file I/O.
 
-The inverse dynamics of MODEL.md section 4 solved for the arm torques,
+The inverse dynamics of docs/model.md#dynamics solved for the arm torques,
 
     tau = J^T (M(z) z_ddot + h(z, z_dot) + g(z)) + f(theta_dot),   J^T = J_b J_a^-T,
 
@@ -141,7 +141,7 @@ def per_arm_mass_torques(params: RobotParams, pose, pose_dot, pose_ddot):
     """Arm torques (N, 4, 8) N m per kg of each arm's proximal link (columns 0-3: its mass at
     (a_i + B_i) / 2 and its share m_p l_p^2 / 4 of the arm's inertia about the motor axis) and
     distal rod (columns 4-7: a point mass at (B_i + C_i) / 2), at the samples (N, 4) of pose
-    and its derivatives: the bodies of MODEL.md section 4 one at a time, by automatic
+    and its derivatives: the bodies of docs/model.md#dynamics one at a time, by automatic
     differentiation of their positions. A proximal link loads its own arm only
     (tau_i = m (l_p^2 / 4 theta_i'' + g / 2 dB_z/dtheta_i)); a rod gives J^T of
     J_c^T (c'' + g e_z). Their sums over the arms are the columns of `proximal_mass` and

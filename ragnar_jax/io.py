@@ -1,7 +1,7 @@
 """The only bridge to files: robot parameter files, gains files, plan files, excitation specs,
 signal logs and `read_toml` for other TOML inputs (the tuning spec of `design.spec`).
 
-A parameter file overrides any subset of the defaults of MODEL.md:
+A parameter file overrides any subset of the defaults of the built-in robot (docs/model.md):
 
     schema = "ragnar-params/1"
     [geometry]
@@ -609,7 +609,7 @@ def save_signals(path, arrays: dict, meta: dict) -> None:
     write_atomic(path, buf.getvalue())
 
 
-def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
+def load_signals(path, drive=None, n_drives: int = 4, for_identification: bool = True) -> Signals:
     """Read and validate a HIL signal log (NPZ). Refuses, with a ValueError that names the
     file and the problem: an unreadable or truncated file, missing keys, wrong shapes or
     number of drives, too few cycles, non-finite or non-monotonic time, non-finite angles or
@@ -617,7 +617,8 @@ def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
     `drive` (a ragnar_jax Drive) is given, drive units other than its own. Fields that can
     contradict each other are checked against each other (`_check_consistent`): the steps of
     t_s against meta period_s, the per-mille torques against tau_cmd_nm and the torque limit,
-    delay_s against the cycle."""
+    delay_s against the cycle. With for_identification False (a log read to be shown or
+    exported) only the structure is checked: shapes, keys and finite, increasing time."""
     source = str(path)
     try:
         with np.load(path, allow_pickle=False) as npz:
@@ -635,7 +636,7 @@ def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
     if t.ndim != 1 or not np.issubdtype(t.dtype, np.number):
         raise ValueError(f"{source}: t_s must be a 1-d array of seconds, got shape {t.shape}")
     n = t.shape[0]
-    if n < 10:
+    if n < 10 and for_identification:
         raise ValueError(f"{source}: only {n} cycles logged; too few to identify anything")
     for key in SIGNAL_KEYS[1:]:
         arr = np.asarray(data[key])
@@ -667,7 +668,7 @@ def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
         raise ValueError(f"{source}: late has shape {late.shape}, expected ({n},)")
     late = late.astype(bool)
     meta = {key[5:]: data[key] for key in data if key.startswith("meta_")}
-    if bool(np.asarray(meta.get("dry_run", False))):
+    if bool(np.asarray(meta.get("dry_run", False))) and for_identification:
         raise ValueError(f"{source}: a dry run (zero torque was sent); nothing to identify")
     units = {"counts_per_rev": "counts_per_rev", "belt_ratio": "belt_ratio",
              "rated_torque_nm": "rated_torque"}
@@ -692,7 +693,8 @@ def load_signals(path, drive=None, n_drives: int = 4) -> Signals:
                              f"from the counts): mismatched drive units or a corrupt log")
     delay = np.asarray(data.get("delay_s", np.full(n, np.nan)), dtype=np.float64)
     tau_cmd = np.asarray(data["tau_cmd_nm"], dtype=np.float64)
-    _check_consistent(source, t, permille, tau_cmd, delay, late, meta, drive)
+    if for_identification:
+        _check_consistent(source, t, permille, tau_cmd, delay, late, meta, drive)
     return Signals(source, file_sha256(path), t.astype(np.float64),
                    np.asarray(data["counts"]), theta, tau_cmd, permille,
                    np.asarray(data["tpdo_fresh"], dtype=bool),

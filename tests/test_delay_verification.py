@@ -169,7 +169,7 @@ def test_deployed_figures_are_each_rows_worst_case(params):
     import jax
 
     from design.spec import TuneSpec
-    from design.tune import _summary, scenario_set, worst_of_cases
+    from design.tune import scenario_set, summarise, worst_of_cases
     from ragnar_jax.simulate import Trajectory
 
     spec = TuneSpec(axes=(0,), delays_s=(0.0, 0.01))
@@ -193,7 +193,7 @@ def test_deployed_figures_are_each_rows_worst_case(params):
                                                              lay.scenarios),
                             axis=lay.axis[rows], step=lay.step[rows],
                             pose_index=lay.pose_index[rows], delay=lay.delay[rows])
-        return _summary(params, gains, part, spec, traj), rows
+        return summarise(params, gains, part, spec, traj), rows
 
     exact = runs([0.05, 0.06, 0.04, 0.05], [False] * 4, [0, 1, 2, 3])
     plus = runs([0.08, 0.03], [False, False], [0, 2])

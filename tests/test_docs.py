@@ -145,7 +145,7 @@ def test_gains_file_keys_are_documented(params):
                    peak_torque_over_limit=0.0)
     gf = gains_file(params, TuneSpec(), Gains(np.full(4, 20.0), np.full(4, 0.7), "scheduled"), figures,
                     (0.0, 0.01), "ragnar tune", ideal=figures, mismatch=figures,
-                    smallest_load=np.array([0.1, 0.1, 0.1, 0.01]))
+                    smallest_load=np.array([0.1, 0.1, 0.1, 0.01]), exact=figures)
     assert_same("Gains files", flat_keys(gains_file_to_dict(gf)))
 
 

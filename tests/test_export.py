@@ -57,7 +57,9 @@ def test_a_signal_log_round_trips_through_csv(params, tmp_path, capsys):
                  "pose_x_m", "pose_y_m", "pose_z_m", "pose_phi_rad", "reference_phi_rad",
                  "singularity_serial", "singularity_parallel", "late"):
         assert want in names, want
-    assert len(names) == 6 + 7 * 4 + 4 + 4 + 2 + 1 and len(table) == 40
+    # one column per value of every per-cycle array the log holds
+    width = sum(int(np.prod(np.shape(v)[1:], dtype=int)) for v in arrays.values())
+    assert len(names) == width and len(table) == 40
     assert capsys.readouterr().out == f"wrote {out}: 40 cycles x {len(names)} columns\n"
     for key, arr in arrays.items():
         cols = arr[:, None] if arr.ndim == 1 else arr
