@@ -322,11 +322,29 @@ def _check_edited(path: str, edited, tool: str, force: bool) -> None:
               file=sys.stderr)
 
 
+def run_estimate(args: argparse.Namespace, gf):
+    """The ``ragnar_jax.delay.DelayEstimate`` the runner compensates (the file says
+    compensated_delay = "measured"), or None: the fixed compensated delay (an older file, a
+    "fixed" one, --compensated-delay-ms, --excite, or --plan, whose reference timing is streamed
+    for the file's compensated_delay_s)."""
+    if args.compensated_delay_ms is not None or args.excite is not None or args.plan is not None:
+        return None
+    return getattr(gf, "delay_estimate", None)
+
+
 def run_controller(args: argparse.Namespace, gf):
     """(ControllerConfig, compensated delay s, differences) the run executes: the gains file's,
-    with the overrides; ``differences`` says, per override, how the run differs from the file."""
+    with the overrides; ``differences`` says, per override, how the run differs from the file.
+    The compensated delay is the fixed tau_c, or with a measured estimate (``run_estimate``)
+    the prior its estimator starts from."""
     controller, compensated = gf.controller, float(gf.compensated_delay_s)
     differences = []
+    source = args.plan_file if args.plan is not None else gf
+    measured = args.excite is None and getattr(source, "delay_estimate", None) is not None
+    if measured and args.plan is not None and args.compensated_delay_ms is None:
+        differences.append(f"the plan's reference timing compensates the fixed {1e3 * compensated:g} ms, not the "
+                           "runner's estimate of the delay it measures (the plan file says compensated_delay = "
+                           "\"measured\"; a streamed plan runs a fixed delay)")
     low_pass = lambda hz: "off" if hz is None else f"{hz:g} Hz"  # noqa: E731
     if args.velocity_cutoff_hz is not None:
         cutoff = args.velocity_cutoff_hz or None
@@ -336,17 +354,26 @@ def run_controller(args: argparse.Namespace, gf):
         controller = controller.replace(cutoff_hz=cutoff)
     if args.compensated_delay_ms is not None:
         override = args.compensated_delay_ms / 1e3
-        if override != compensated:
+        if measured:
+            differences.append(f"a fixed compensated delay {args.compensated_delay_ms:g} ms instead of the runner's "
+                               "estimate of the delay it measures, as the file says (--compensated-delay-ms)")
+        elif override != compensated:
             differences.append(f"compensated delay {args.compensated_delay_ms:g} ms instead of the file's "
                                f"{1e3 * compensated:g} ms (--compensated-delay-ms)")
         compensated = override
     return controller, compensated, differences
 
 
-def describe_controller(controller, compensated_s: float) -> str:
-    """The controller as the start line says it."""
+def describe_controller(controller, compensated_s: float, estimate=None, delays_s=()) -> str:
+    """The controller as the start line says it; ``estimate`` (a DelayEstimate): the runner
+    compensates the delay it measures, from ``compensated_s``, clamped to ``delays_s``."""
     low_pass = "off" if controller.cutoff_hz is None else f"{controller.cutoff_hz:g} Hz"
-    return (f"controller {controller.structure}, compensated delay {1e3 * compensated_s:g} ms, velocity "
+    delay = f"compensated delay {1e3 * compensated_s:g} ms" if estimate is None else (
+        f"compensated delay measured (the median of the last {estimate.window_cycles} SYNC-to-torque delays plus "
+        f"the unseen {1e3 * estimate.unseen_delay_s:g} ms it cannot see, clamped to [{1e3 * min(delays_s):g}, "
+        f"{1e3 * max(delays_s):g}] ms, at most {1e3 * estimate.slew_rate:g} ms per s; from {1e3 * compensated_s:g} ms; "
+        f"verified with an estimate error of {1e3 * estimate.error_s:g} ms)")
+    return (f"controller {controller.structure}, {delay}, velocity "
             f"{controller.velocity}, low-pass {low_pass}, {controller.fk_iterations} FK iterations"
             + (", the --params model's friction compensated" if controller.friction_compensation else "")
             + (", torque rounded with error feedback" if controller.torque_rounding == "error_feedback" else ""))
@@ -377,6 +404,7 @@ def runner_config(args: argparse.Namespace, params, gf):
     if lockstep:  # not paced, so wall-clock limits only detect a hang: the machine's load must not trip them
         drive = dataclasses.replace(drive, **LOCKSTEP_DRIVE_TIMES)
     _, compensated, _ = run_controller(args, gf)
+    estimate = run_estimate(args, gf)
     try:
         config = RunnerConfig(
             node_ids=tuple(args.node_ids), period_s=args.period_s,
@@ -388,7 +416,9 @@ def runner_config(args: argparse.Namespace, params, gf):
                                 delay_range_s=(float(min(gf.delays_s)), float(max(gf.delays_s))),
                                 compensated_delay_s=compensated, tracking_bound=_tracking_bound(args)[0]),
             can_log=args.log, signal_log=args.signals,
-            spin_s=args.period_s if args.busy_wait else RunnerConfig.spin_s)
+            spin_s=args.period_s if args.busy_wait else RunnerConfig.spin_s,
+            delay_estimator=None if estimate is None else estimate.config(args.period_s, gf.delays_s),
+            delay_prior_s=compensated)
         config.check()
     except (ConfigError, ValueError) as err:
         raise Refused(str(err)) from None
@@ -689,7 +719,7 @@ def _run(args: argparse.Namespace, argv=()) -> int:
                 f"excitation {args.excite} ({spec.duration_s:g} s multi-sine)") + " ("
     print(f"ragnar hil: {what} kp {np.asarray(gf.gains.kp).tolist()}, zeta "
           f"{np.asarray(gf.gains.zeta).tolist()}, {law} law) on {source}; "
-          f"{describe_controller(controller, compensated)}; "
+          f"{describe_controller(controller, compensated, run_estimate(args, gf), gf.delays_s)}; "
           f"period {1e3 * period_s:g} ms, {args.duration:g} s; torque limit {config.safety.torque_limit_permille} per "
           f"mille; RPDO {args.rpdo}" + (", dry run" if args.dry_run else ""), flush=True)
     safety = config.safety

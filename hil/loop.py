@@ -29,8 +29,10 @@ when that pose is already below the singularity margins. Time is read from the i
 4. safety checks on the feedback (EMCY, statusword, missing TPDOs, encoder jump, heartbeat);
 5. control_step, torque clamp (units), pose check;
 6. send the 4 RPDOs (zero torque in a dry run); the delay (SYNC to those RPDOs: how old the
-   encoder sample is when its torque goes out) to the delay check (paced runs); log the cycle;
-   write the frames logged so far.
+   encoder sample is when its torque goes out) to the delay check (paced runs) and, with
+   ``RunnerConfig.delay_estimator`` (a file that says compensated_delay = "measured"), to the
+   runner's estimate of the loop delay (``ragnar_jax.delay``), which becomes the tau_c of the
+   next cycle's control step (``on_delay``); log the cycle; write the frames logged so far.
 A late cycle, one that started more than ``late_after_s`` behind its schedule (a stall shorter
 than the watchdog) or whose TPDOs were not all in by the deadline, still runs every check and
 the controller (its memory follows every sample), but sends again the last torque that passed
@@ -60,6 +62,8 @@ from typing import Any, Callable, Mapping
 
 import can
 import numpy as np
+
+from ragnar_jax.delay import DelayEstimator, EstimatorConfig
 
 from hil.bustime import BusTime, bus_time, pdo_cycle_payloads
 from hil.cia402 import OPERATION_ENABLED, SWITCHED_ON
@@ -97,6 +101,14 @@ class SystemClock:
         if remaining > spin_s:
             time.sleep(remaining - spin_s)
         spin_until(t_s)
+
+
+def compensate_delay(ctrl_state: Any, tau_c_s: float) -> Any:
+    """The controller state with the delay its next step compensates: a state with a
+    ``compensated_delay_s`` field (hil.model's) gets ``tau_c_s``; any other is returned as it is."""
+    if hasattr(ctrl_state, "_replace") and "compensated_delay_s" in getattr(ctrl_state, "_fields", ()):
+        return ctrl_state._replace(compensated_delay_s=float(tau_c_s))
+    return ctrl_state
 
 
 def pose_from_state(ctrl_state: Any) -> np.ndarray | None:
@@ -154,6 +166,10 @@ class RunnerConfig:
     # where the run came from (input files, digests, command line), saved as the signal log's meta_* keys beside
     # the runner's own (RUNNER_META_KEYS); values are numbers, strings or arrays of them (no pickled objects)
     signal_meta: Mapping[str, Any] = field(default_factory=dict)
+    # the runner compensates its estimate of the delay it measures (ragnar_jax.delay), from the
+    # prior delay_prior_s; None: the controller's own fixed tau_c
+    delay_estimator: EstimatorConfig | None = None
+    delay_prior_s: float = 0.0
 
     @property
     def late_threshold_s(self) -> float:
@@ -180,6 +196,14 @@ class RunnerConfig:
                 f"software torque limit {self.safety.torque_limit_permille} per mille exceeds the drive "
                 f"limit 0x6072 = {self.drive.max_torque_permille}"
             )
+        if self.delay_estimator is not None:
+            try:
+                self.delay_estimator.check()
+            except ValueError as err:
+                raise ConfigError(str(err)) from None
+            if self.delay_estimator.period_s != self.period_s:
+                raise ConfigError(f"the delay estimator's period {self.delay_estimator.period_s} s is not the loop's "
+                                  f"{self.period_s} s")
         for key, value in self.signal_meta.items():
             if key in RUNNER_META_KEYS or not (isinstance(key, str) and key.isidentifier()):
                 raise ConfigError(f"signal_meta key {key!r} must be a name other than the runner's own "
@@ -220,6 +244,9 @@ class RunReport:
     tpdo_wait_max_s: float = float("nan")
     compensated_delay_s: float | None = None
     delay_range_s: tuple[float, float] | None = None
+    # measured: the runner's estimate (tau_c) over the run, (median, min, max) s, and the unseen delay it adds
+    estimate_s: tuple[float, float, float] | None = None
+    unseen_delay_s: float | None = None
     warnings: list[str] = field(default_factory=list)
     trip: str | None = None
     error: str | None = None
@@ -246,7 +273,12 @@ class RunReport:
             f"compute p99 {ms * self.compute_p99_s:.3f} ms, max {ms * self.compute_max_s:.3f} ms",
             f"delay (SYNC to torque RPDO) median {ms * self.delay_median_s:.3f} ms, p99 {ms * self.delay_p99_s:.3f} "
             f"ms, max {ms * self.delay_max_s:.3f} ms"
-            + ("" if self.compensated_delay_s is None else f"; compensated {ms * self.compensated_delay_s:g} ms")
+            + ("" if self.compensated_delay_s is None or self.unseen_delay_s is not None
+               else f"; compensated {ms * self.compensated_delay_s:g} ms")
+            + ("" if self.estimate_s is None else
+               f"; compensated: the measured delay + the unseen {ms * self.unseen_delay_s:g} ms, estimate median "
+               f"{ms * self.estimate_s[0]:.3f} ms, [{ms * self.estimate_s[1]:.3f}, {ms * self.estimate_s[2]:.3f}] ms "
+               "over the run")
             + ("" if self.delay_range_s is None else
                f"; verified [{ms * self.delay_range_s[0]:g}, {ms * self.delay_range_s[1]:g}] ms"),
             f"SYNC to all TPDOs in median {ms * self.tpdo_wait_median_s:.3f} ms, p99 {ms * self.tpdo_wait_p99_s:.3f} "
@@ -311,6 +343,7 @@ class SignalLog:
             "tpdo_wait_s": z(),
             "compute_s": z(),
             "delay_s": z(),
+            "compensated_delay_s": z(),  # the tau_c this cycle's control step ran with (measured; nan: fixed)
             "counts": z(n_drives, dtype=np.int64, fill=0),
             "velocity_raw": z(n_drives, dtype=np.int64, fill=0),
             "theta": z(n_drives),
@@ -446,7 +479,8 @@ class Runner:
     def __init__(self, bus: can.BusABC, config: RunnerConfig, control_step: ControlStep, init_state: InitState,
                  pose_of: PoseOf = pose_from_state, clock: SystemClock | None = None,
                  singularity_of: PoseOf = singularity_from_state, reference_of: PoseOf | None = None,
-                 innovation_of: PoseOf | None = None, on_sent: Callable[[Any, np.ndarray, float], Any] | None = None):
+                 innovation_of: PoseOf | None = None, on_sent: Callable[[Any, np.ndarray, float], Any] | None = None,
+                 on_delay: Callable[[Any, float], Any] = compensate_delay):
         """innovation_of reads the model's check of the encoders from the controller state (default
         ``hil.safety.innovation_from_state``); on_sent(state, per mille (4,), delay s) -> state
         tells it what was sent each cycle and when after SYNC, 0 in lockstep (default
@@ -462,6 +496,7 @@ class Runner:
         self.singularity_of, self.reference_of = singularity_of, reference_of
         self.innovation_of = innovation_from_state if innovation_of is None else innovation_of
         self.on_sent = record_sent if on_sent is None else on_sent
+        self.on_delay = on_delay  # (state, tau_c s) -> state: the next step compensates tau_c
         self.clock = SystemClock() if clock is None else clock
 
     def run(self, duration_s: float) -> RunReport:
@@ -474,7 +509,8 @@ class Runner:
         if n_cycles < 1:
             raise ConfigError(f"duration {duration_s} s is shorter than one period {cfg.period_s} s")
         report = RunReport(bus_time=self.bus_time, compensated_delay_s=cfg.safety.compensated_delay_s,
-                           delay_range_s=cfg.safety.delay_range_s)
+                           delay_range_s=cfg.safety.delay_range_s,
+                           unseen_delay_s=None if cfg.delay_estimator is None else cfg.delay_estimator.unseen_delay_s)
         frame_log = FrameLog(cfg.can_log) if cfg.can_log is not None else None
         signals = SignalLog(n_cycles, len(cfg.node_ids))
         drives = DriveGroup(self.bus, cfg.node_ids, cfg.drive, on_frame=frame_log.record if frame_log else None,
@@ -559,6 +595,11 @@ class Runner:
         t_next = t_loop0 = clock.now()
         t_last_sync = None
         held = np.zeros(4, np.int64)  # the last torque that passed every check
+        estimator = None if cfg.delay_estimator is None else DelayEstimator(cfg.delay_estimator)
+        if estimator is not None:
+            estimate = estimator.init(cfg.delay_prior_s)
+            tau_c = estimate.estimate
+            ctrl_state = self.on_delay(ctrl_state, tau_c)
         for k in range(n_cycles):
             if cfg.paced:
                 clock.sleep_until(t_next, cfg.spin_s)
@@ -583,6 +624,7 @@ class Runner:
                 t_s=k * period, t_sync_s=t_sync - t_loop0,
                 cycle_period_s=None if t_last_sync is None else t_sync - t_last_sync,
                 tpdo_wait_s=t_feedback - t_sync, counts=snap.counts, velocity_raw=snap.velocity_raw,
+                compensated_delay_s=None if estimator is None else tau_c,
                 theta=theta, statusword=snap.statusword, tpdo_fresh=snap.fresh, torque_permille=0, late=late,
             )
             t_last_sync = t_sync
@@ -617,6 +659,9 @@ class Runner:
             t_sent = clock.now()
             ctrl_state = self.on_sent(ctrl_state, held, t_sent - t_sync if cfg.paced else 0.0)
             row["torque_permille"], row["delay_s"] = held, t_sent - t_sync
+            if estimator is not None:  # the delay this torque went out with: the next cycle's tau_c
+                estimate, tau_c = estimator.update(estimate, t_sent - t_sync)
+                ctrl_state = self.on_delay(ctrl_state, tau_c)
             if cfg.paced and t_sent > t_sync + period:
                 report.missed_deadlines += 1
             signals.record(**row)
@@ -647,6 +692,10 @@ class Runner:
         if compute.size:
             report.compute_p99_s = float(np.percentile(compute, 99))
             report.compute_max_s = float(compute.max())
+        tau_c = signals.arrays["compensated_delay_s"][:n]
+        tau_c = tau_c[np.isfinite(tau_c)]
+        if tau_c.size:
+            report.estimate_s = (float(np.median(tau_c)), float(tau_c.min()), float(tau_c.max()))
         for key, name in (("delay_s", "delay"), ("tpdo_wait_s", "tpdo_wait")):
             values = signals.arrays[key][:n]
             values = values[np.isfinite(values)]

@@ -274,7 +274,9 @@ class HilControllerState(NamedTuple):
     observer: the encoder check's ``hil.innovation.ObserverState``, on the device; innovation
     (2, 4): its report, per arm the implied displacement and its bound in counts
     (``hil.safety.innovation_from_state``); sent: (per mille (4,), delay s) the runner sent
-    after this cycle (``hil.safety.record_sent``), None until it says.
+    after this cycle (``hil.safety.record_sent``), None until it says. compensated_delay_s:
+    the tau_c the next cycle compensates (s), an argument of the jitted cycle, so the runner's
+    estimate of the delay (``hil.loop.compensate_delay``) changes it without a recompile.
     """
 
     ctrl: ControllerState
@@ -285,6 +287,7 @@ class HilControllerState(NamedTuple):
     observer: ObserverState | None = None
     innovation: np.ndarray | None = None
     sent: tuple[np.ndarray, float] | None = None
+    compensated_delay_s: float = 0.0
 
 
 InitState = Callable[[np.ndarray], HilControllerState]
@@ -324,19 +327,19 @@ def _requested(pj, ar, config: ControllerConfig, constants, state: ControllerSta
 
 
 def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, config: ControllerConfig,
-               compensated_delay_s: float = 0.0, observer: ObserverConfig = ObserverConfig()) -> Callable:
+               observer: ObserverConfig = ObserverConfig()) -> Callable:
     """One control cycle jitted with the model and the gains folded in, once per robot, gains,
-    period and configuration: (state, observer, theta (4,), reference (4, 1), sent per mille
-    (4,), sent known, sent delay s) -> (state, observer, packed (20,)) (``_packed``)."""
+    period and configuration: (state, observer, theta (4,), reference (4, 1), tau_c s, sent per
+    mille (4,), sent known, sent delay s) -> (state, observer, packed (20,)) (``_packed``)."""
     key = (params_digest(params), tuple(np.asarray(kp).ravel()), tuple(np.asarray(zeta).ravel()), law, period, config,
-           float(compensated_delay_s), observer)
+           observer)
     fn = _CYCLES.get(key)
     if fn is None:
         constants = observer_constants(params, period, observer)
 
-        def cycle(state: ControllerState, obs: ObserverState, theta, ref, *sent):
+        def cycle(state: ControllerState, obs: ObserverState, theta, ref, tau_c, *sent):
             state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period,
-                                        compensated_delay_s)
+                                        tau_c)
             return _requested(pj, ar, config, constants, state, obs, theta, out, sent)
 
         fn = _CYCLES[key] = jax.jit(cycle)
@@ -344,21 +347,21 @@ def _cycle_for(params, pj, ar, kp, zeta, mass_home, law: str, period: float, con
 
 
 def _tracking_cycle_for(params, pj, ar, mass_home, law: str, period: float, config: ControllerConfig,
-                        compensated_delay_s: float = 0.0, observer: ObserverConfig = ObserverConfig()) -> Callable:
+                        observer: ObserverConfig = ObserverConfig()) -> Callable:
     """One tracking cycle jitted with the model folded in, once per robot, law, period and
     configuration; the cycle's reference, reference velocity, feedforward force and gains are
     arguments, so a schedule never recompiles it: (state, observer, theta (4,), reference,
-    velocity, feedforward, kp, zeta (4, 1) each, sent per mille (4,), sent known, sent delay s)
-    -> (state, observer, packed (20,)) (``_packed``)."""
-    key = ("tracking", params_digest(params), law, period, config, float(compensated_delay_s), observer)
+    velocity, feedforward, kp, zeta (4, 1) each, tau_c s, sent per mille (4,), sent known, sent
+    delay s) -> (state, observer, packed (20,)) (``_packed``)."""
+    key = ("tracking", params_digest(params), law, period, config, observer)
     fn = _CYCLES.get(key)
     if fn is None:
         constants = observer_constants(params, period, observer)
 
-        def cycle(state: ControllerState, obs: ObserverState, theta, ref, ref_velocity, feedforward, kp, zeta,
+        def cycle(state: ControllerState, obs: ObserverState, theta, ref, ref_velocity, feedforward, kp, zeta, tau_c,
                   *sent):
             state, out = control_update(pj, ar, law, kp, zeta, mass_home, config, state, theta[:, None], ref, period,
-                                        compensated_delay_s, reference_velocity=ref_velocity,
+                                        tau_c, reference_velocity=ref_velocity,
                                         feedforward=feedforward)
             return _requested(pj, ar, config, constants, state, obs, theta, out, sent)
 
@@ -373,10 +376,10 @@ def _sent(state: HilControllerState) -> tuple:
     return state.sent[0], 1.0, state.sent[1]
 
 
-def _next(ctrl, observer, packed: np.ndarray, reference) -> HilControllerState:
-    """The state after a cycle from its packed transfer (``_packed``)."""
+def _next(ctrl, observer, packed: np.ndarray, reference, compensated_delay_s: float) -> HilControllerState:
+    """The state after a cycle from its packed transfer (``_packed``); tau_c carried on."""
     return HilControllerState(ctrl, packed[4:8], float(packed[8]), reference, packed[10:12], observer,
-                              packed[12:20].reshape(2, 4))
+                              packed[12:20].reshape(2, 4), compensated_delay_s=compensated_delay_s)
 
 
 def start_pose(params: RobotParams, theta0: np.ndarray, guess=None, fk_iterations: int = 15,
@@ -460,8 +463,8 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
 
     if not (math.isfinite(compensated_delay_s) and compensated_delay_s >= 0):
         raise ValueError(f"compensated_delay_s must be a delay >= 0 s, got {compensated_delay_s}")
-    cycle_jit = _cycle_for(params, pj, ar, kp, zeta, mass_home, law, period, config, compensated_delay_s,
-                           observer.check(period))
+    cycle_jit = _cycle_for(params, pj, ar, kp, zeta, mass_home, law, period, config, observer.check(period))
+    tau_c0 = float(compensated_delay_s)
 
     def init_state(theta0: np.ndarray) -> HilControllerState:
         theta0 = np.asarray(theta0, dtype=np.float64).reshape(4)
@@ -479,12 +482,13 @@ def make_controller(params: RobotParams, gains: Gains, period_s: float, referenc
         ctrl = controller_init_state(pj, _col(pose), _col(theta0))
         singularity = np.asarray(jnp.stack(rj.singularity_measures(pj, pose)), dtype=np.float64)
         return HilControllerState(ctrl, pose, residual, reference, singularity,
-                                  init_observer(theta0, len(observer.hypotheses)))
+                                  init_observer(theta0, len(observer.hypotheses)), compensated_delay_s=tau_c0)
 
     def control_step(state: HilControllerState, theta: np.ndarray, t_s: float):
-        ctrl, obs, packed = cycle_jit(state.ctrl, state.observer, theta, state.reference, *_sent(state))
+        tau_c = float(state.compensated_delay_s)
+        ctrl, obs, packed = cycle_jit(state.ctrl, state.observer, theta, state.reference, tau_c, *_sent(state))
         packed = _checked(np.asarray(packed), theta, t_s, config)
-        return _next(ctrl, obs, packed, state.reference), packed[:4]
+        return _next(ctrl, obs, packed, state.reference, tau_c), packed[:4]
 
     return init_state, control_step
 
@@ -558,15 +562,16 @@ def make_tracking_controller(params: RobotParams, law: str, period_s: float, sch
     pj = jax.tree_util.tree_map(jnp.asarray, params)
     ar = soa_model.arms(pj)
     cycle_jit = _tracking_cycle_for(params, pj, ar, home_masses(pj)[:, None], law, float(period_s), config,
-                                    compensated_delay_s, observer)
+                                    observer)
     rows = [tuple(np.ascontiguousarray(a[k].reshape(4, 1)) for a in schedule) for k in range(len(schedule.pose))]
     period = float(period_s)
 
     def control_step(state: HilControllerState, theta: np.ndarray, t_s: float):
         pose, velocity, feedforward, kp, zeta = rows[min(max(int(round(t_s / period)), 0), len(rows) - 1)]
+        tau_c = float(state.compensated_delay_s)
         ctrl, obs, packed = cycle_jit(state.ctrl, state.observer, theta, pose, velocity, feedforward, kp, zeta,
-                                      *_sent(state))
+                                      tau_c, *_sent(state))
         packed = _checked(np.asarray(packed), theta, t_s, config)
-        return _next(ctrl, obs, packed, pose), packed[:4]
+        return _next(ctrl, obs, packed, pose, tau_c), packed[:4]
 
     return init_state, control_step
