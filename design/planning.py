@@ -74,8 +74,9 @@ class PlanSpec:
     # how the runner gets the delay the reference timing compensates (as TuneSpec's):
     # "measured" (its estimate of the delay it measures, `ragnar_jax.delay`; verified at the
     # actual delay +- delay_estimate_error_s and with a delay that wanders) or "fixed"
-    # (compensated_delay_s whatever the bus does)
-    compensated_delay: str = "measured"
+    # (compensated_delay_s whatever the bus does). "fixed" by default: `ragnar hil --plan`
+    # streams a reference timed for one delay, so that is what a plan is verified for
+    compensated_delay: str = "fixed"
     compensated_delay_s: float = 0.0
     delay_estimate_error_s: float = rd.ESTIMATE_ERROR_S
     unseen_delay_s: float = rd.UNSEEN_DELAY_S

@@ -414,7 +414,9 @@ def runner_config(args: argparse.Namespace, params, gf):
                                 workspace=WorkspaceBox(tuple(gf.workspace_lower), tuple(gf.workspace_upper)),
                                 serial_margin=float(gf.serial_margin), parallel_margin=float(gf.parallel_margin),
                                 delay_range_s=(float(min(gf.delays_s)), float(max(gf.delays_s))),
-                                compensated_delay_s=compensated, tracking_bound=_tracking_bound(args)[0]),
+                                # a measured estimate follows the delay: no fixed value to warn against
+                                compensated_delay_s=compensated if estimate is None else None,
+                                tracking_bound=_tracking_bound(args)[0]),
             can_log=args.log, signal_log=args.signals,
             spin_s=args.period_s if args.busy_wait else RunnerConfig.spin_s,
             delay_estimator=None if estimate is None else estimate.config(args.period_s, gf.delays_s),

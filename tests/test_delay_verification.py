@@ -214,7 +214,7 @@ def test_plan_cases_and_their_fold(params):
     keeps each (task, delay, payload) its worst case, on a made-up Outcome."""
     from design import planning as dp
 
-    spec = dp.PlanSpec(delays_s=(0.0, 0.02))
+    spec = dp.PlanSpec(delays_s=(0.0, 0.02), compensated_delay="measured")
     delays = dp.held_out_delays(spec)
     cases = dp.delay_cases(spec, delays, 300)
     streams = [c for c in cases if isinstance(c.actual, np.ndarray)]
