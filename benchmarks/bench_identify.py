@@ -40,7 +40,7 @@ import ragnar_jax as rj  # noqa: E402
 from design.excitation import simulate_log  # noqa: E402
 from ragnar_jax.excitation import ExcitationSpec, reference  # noqa: E402
 from design.excitation import prescribed_log, with_encoder_jitter, with_encoder_offset  # noqa: E402
-from design.identify import (IdentifyOptions, NotGoodEnough, candidate, identify,  # noqa: E402
+from design.identify import (IdentifyOptions, NotGoodEnough, identify, true_values,  # noqa: E402
                              prepare, predicted_torques, run_identify)
 from ragnar_jax import identification as idn  # noqa: E402
 from ragnar_jax.io import load_params, load_signals, save_signals  # noqa: E402
@@ -81,17 +81,7 @@ def recovery_table(rep, hidden):
 ARM_MASS_OFFSETS = np.array([0.03, -0.02, 0.0, 0.01, -0.02, 0.0, 0.025, 0.0])
 
 
-def truth_of(plant, names, offsets=np.zeros(8)):
-    """The hidden values of `names`, per-arm masses included (plant's plus offset)."""
-    out = []
-    for name in names:
-        p = candidate(name)
-        if p in idn.PER_ARM_MASSES:
-            out.append(float(np.asarray(getattr(plant.inertia, p.key)))
-                       + offsets[idn.PER_ARM_MASSES.index(p)])
-        else:
-            out.append(float(idn.values_of(plant, [name])[0]))
-    return np.asarray(out)
+truth_of = true_values  # the hidden values a fit should find
 
 
 def scaled_prior(params, factor):

@@ -161,6 +161,21 @@ def candidate(name: str) -> idn.Parameter:
     return idn.parameter(name)
 
 
+def true_values(plant: RobotParams, names, arm_mass_offsets=np.zeros(8)) -> np.ndarray:
+    """The values (n,) of the candidates `names` in `plant`; a per-arm mass is the plant's
+    plus its offset (kg, in the order of `identification.PER_ARM_MASSES`): what an
+    identification of a log of `plant` should find."""
+    out = []
+    for name in names:
+        p = candidate(name)
+        if p in idn.PER_ARM_MASSES:
+            out.append(float(np.asarray(getattr(plant.inertia, p.key)))
+                       + arm_mass_offsets[idn.PER_ARM_MASSES.index(p)])
+        else:
+            out.append(float(idn.values_of(plant, [name])[0]))
+    return np.asarray(out)
+
+
 @dataclass
 class Prepared:
     """One log, ready for the residual: the prefiltered samples of every cycle (also with the

@@ -158,10 +158,8 @@ class PlanSpec:
     def delay_estimate(self) -> rd.DelayEstimate | None:
         """What the plan file states of the runner's delay estimate; None: the fixed
         compensated_delay_s."""
-        if self.compensated_delay != "measured":
-            return None
-        return rd.DelayEstimate(unseen_delay_s=self.unseen_delay_s,
-                                error_s=self.delay_estimate_error_s).check()
+        return rd.DelayEstimate.stated(self.compensated_delay, self.unseen_delay_s,
+                                       self.delay_estimate_error_s)
 
 
 class Task(NamedTuple):

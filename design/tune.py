@@ -491,10 +491,8 @@ def delay_estimate(spec: TuneSpec) -> rd.DelayEstimate | None:
     """What the gains file states of the runner's delay estimate (its [controller]
     compensated_delay = "measured"); None where the runner compensates the fixed
     compensated_delay_s."""
-    if spec.compensated_delay != "measured":
-        return None
-    return rd.DelayEstimate(unseen_delay_s=spec.unseen_delay_s,
-                            error_s=spec.delay_estimate_error_s).check()
+    return rd.DelayEstimate.stated(spec.compensated_delay, spec.unseen_delay_s,
+                                   spec.delay_estimate_error_s)
 
 
 class HeldOut(NamedTuple):

@@ -202,6 +202,15 @@ class DelayEstimate:
     unseen_delay_s: float = UNSEEN_DELAY_S
     error_s: float = ESTIMATE_ERROR_S
 
+    @classmethod
+    def stated(cls, compensated_delay: str, unseen_delay_s: float,
+               error_s: float) -> "DelayEstimate | None":
+        """What a spec's compensated_delay ("measured" or "fixed") and its two numbers make a
+        file state: the checked estimate, or None where the runner compensates a fixed delay."""
+        if compensated_delay != "measured":
+            return None
+        return cls(unseen_delay_s=unseen_delay_s, error_s=error_s).check()
+
     def check(self) -> "DelayEstimate":
         self.config(1.0, (0.0,))  # the estimator's own checks
         if not (isinstance(self.error_s, (int, float)) and math.isfinite(self.error_s)

@@ -15,7 +15,7 @@ from scipy import stats
 import design.identify as ident
 from design.excitation import (prescribed_log, simulate_log, with_encoder_offset,
                                with_encoder_jitter)
-from design.identify import IdentifyOptions, acting_torque, assess, identify
+from design.identify import IdentifyOptions, acting_torque, assess, identify, true_values
 from ragnar_jax import identification as idn
 from ragnar_jax.excitation import ExcitationSpec, reference
 from ragnar_jax.io import load_params, load_provenance, load_signals, save_signals
@@ -29,18 +29,7 @@ Z = float(stats.norm.isf(FALSE_ALARM / 2))  # 4.9: a two-sided bound on one stan
 ARM_MASS_OFFSETS = np.array([0.03, -0.02, 0.0, 0.01, -0.02, 0.0, 0.025, 0.0])
 
 
-def truth_of(plant, names, offsets=np.zeros(8)):
-    """The hidden values of `names`; a per-arm mass is the plant's plus its offset (the order
-    of `identification.PER_ARM_MASSES`)."""
-    out = []
-    for name in names:
-        p = ident.candidate(name)
-        if p in idn.PER_ARM_MASSES:
-            out.append(float(np.asarray(getattr(plant.inertia, p.key)))
-                       + offsets[idn.PER_ARM_MASSES.index(p)])
-        else:
-            out.append(float(idn.values_of(plant, [name])[0]))
-    return np.asarray(out)
+truth_of = true_values  # the hidden values a fit should find
 
 
 def wrongly_identified(rep, truth, z=3.0):
